@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Sets up .venv and runs the whole check: ruff, mypy, pytest. Exit code is non-zero on any failure.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/bootstrap.sh
+.venv/bin/ruff check fc sitl protocol tools tests
+.venv/bin/mypy
+.venv/bin/python -m pytest -q "$@"
