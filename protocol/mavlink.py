@@ -1,0 +1,271 @@
+"""MAVLink 2 on pymavlink's generated codec, over our own UDP sockets.
+
+Pure codec helpers (`MavCodec`) and a thin non-blocking UDP shell (`UdpLink`). Nothing here
+knows about control or physics. Dialect: MAVLink ``common``.
+
+Connection strings follow pymavlink's UDP forms:
+
+- ``udpin:HOST:PORT`` (or ``udp:``): bind HOST:PORT and answer whoever talks to us;
+- ``udpout:HOST:PORT``: send to HOST:PORT from an ephemeral local port.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import socket
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+log = logging.getLogger(__name__)
+
+Address = tuple[str, int]
+
+MAV_MODE_FLAG_SAFETY_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP = 1
+
+MAVLink = mavlink.MAVLink
+Message = mavlink.MAVLink_message
+
+
+class LinkError(RuntimeError):
+    """A link could not be opened or used (bad connection string, port in use, ...)."""
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A parsed UDP connection string."""
+
+    mode: str  # "in" (bind and answer peers) or "out" (send to a fixed address)
+    host: str
+    port: int
+
+    @property
+    def address(self) -> Address:
+        return (self.host, self.port)
+
+
+def parse_endpoint(spec: str) -> Endpoint:
+    """Parse ``udpin:HOST:PORT`` / ``udp:HOST:PORT`` / ``udpout:HOST:PORT``.
+
+    Raises:
+        LinkError: for any other form, naming what was expected.
+    """
+    parts = spec.strip().split(":")
+    if len(parts) != 3 or parts[0] not in ("udpin", "udp", "udpout"):
+        raise LinkError(
+            f"bad connection string {spec!r}: expected udpin:HOST:PORT or udpout:HOST:PORT"
+        )
+    kind, host, port_text = parts
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise LinkError(f"bad port in connection string {spec!r}") from None
+    if not 0 <= port <= 65535:
+        raise LinkError(f"port out of range in connection string {spec!r}")
+    if host == "":
+        host = "127.0.0.1"
+    return Endpoint("out" if kind == "udpout" else "in", host, port)
+
+
+@dataclass
+class DecodeStats:
+    """Counts of what the receive path saw (bad = malformed, bad CRC, bad signature...)."""
+
+    packets_ok: int = 0
+    packets_bad: int = 0
+    bad_signature: int = 0
+    unknown_id: int = 0
+    by_reason: dict[str, int] = field(default_factory=dict)
+
+    def count_bad(self, reason: str) -> None:
+        self.packets_bad += 1
+        key = reason.split(" ")[0:3]
+        k = " ".join(key)
+        self.by_reason[k] = self.by_reason.get(k, 0) + 1
+
+
+class MavCodec:
+    """pymavlink's generated codec for one local identity, used over raw byte buffers.
+
+    Args:
+        system_id: our MAVLink system ID (1..255).
+        component_id: our component ID.
+        signing_key: 32-byte secret for MAVLink 2 signing, or None.
+        allow_unsigned: with signing on, called with the message ID of an unsigned (or badly
+            signed) packet; return True to accept it anyway (e.g. HEARTBEAT).
+    """
+
+    def __init__(
+        self,
+        system_id: int,
+        component_id: int,
+        signing_key: bytes | None = None,
+        allow_unsigned: Callable[[int], bool] | None = None,
+        link_id: int = 0,
+    ) -> None:
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.stats = DecodeStats()
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError("a MAVLink signing key is 32 bytes")
+            cb = None
+            if allow_unsigned is not None:
+                accept = allow_unsigned
+
+                def cb(_mav: Any, msg_id: int) -> bool:
+                    return accept(msg_id)
+
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = link_id
+            self.mav.signing.allow_unsigned_callback = cb
+            import time
+
+            # MAVLink signing timestamp: 10 us units since 2015-01-01.
+            self.mav.signing.timestamp = int((time.time() - 1420070400) * 100000)
+
+    @property
+    def signing(self) -> bool:
+        return self.mav.signing.secret_key is not None
+
+    def encode(self, msg: mavlink.MAVLink_message) -> bytes:
+        """Pack ``msg`` with our identity and the next sequence number."""
+        buf: bytes = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return buf
+
+    def decode(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        """Decode every packet in one datagram; bad bytes are counted in ``stats``, not raised.
+
+        Each datagram is parsed on its own, so a truncated one cannot spoil the next.
+        """
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        out: list[mavlink.MAVLink_message] = []
+        try:
+            msgs = mav.parse_buffer(data)
+        except Exception as exc:  # pymavlink raises assorted errors on hostile input
+            self.stats.count_bad(f"parse error {type(exc).__name__}")
+            return out
+        if msgs is None:
+            if len(data) > 0:
+                self.stats.count_bad("incomplete packet")
+            return out
+        for m in msgs:
+            t = m.get_type()
+            if t == "BAD_DATA":
+                reason = str(getattr(m, "reason", "bad data"))
+                if "signature" in reason:
+                    self.stats.bad_signature += 1
+                self.stats.count_bad(reason)
+            elif t == "UNKNOWN" or t.startswith("UNKNOWN"):
+                self.stats.unknown_id += 1
+                self.stats.count_bad("unknown message id")
+            else:
+                self.stats.packets_ok += 1
+                out.append(m)
+        if mav.buf_len() > 0:
+            self.stats.count_bad("trailing bytes")
+        return out
+
+
+class UdpLink:
+    """A non-blocking UDP socket for one endpoint.
+
+    In ``in`` mode it binds the endpoint and sends to every peer that has talked to it (plus any
+    fixed ``targets``); in ``out`` mode it sends to the endpoint from an ephemeral port and also
+    answers peers. Opened by `open()`, never by the constructor.
+    """
+
+    def __init__(self, endpoint: Endpoint, targets: Iterable[Address] = (), max_peers: int = 16):
+        self.endpoint = endpoint
+        self.targets: list[Address] = list(targets)
+        if endpoint.mode == "out":
+            self.targets.insert(0, endpoint.address)
+        self.peers: dict[Address, None] = {}
+        self.max_peers = max_peers
+        self.sock: socket.socket | None = None
+        self.send_errors = 0
+        self._dests: list[Address] = list(dict.fromkeys(self.targets))
+
+    def open(self) -> UdpLink:
+        """Create and bind the socket.
+
+        Raises:
+            LinkError: if the address cannot be bound (in use, not local, ...).
+        """
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if self.endpoint.mode == "in":
+                s.bind(self.endpoint.address)
+            else:
+                s.bind(("127.0.0.1" if self.endpoint.host.startswith("127.") else "", 0))
+        except OSError as exc:
+            s.close()
+            where = f"{self.endpoint.host}:{self.endpoint.port}"
+            raise LinkError(f"cannot bind {where}: {exc.strerror}") from None
+        s.setblocking(False)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock = s
+        return self
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+    def __enter__(self) -> UdpLink:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def fileno(self) -> int:
+        assert self.sock is not None
+        return self.sock.fileno()
+
+    @property
+    def local_address(self) -> Address:
+        assert self.sock is not None
+        addr: Address = self.sock.getsockname()
+        return addr
+
+    def recv_all(self, limit: int = 256) -> list[tuple[bytes, Address]]:
+        """Drain up to ``limit`` datagrams without blocking; remembers senders as peers."""
+        sock = self.sock
+        assert sock is not None
+        out: list[tuple[bytes, Address]] = []
+        for _ in range(limit):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except BlockingIOError:
+                break
+            except ConnectionRefusedError:
+                continue  # ICMP port unreachable from an earlier send; not an input
+            except OSError as exc:
+                if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    break
+                raise
+            if addr not in self.peers and len(self.peers) < self.max_peers:
+                self.peers[addr] = None
+                self._dests = list(dict.fromkeys([*self.targets, *self.peers]))
+            out.append((data, addr))
+        return out
+
+    def send(self, data: bytes, addr: Address | None = None) -> None:
+        """Send to ``addr``, or to every target and known peer. Errors are counted, not raised."""
+        sock = self.sock
+        assert sock is not None
+        dests: Iterable[Address] = (addr,) if addr is not None else self._dests
+        for d in dests:
+            try:
+                sock.sendto(data, d)
+            except OSError:
+                self.send_errors += 1
