@@ -1,0 +1,471 @@
+"""CAN bus I/O: bus specs, opening a python-can bus, the loopback hub, CAN log files, and a
+DroneCAN port that ties a bus to the pure codecs of :mod:`protocol.dronecan`.
+
+- ``--can INTERFACE:CHANNEL`` specs: :func:`parse_can_spec`, :func:`open_bus`,
+  :func:`default_can_spec` (``socketcan:vcan0`` where vcan0 exists, else None: start a hub).
+- :func:`start_hub`: python-can-remote's server on the ``virtual`` interface, bound to
+  127.0.0.1, as a subprocess; processes join it with the spec ``remote:ws://127.0.0.1:PORT/``.
+  Each client gets its own virtual bus on the hub's channel 0, so every frame one client sends
+  reaches every other client. A sender does NOT get its own frames back unless it opens the
+  bus with ``receive_own_messages=True`` (the option is forwarded to the hub).
+- :class:`CanLogWriter` / :func:`read_can_log`: python-can ``.asc`` / ``.blf`` files.
+- :class:`DroneCanPort`: send messages (transfer IDs kept per data type), poll for decoded
+  transfers, optionally logging every frame both ways.
+
+python-can is imported lazily, so importing this module is cheap.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import logging
+import os
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import IO, TYPE_CHECKING, Any
+
+from protocol import dronecan
+
+if TYPE_CHECKING:
+    import can
+
+__all__ = [
+    "CanBusError",
+    "CanHub",
+    "CanLogWriter",
+    "DroneCanPort",
+    "PortCounters",
+    "default_can_spec",
+    "open_bus",
+    "parse_can_spec",
+    "read_can_log",
+    "start_hub",
+    "vcan0_available",
+]
+
+log = logging.getLogger(__name__)
+
+_INTERFACE_RE = re.compile(r"^[a-z][a-z0-9_]*$")
+LOG_SUFFIXES = (".asc", ".blf")
+
+
+class CanBusError(RuntimeError):
+    """A CAN bus or hub could not be opened or started; the message says why (for users)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Specs and buses
+
+
+def parse_can_spec(spec: str, *, allow_multicast: bool = False) -> tuple[str, str] | None:
+    """``"INTERFACE:CHANNEL"`` -> ``(interface, channel)``; ``"none"`` -> None.
+
+    Splits at the first colon, so ``remote:ws://127.0.0.1:54701/`` gives
+    ``("remote", "ws://127.0.0.1:54701/")``. The interface must be one python-can knows.
+    ``udp_multicast`` is refused unless ``allow_multicast`` (its traffic leaves the machine
+    outside a private network namespace). Raises ValueError with the reason on a bad spec.
+    """
+    text = spec.strip()
+    if text.lower() == "none":
+        return None
+    interface, sep, channel = text.partition(":")
+    interface = interface.strip().lower()
+    channel = channel.strip()
+    if not sep or not interface or not channel:
+        raise ValueError(f"bad CAN spec {spec!r}: expected INTERFACE:CHANNEL (for example "
+                         "socketcan:vcan0, remote:ws://127.0.0.1:54701/, virtual:sim) or none")
+    if not _INTERFACE_RE.match(interface):
+        raise ValueError(f"bad CAN spec {spec!r}: {interface!r} is not an interface name")
+    import can
+
+    if interface not in can.VALID_INTERFACES:
+        raise ValueError(f"bad CAN spec {spec!r}: python-can has no interface {interface!r} "
+                         f"(known: {', '.join(sorted(can.VALID_INTERFACES))})")
+    if interface == "udp_multicast" and not allow_multicast:
+        raise ValueError(f"CAN spec {spec!r} refused: udp_multicast sends to a multicast group "
+                         "on the default route and leaves this machine; use a hub "
+                         "(remote:ws://127.0.0.1:PORT/) or socketcan:vcan0, or pass the allow "
+                         "flag inside a private network namespace")
+    return interface, channel
+
+
+def open_bus(spec: str | tuple[str, str], *, receive_own_messages: bool = False,
+             allow_multicast: bool = False) -> can.BusABC:
+    """Open the python-can bus of a spec (see :func:`parse_can_spec`).
+
+    ``receive_own_messages`` makes the bus hand back the frames it sent (virtual, socketcan and
+    the hub honour it). Raises ValueError on a bad spec or ``none``, and CanBusError with the
+    reason when the interface cannot open (socketcan without AF_CAN, vcan0 missing, no hub
+    listening...). The caller owns the bus: call ``bus.shutdown()``.
+    """
+    parsed = parse_can_spec(spec, allow_multicast=allow_multicast) if isinstance(spec, str) \
+        else spec
+    if parsed is None:
+        raise ValueError("CAN spec is 'none': there is no bus to open")
+    interface, channel = parsed
+    if interface == "udp_multicast" and not allow_multicast:
+        raise ValueError("udp_multicast refused (leaves the machine); see parse_can_spec")
+    import can
+
+    text = f"{interface}:{channel}"
+    if interface == "socketcan" and not _af_can_available():
+        raise CanBusError(f"cannot open CAN bus {text}: this kernel has no SocketCAN (AF_CAN "
+                          "sockets cannot be created); use a hub instead (see tools/vcan_setup.md)")
+    try:
+        bus: can.BusABC = can.Bus(channel=channel, interface=interface,
+                                  receive_own_messages=receive_own_messages)
+    except Exception as exc:  # python-can raises CanError, OSError, ValueError, ImportError...
+        reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        raise CanBusError(f"cannot open CAN bus {text}: {reason}") from exc
+    return bus
+
+
+def _af_can_available() -> bool:
+    af_can = getattr(socket, "AF_CAN", None)
+    if af_can is None:
+        return False
+    try:
+        socket.socket(af_can, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError:
+        return False
+    return True
+
+
+def vcan0_available(name: str = "vcan0") -> bool:
+    """True when the network interface ``name`` exists and AF_CAN raw sockets can be created."""
+    return Path("/sys/class/net", name).exists() and _af_can_available()
+
+
+def default_can_spec() -> str | None:
+    """``"socketcan:vcan0"`` where vcan0 is usable, else None: the launcher should start a hub
+    (:func:`start_hub`) and pass its ``.spec`` to both processes."""
+    return "socketcan:vcan0" if vcan0_available() else None
+
+
+# --------------------------------------------------------------------------------------------
+# Loopback hub
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _free_port(host: str) -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+class CanHub:
+    """A running python-can-remote server (virtual interface) that processes join as a bus.
+
+    Made by :func:`start_hub`. ``spec`` is what to pass as ``--can``. ``stop()`` ends the
+    server (idempotent); also a context manager.
+    """
+
+    def __init__(self, process: subprocess.Popen[bytes], host: str, port: int,
+                 log_file: IO[bytes] | None) -> None:
+        self._process = process
+        self.host = host
+        self.port = port
+        self._log_file = log_file
+
+    @property
+    def spec(self) -> str:
+        """``remote:ws://HOST:PORT/``: the ``--can`` spec that joins this hub."""
+        return f"remote:ws://{self.host}:{self.port}/"
+
+    @property
+    def pid(self) -> int:
+        return self._process.pid
+
+    def running(self) -> bool:
+        return self._process.poll() is None
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Terminate the server (SIGTERM, then SIGKILL after ``timeout_s``)."""
+        if self._process.poll() is None:
+            self._process.terminate()
+            try:
+                self._process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._process.wait(timeout_s)
+        if self._log_file is not None:
+            self._log_file.close()
+            self._log_file = None
+
+    def __enter__(self) -> CanHub:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.stop()
+
+    def __repr__(self) -> str:
+        return f"CanHub(spec={self.spec!r}, pid={self.pid}, running={self.running()})"
+
+
+def start_hub(port: int = 0, host: str = "127.0.0.1", *, timeout_s: float = 10.0,
+              log_path: str | os.PathLike[str] | None = None) -> CanHub:
+    """Start a loopback CAN hub and wait until it accepts connections.
+
+    ``port=0`` picks a free port. ``host`` must be a loopback address. The server's own log
+    (one line per client connecting) goes to ``log_path`` or is discarded. Raises ValueError
+    for a non-loopback host and CanBusError when the server exits or does not listen within
+    ``timeout_s`` (for example a port in use).
+    """
+    if not _is_loopback(host):
+        raise ValueError(f"the CAN hub binds to loopback only, not {host!r}")
+    attempts = 3 if port == 0 else 1
+    last_error = ""
+    for _ in range(attempts):
+        chosen = port or _free_port(host)
+        log_file: IO[bytes] | None = open(log_path, "ab") if log_path is not None else None  # noqa: SIM115
+        cmd = [sys.executable, "-m", "can_remote", "--interface=virtual", "--channel=0",
+               "--host", host, "--port", str(chosen)]
+        process = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                   stderr=log_file if log_file is not None else subprocess.PIPE)
+        hub = CanHub(process, host, chosen, log_file)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if process.poll() is not None:
+                err = b""
+                if process.stderr is not None:
+                    err = process.stderr.read()
+                last_error = (f"hub exited with code {process.returncode}: "
+                              f"{err.decode(errors='replace').strip().splitlines()[-1:]}")
+                break
+            try:
+                socket.create_connection((host, chosen), timeout=0.5).close()
+            except OSError:
+                time.sleep(0.02)
+                continue
+            if process.stderr is not None:
+                # Nobody reads the pipe from here on: drain it so the server never blocks.
+                threading.Thread(target=_drain, args=(process.stderr,), daemon=True).start()
+            log.info("CAN hub listening on %s (pid %d)", hub.spec, process.pid)
+            return hub
+        else:
+            last_error = f"hub did not accept connections on {host}:{chosen} in {timeout_s} s"
+        hub.stop()
+    raise CanBusError(f"cannot start the CAN hub: {last_error}")
+
+
+def _drain(stream: IO[bytes]) -> None:
+    with contextlib.suppress(OSError, ValueError):
+        while stream.read(65536):
+            pass
+
+
+# --------------------------------------------------------------------------------------------
+# Log files
+
+
+class CanLogWriter:
+    """Writes CAN frames to a python-can log file, the format chosen by the suffix (.asc, .blf).
+
+    Thread-safe. ``write(msg)`` logs a received or sent :class:`can.Message` (set
+    ``msg.is_rx = False`` for sent ones; .asc shows the direction). Open it with
+    :meth:`open` (or as a context manager); close it with :meth:`close` so the file is complete
+    (a .blf is unreadable until closed). Raises ValueError for another suffix.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        if self.path.suffix.lower() not in LOG_SUFFIXES:
+            raise ValueError(f"CAN log {self.path}: suffix must be one of {LOG_SUFFIXES}")
+        self._writer: Any = None
+        self._lock = threading.Lock()
+        self.frames_written = 0
+
+    def open(self) -> CanLogWriter:
+        import can
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = can.Logger(str(self.path))
+        return self
+
+    def write(self, msg: can.Message) -> None:
+        with self._lock:
+            if self._writer is None:
+                return
+            self._writer.on_message_received(msg)
+            self.frames_written += 1
+
+    def write_frame(self, can_id: int, data: bytes, timestamp: float, *, tx: bool,
+                    channel: str | int | None = None) -> None:
+        """Log a DroneCAN frame (extended ID); ``timestamp`` in seconds (Unix epoch is what
+        log viewers expect)."""
+        import can
+
+        self.write(can.Message(timestamp=timestamp, arbitration_id=can_id, data=data,
+                               is_extended_id=True, is_rx=not tx, channel=channel))
+
+    def close(self) -> None:
+        with self._lock:
+            if self._writer is not None:
+                self._writer.stop()
+                self._writer = None
+
+    def __enter__(self) -> CanLogWriter:
+        if self._writer is None:
+            self.open()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+def read_can_log(path: str | os.PathLike[str]) -> Iterator[can.Message]:
+    """The frames of a python-can log file (.asc, .blf, ...), in file order."""
+    import can
+
+    reader: Any = can.LogReader(str(path))
+    try:
+        yield from reader
+    finally:
+        stop = getattr(reader, "stop", None)
+        if stop is not None:
+            stop()
+
+
+# --------------------------------------------------------------------------------------------
+# DroneCAN port
+
+
+@dataclass(frozen=True, slots=True)
+class PortCounters:
+    """Counts of a :class:`DroneCanPort`: frames and transfers sent, send failures, and the
+    receive side's :class:`protocol.dronecan.RxCounters`."""
+
+    tx_transfers: int
+    tx_frames: int
+    tx_errors: int
+    rx: dronecan.RxCounters
+
+
+class DroneCanPort:
+    """One DroneCAN node's view of a bus: send broadcasts, poll decoded transfers.
+
+    ``bus`` is any python-can bus (the port does not open it; :meth:`open` does both).
+    ``node_id`` 1..127 is the source of everything sent; frames from that node coming back
+    (a bus with ``receive_own_messages``) are dropped. Transfer IDs are kept per data type.
+    ``log``, if given, gets every frame sent and received. Send failures (a hub gone away, a
+    full queue) are counted and logged, never raised; bad frames received are counted in
+    ``counters.rx``. Not thread-safe: use it from one thread.
+    """
+
+    def __init__(self, bus: can.BusABC, node_id: int, *, log: CanLogWriter | None = None,
+                 owns_bus: bool = False, transfer_timeout_s: float = 1.0) -> None:
+        if not 1 <= node_id <= dronecan.NODE_ID_MAX:
+            raise ValueError(f"node ID {node_id} outside 1..{dronecan.NODE_ID_MAX}")
+        self.bus = bus
+        self.node_id = node_id
+        self.log = log
+        self._owns_bus = owns_bus
+        self._rx = dronecan.Reassembler(local_node_id=node_id,
+                                        transfer_timeout_s=transfer_timeout_s)
+        self._tids: dict[int, int] = {}
+        self._tx_transfers = 0
+        self._tx_frames = 0
+        self._tx_errors = 0
+
+    @classmethod
+    def open(cls, spec: str, node_id: int, *, log_path: str | os.PathLike[str] | None = None,
+             transfer_timeout_s: float = 1.0) -> DroneCanPort:
+        """Open the bus of ``spec`` (and the log file) and make a port that owns both.
+        Raises ValueError / CanBusError as :func:`open_bus`."""
+        bus = open_bus(spec)
+        writer = CanLogWriter(log_path).open() if log_path is not None else None
+        return cls(bus, node_id, log=writer, owns_bus=True,
+                   transfer_timeout_s=transfer_timeout_s)
+
+    @property
+    def counters(self) -> PortCounters:
+        return PortCounters(self._tx_transfers, self._tx_frames, self._tx_errors,
+                            self._rx.counters)
+
+    def send(self, message: dronecan.AnyMessage,
+             priority: int = dronecan.DEFAULT_PRIORITY) -> bool:
+        """Broadcast ``message``; True when every frame was handed to the bus."""
+        import can
+
+        dtid = message.DATA_TYPE_ID
+        tid = self._tids.get(dtid, 0)
+        self._tids[dtid] = dronecan.next_transfer_id(tid)
+        frames = dronecan.encode_transfer(message, priority, self.node_id, tid)
+        for can_id, data in frames:
+            msg = can.Message(timestamp=time.time(), arbitration_id=can_id, data=data,
+                              is_extended_id=True, is_rx=False)
+            try:
+                self.bus.send(msg)
+            except (can.CanError, OSError, ValueError) as exc:
+                self._tx_errors += 1
+                if self._tx_errors == 1 or self._tx_errors % 1000 == 0:
+                    log.warning("CAN send failed (%d so far): %s", self._tx_errors, exc)
+                return False
+            self._tx_frames += 1
+            if self.log is not None:
+                self.log.write(msg)
+        self._tx_transfers += 1
+        return True
+
+    def poll(self, timeout_s: float = 0.0,
+             max_frames: int = 1000) -> list[dronecan.ReceivedTransfer]:
+        """Read the frames waiting on the bus (waiting up to ``timeout_s`` for the first one),
+        at most ``max_frames``, and return the transfers they complete. Transfer timestamps
+        are ``time.monotonic()`` at reception. Receive errors are logged, not raised."""
+        import can
+
+        done: list[dronecan.ReceivedTransfer] = []
+        wait = timeout_s
+        for _ in range(max_frames):
+            try:
+                msg = self.bus.recv(wait)
+            except (can.CanError, OSError, ValueError) as exc:
+                log.warning("CAN receive failed: %s", exc)
+                break
+            if msg is None:
+                break
+            wait = 0.0
+            if self.log is not None:
+                self.log.write(msg)
+            transfer = self._rx.feed(msg.arbitration_id, msg.data, time.monotonic(),
+                                     is_extended=msg.is_extended_id,
+                                     is_data_frame=not (msg.is_remote_frame
+                                                        or msg.is_error_frame))
+            if transfer is not None:
+                done.append(transfer)
+        return done
+
+    def close(self) -> None:
+        """Shut the bus down (if the port opened it) and close the log (idempotent)."""
+        if self._owns_bus:
+            self.bus.shutdown()
+            self._owns_bus = False
+        if self.log is not None:
+            self.log.close()
+
+    def __enter__(self) -> DroneCanPort:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
