@@ -82,10 +82,24 @@ def validate_unit(q: Sequence[float], tolerance: float = 0.01) -> Quat:
 
 
 def canonical(q: Sequence[float]) -> Quat:
-    """The representative of ``{q, -q}`` with ``w >= 0`` (the same attitude)."""
-    if q[0] < 0.0:
-        return (-q[0], -q[1], -q[2], -q[3])
-    return (q[0], q[1], q[2], q[3])
+    """The representative of ``{q, -q}`` with ``w >= 0`` (the same attitude).
+
+    At ``w == 0`` (exactly 180 degrees) both signs have ``w >= 0``; the tie is broken so that
+    the first non-zero vector component is positive, making ``canonical(q) == canonical(-q)``
+    always (a function of the attitude, not of the sign it arrived with).
+    """
+    w = q[0]
+    if w < 0.0 or (w == 0.0 and _vector_negative(q)):
+        return (-w + 0.0, -q[1] + 0.0, -q[2] + 0.0, -q[3] + 0.0)
+    return (w + 0.0, q[1] + 0.0, q[2] + 0.0, q[3] + 0.0)
+
+
+def _vector_negative(q: Sequence[float]) -> bool:
+    """True if the first non-zero of ``q[1:]`` is negative (tie-break at 180 degrees)."""
+    for c in (q[1], q[2], q[3]):
+        if c != 0.0:
+            return c < 0.0
+    return False
 
 
 def rotate(q: Sequence[float], v: Sequence[float]) -> Vec3:

@@ -1,0 +1,293 @@
+"""The SLERP attitude law of the seed notes, in body rates (pure: no clock, socket, I/O).
+
+Reading (see DESIGN.md "Reading the seed in body rates"): with the shortest-path difference
+``q_ab = q_B * conj(q_A) = (cos theta, sin theta * v_ab)``, the unit step direction on the
+3-sphere is ``q_step = (0, v_ab) * q_A = q_A * (0, v_b)`` with ``v_b = conj(q_A) v_ab q_A`` the
+eigen-axis seen in the body. Since ``q_dot = 0.5 * q_A * (0, w)``,
+
+- ``q_dot . q_step = 0.5 * (w . v_b)``: the along-track speed is the body rate about ``v_b``;
+- ``q_dot_perp = 0.5 * q_A * (0, w - (w . v_b) v_b)``: the across-track part is the body rate
+  off the eigen-axis.
+
+The law therefore
+
+1. drives the across-track body rate to zero (``q_dot_perp -> 0``), and
+2. drives the along-track rate to a speed profile that carries the remaining angle
+   ``phi = 2 * theta_ab`` to zero and stops: the time-optimal braking curve
+   ``w_sp = min(rate_max, sqrt(2 * a * (phi - phi_lin / 2)))`` with a linear region
+   ``w_sp = k_ang * phi`` for ``phi < phi_lin = a / k_ang^2`` (value and slope continuous), where
+   ``a = ATT_ACC_MARGIN * a_max(v_b)`` and ``a_max(v_b)`` is the angular acceleration the
+   airframe can produce about ``v_b`` with the collective at hover (through the mixer geometry
+   and rotor limits, divided by the inertia about that axis).
+
+The rate loop is ``alpha = k_rate * (w_sp_vec - w) + dw_sp/dt (the curve's own deceleration,
+feed-forward) + integral``, the along-track part clamped to ``+-a_max(v_b)`` so a large step
+accelerates at the full bound, cruises at the rate limit and brakes on the curve, without
+asking the mixer for torque it cannot give. Torque demand is ``J * alpha + w x (J w)``.
+
+The integral term (on the body-rate error, which at rest is ``k_ang * phi * v_b``) removes the
+steady error under a constant disturbance torque. Anti-windup: each axis is clamped to
+``ATT_INT_LIM`` (as torque), and integration freezes while the remaining angle exceeds
+``ATT_INT_ZONE``, while the along-track acceleration is clamped, or while the caller reports
+mixer saturation (:meth:`SlerpAttitudeController.set_saturated`).
+
+``q`` and ``-q`` give identical outputs (the difference is canonicalized, and ``v_b`` is even in
+``q``), so the law never unwinds; at exactly 180 degrees the tie is broken by the attitude, not
+by the sign of the quaternion. Frames: quaternions body->world (NED/FRD), rates and torques
+in body FRD; SI units.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from fc.mixer import allocation_inverse
+from fc.params import AttitudeParams, hover_thrust_fraction, max_total_thrust
+from fc.quaternion import Quat, Vec3, canonical
+
+__all__ = ["AttitudeOutput", "SlerpAttitudeController", "accel_capacity"]
+
+_INF = math.inf
+_ZERO3: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class AttitudeOutput:
+    """One law update.
+
+    ``torque``: body torque demand, N*m, FRD. ``angle_remaining``: ``2*theta_ab``, rad in
+    [0, pi]. ``axis_world``: ``v_ab`` (zero at zero rotation). ``axis_body``: ``v_b``.
+    ``q_dot``: ``0.5 q (0, w)``; ``q_dot_par``/``q_dot_perp``: its parts along/across
+    ``q_step``. ``rate_setpoint``: body rate the law steers toward, rad/s.
+    """
+
+    torque: Vec3
+    angle_remaining: float
+    axis_world: Vec3
+    axis_body: Vec3
+    q_dot: Quat
+    q_dot_par: Quat
+    q_dot_perp: Quat
+    rate_setpoint: Vec3
+
+
+def accel_capacity(params: AttitudeParams, axis_body: Vec3) -> float:
+    """Largest angular acceleration (rad/s^2) about unit body axis ``axis_body`` the airframe
+    can produce with the collective at hover (rotor thrusts within their limits), ignoring
+    gyroscopic terms. ``inf`` for a zero axis."""
+    return _Capacity(params).about(axis_body[0], axis_body[1], axis_body[2])
+
+
+class _Capacity:
+    """Precomputed rotor headroom at hover for :func:`accel_capacity` (plain floats)."""
+
+    def __init__(self, p: AttitudeParams) -> None:
+        c0, cx, cy, cz = allocation_inverse(p)
+        s_hover = hover_thrust_fraction(p) * max_total_thrust(p)
+        t_min = p.k_f * p.omega_idle**2
+        t_max = p.k_f * p.omega_max**2
+        hover = [c * s_hover for c in c0]
+        self.up = tuple(max(t_max - h, 0.0) for h in hover)
+        self.dn = tuple(max(h - t_min, 0.0) for h in hover)
+        # rotor thrust change per unit angular acceleration about body axis d: A_i . (J d)
+        self.ax = tuple(cx[i] * p.ixx for i in range(4))
+        self.ay = tuple(cy[i] * p.iyy for i in range(4))
+        self.az = tuple(cz[i] * p.izz for i in range(4))
+
+    def about(self, dx: float, dy: float, dz: float) -> float:
+        a = _INF
+        ax, ay, az, up, dn = self.ax, self.ay, self.az, self.up, self.dn
+        for i in range(4):
+            c = ax[i] * dx + ay[i] * dy + az[i] * dz
+            if c > 1e-15:
+                s = up[i] / c
+            elif c < -1e-15:
+                s = -dn[i] / c
+            else:
+                continue
+            if s < a:
+                a = s
+        return a
+
+
+class SlerpAttitudeController:
+    """The SLERP attitude law; see the module docstring. Holds only the integrator state."""
+
+    def __init__(self, params: AttitudeParams) -> None:
+        self.params = params
+        self._cap = _Capacity(params)
+        self._jx, self._jy, self._jz = params.ixx, params.iyy, params.izz
+        self._rate_max = math.radians(params.rate_max_dps)
+        self._margin = params.accel_margin
+        self._k_ang = params.angle_gain
+        self._k_rate = params.rate_gain
+        self._k_i = params.rate_int_gain
+        self._int_zone = math.radians(params.int_zone_deg)
+        self._ilim = (
+            params.int_limit / params.ixx,
+            params.int_limit / params.iyy,
+            params.int_limit / params.izz,
+        )
+        self._saturated = False
+        self._ix = self._iy = self._iz = 0.0
+
+    def reset(self) -> None:
+        """Clear the integrator and the saturation flag."""
+        self._ix = self._iy = self._iz = 0.0
+        self._saturated = False
+
+    def set_saturated(self, saturated: bool) -> None:
+        """Report whether the mixer saturated on the last step (freezes the integrator)."""
+        self._saturated = saturated
+
+    @property
+    def integral_torque(self) -> Vec3:
+        """Current integral term as a body torque, N*m (the disturbance estimate)."""
+        return (self._ix * self._jx, self._iy * self._jy, self._iz * self._jz)
+
+    def update(
+        self,
+        q: Quat,
+        w_body: Vec3,
+        q_target: Quat,
+        dt: float,
+        w_ff: Vec3 = _ZERO3,
+    ) -> AttitudeOutput:
+        """One step of the law.
+
+        Args:
+            q: current attitude ``q_A`` (body->world; either sign; normalized here).
+            w_body: body rates, rad/s, FRD.
+            q_target: target attitude ``q_B`` (either sign; normalized here).
+            dt: time since the last update, s (>= 0; the caller clamps it). Used only by the
+                integrator.
+            w_ff: feed-forward body rate, rad/s, added to the rate setpoint.
+
+        Raises:
+            ValueError: if a quaternion is zero or not finite, or ``dt`` is negative/not finite.
+        """
+        qw, qx, qy, qz = q
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if not 1e-12 < n < _INF:
+            raise ValueError(f"attitude quaternion is zero or not finite: {q}")
+        qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
+        tw, tx, ty, tz = q_target
+        n = math.sqrt(tw * tw + tx * tx + ty * ty + tz * tz)
+        if not 1e-12 < n < _INF:
+            raise ValueError(f"target quaternion is zero or not finite: {q_target}")
+        if not 0.0 <= dt < _INF:
+            raise ValueError(f"dt must be finite and >= 0, got {dt}")
+        wx, wy, wz = w_body
+
+        # difference q_ab = q_B * conj(q_A), shortest path
+        dw = (tw * qw + tx * qx + ty * qy + tz * qz) / n
+        dx = (-tw * qx + tx * qw - ty * qz + tz * qy) / n
+        dy = (-tw * qy + tx * qz + ty * qw - tz * qx) / n
+        dz = (-tw * qz - tx * qy + ty * qx + tz * qw) / n
+        if dw <= 0.0:
+            dw, dx, dy, dz = canonical((dw, dx, dy, dz))
+        s = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if s > 1e-15:
+            phi = 2.0 * math.atan2(s, dw)
+            vx, vy, vz = dx / s, dy / s, dz / s
+            # v_b = conj(q) v q  (rotate by the inverse)
+            t_x = 2.0 * (-qy * vz + qz * vy)
+            t_y = 2.0 * (-qz * vx + qx * vz)
+            t_z = 2.0 * (-qx * vy + qy * vx)
+            bx = vx + qw * t_x + (-qy * t_z + qz * t_y)
+            by = vy + qw * t_y + (-qz * t_x + qx * t_z)
+            bz = vz + qw * t_z + (-qx * t_y + qy * t_x)
+            a_full = self._cap.about(bx, by, bz)
+        else:
+            phi = 0.0
+            vx = vy = vz = bx = by = bz = 0.0
+            a_full = _INF
+
+        # kinematics and the seed's split (diagnostics): q_dot = 0.5 q (0, w)
+        qd0 = 0.5 * (-qx * wx - qy * wy - qz * wz)
+        qd1 = 0.5 * (qw * wx - qz * wy + qy * wz)
+        qd2 = 0.5 * (qz * wx + qw * wy - qx * wz)
+        qd3 = 0.5 * (-qy * wx + qx * wy + qw * wz)
+        # q_step = q (0, v_b)
+        qs0 = -qx * bx - qy * by - qz * bz
+        qs1 = qw * bx + qy * bz - qz * by
+        qs2 = qw * by - qx * bz + qz * bx
+        qs3 = qw * bz + qx * by - qy * bx
+        k = qd0 * qs0 + qd1 * qs1 + qd2 * qs2 + qd3 * qs3
+        qpar = (k * qs0, k * qs1, k * qs2, k * qs3)
+
+        # along-track speed profile (braking curve) and its slope d(w_sp)/d(phi)
+        w_par = wx * bx + wy * by + wz * bz
+        if phi > 0.0:
+            a = self._margin * a_full
+            kang = self._k_ang
+            phi_lin = a / (kang * kang)
+            if phi <= phi_lin:
+                w_sp = kang * phi
+                slope = kang
+            else:
+                w_sp = math.sqrt(2.0 * a * (phi - 0.5 * phi_lin))
+                slope = a / w_sp
+            if w_sp >= self._rate_max:
+                w_sp = self._rate_max
+                slope = 0.0
+        else:
+            w_sp = slope = 0.0
+
+        fx, fy, fz = w_ff
+        sx, sy, sz = w_sp * bx + fx, w_sp * by + fy, w_sp * bz + fz
+        ex, ey, ez = sx - wx, sy - wy, sz - wz
+        e_par = ex * bx + ey * by + ez * bz
+        kr = self._k_rate
+        # along track: feedback plus the curve's deceleration d(w_sp)/dt = -slope * phi_dot
+        a_par = kr * e_par - slope * (w_par if w_par > 0.0 else 0.0)
+        clamped = False
+        if a_par > a_full:
+            a_par, clamped = a_full, True
+        elif a_par < -a_full:
+            a_par, clamped = -a_full, True
+        # across track (and everything at zero rotation): drive the off-axis rate to zero
+        ax = kr * (ex - e_par * bx) + a_par * bx
+        ay = kr * (ey - e_par * by) + a_par * by
+        az = kr * (ez - e_par * bz) + a_par * bz
+
+        # integral on the rate error, with anti-windup
+        if (
+            dt > 0.0
+            and phi < self._int_zone
+            and not clamped
+            and not self._saturated
+            and self._k_i > 0.0
+        ):
+            ki_dt = self._k_i * dt
+            lx, ly, lz = self._ilim
+            ix = self._ix + ki_dt * ex
+            iy = self._iy + ki_dt * ey
+            iz = self._iz + ki_dt * ez
+            self._ix = lx if ix > lx else (-lx if ix < -lx else ix)
+            self._iy = ly if iy > ly else (-ly if iy < -ly else iy)
+            self._iz = lz if iz > lz else (-lz if iz < -lz else iz)
+        ax += self._ix
+        ay += self._iy
+        az += self._iz
+
+        # torque = J alpha + w x (J w)
+        jx, jy, jz = self._jx, self._jy, self._jz
+        hx, hy, hz = jx * wx, jy * wy, jz * wz
+        torque = (
+            jx * ax + (wy * hz - wz * hy),
+            jy * ay + (wz * hx - wx * hz),
+            jz * az + (wx * hy - wy * hx),
+        )
+        qd = (qd0, qd1, qd2, qd3)
+        return AttitudeOutput(
+            torque,
+            phi,
+            (vx, vy, vz),
+            (bx, by, bz),
+            qd,
+            qpar,
+            (qd0 - qpar[0], qd1 - qpar[1], qd2 - qpar[2], qd3 - qpar[3]),
+            (sx, sy, sz),
+        )
