@@ -1,0 +1,1 @@
+"""Log analysis: step-response metrics, time-optimal bounds, reports (pure cores)."""

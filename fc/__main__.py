@@ -1,0 +1,191 @@
+"""``python -m fc``: the flight-controller process.
+
+With no flags it connects to the simulator at 127.0.0.1:4560 and serves ground stations as PX4
+SITL does: it sends to UDP 14550 (QGroundControl, MAVProxy) from 127.0.0.1:18570 and to UDP
+14540 (MAVSDK, offboard APIs) from 127.0.0.1:14580, and answers whoever talks to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from fc.params import ParamError
+from fc.scenario import ScenarioError, load_scenario
+from protocol.mavlink import Endpoint, LinkError, parse_endpoint
+
+EXIT_OK = 0
+EXIT_RUNTIME = 1
+EXIT_USAGE = 2
+
+
+def _gcs_spec(text: str) -> tuple[Endpoint, list[tuple[str, int]]]:
+    """``TARGET_PORT[:LOCAL_PORT]`` on 127.0.0.1, or ``udpin:HOST:PORT`` (listen only)."""
+    if text.startswith(("udpin:", "udp:", "udpout:")):
+        ep = parse_endpoint(text)
+        return ep, []
+    parts = text.split(":")
+    try:
+        target = int(parts[0])
+        local = int(parts[1]) if len(parts) > 1 else 0
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"bad --gcs {text!r}: expected TARGET_PORT[:LOCAL_PORT] or udpin:HOST:PORT"
+        ) from None
+    if len(parts) > 2 or not (0 < target < 65536 and 0 <= local < 65536):
+        raise argparse.ArgumentTypeError(f"bad --gcs {text!r}: ports must be 1..65535")
+    return Endpoint("in", "127.0.0.1", local), [("127.0.0.1", target)]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m fc",
+        description="Quadrotor flight controller with the SLERP attitude law (MAVLink 2).",
+    )
+    p.add_argument(
+        "--sim",
+        default="udpout:127.0.0.1:4560",
+        help="simulator link, a pymavlink UDP connection string (default %(default)s)",
+    )
+    p.add_argument(
+        "--gcs",
+        action="append",
+        metavar="PORT[:LOCAL]|udpin:HOST:PORT",
+        help="ground-station endpoint: send to 127.0.0.1:PORT from LOCAL (0 = any), or "
+        "listen on udpin:HOST:PORT and answer whoever talks; repeatable "
+        "(default: 14550:18570 and 14540:14580). Binding a non-loopback HOST "
+        "exposes the vehicle to that network.",
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="mark actuator messages with the lockstep flag (use with sitl --lockstep)",
+    )
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system ID 1..255 (default 1)")
+    p.add_argument("--log-dir", default="logs", help="directory for the tlog (default %(default)s)")
+    p.add_argument("--tlog", help="tlog file path (default: a new timestamped file in --log-dir)")
+    p.add_argument("--no-tlog", action="store_true", help="do not write a tlog")
+    p.add_argument(
+        "--params",
+        default="fc.parm",
+        help="parameter file (MAVProxy .parm), loaded at start and saved on every "
+        "change; 'none' = defaults, nothing saved (default %(default)s)",
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a parameter at start (after the file); repeatable",
+    )
+    p.add_argument(
+        "--signing-key",
+        type=Path,
+        help="MAVLink 2 signing key file (32 raw bytes, 64 hex chars, or a passphrase)",
+    )
+    p.add_argument(
+        "--scenario", type=Path, help="fly this scenario TOML on simulation time, then exit"
+    )
+    p.add_argument("--stay", action="store_true", help="keep running after the scenario ends")
+    p.add_argument(
+        "--can",
+        default="none",
+        help="CAN bus INTERFACE:CHANNEL for DroneCAN ESC commands, or 'none'",
+    )
+    p.add_argument("--can-node-id", type=int, default=10, help="our DroneCAN node ID (1..125)")
+    p.add_argument("--can-log", type=Path, help="log CAN traffic to this .asc or .blf file")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("-q", "--quiet", action="store_true", help="warnings only")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    logging.basicConfig(level=level, format="fc: %(message)s", stream=sys.stderr)
+
+    from protocol.tlog import new_log_path
+
+    from fc.process import FcOptions, FlightController, install_signal_handlers, load_signing_key
+
+    try:
+        sim = parse_endpoint(args.sim)
+        gcs = [_gcs_spec(g) for g in (args.gcs or ["14550:18570", "14540:14580"])]
+    except (LinkError, argparse.ArgumentTypeError) as exc:
+        print(f"fc: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if not 1 <= args.sysid <= 255:
+        print("fc: --sysid must be 1..255", file=sys.stderr)
+        return EXIT_USAGE
+    scenario = None
+    signing_key = None
+    try:
+        if args.scenario is not None:
+            scenario = load_scenario(args.scenario)
+        if args.signing_key is not None:
+            signing_key = load_signing_key(args.signing_key)
+    except (ScenarioError, ValueError) as exc:
+        print(f"fc: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    tlog_path = None
+    if not args.no_tlog:
+        tlog_path = Path(args.tlog) if args.tlog else new_log_path(Path(args.log_dir), "fc")
+    params_path = None if args.params == "none" else Path(args.params)
+    opts = FcOptions(
+        sim=sim,
+        gcs=gcs,
+        system_id=args.sysid,
+        lockstep=args.lockstep,
+        tlog_path=tlog_path,
+        params_path=params_path,
+        signing_key=signing_key,
+        scenario=scenario,
+        exit_after_scenario=not args.stay,
+    )
+    fc = FlightController(opts)
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ParamError(f"--param {item!r}: expected NAME=VALUE")
+            fc.store.set(name.strip().upper(), float(value))
+        except (ParamError, ValueError) as exc:
+            print(f"fc: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    can_port = None
+    try:
+        if args.can != "none":
+            from fc.can_output import CanOutput
+
+            can_port = CanOutput(args.can, node_id=args.can_node_id, log_path=args.can_log)
+            can_port.open()
+            opts.extra_outputs.append(can_port.send_motors)
+            fc.can = can_port
+        fc.start()
+    except (LinkError, ParamError, OSError, ValueError) as exc:
+        print(f"fc: {exc}", file=sys.stderr)
+        if can_port is not None:
+            can_port.close()
+        return EXIT_RUNTIME
+    install_signal_handlers(fc)
+    try:
+        code = fc.run()
+    finally:
+        fc.close()
+        if can_port is not None:
+            can_port.close()
+    s, g = fc.codec_sim.stats, fc.codec_gcs.stats
+    print(
+        f"fc: {fc.steps} control steps, sim packets ok {s.packets_ok} bad {s.packets_bad}, "
+        f"gcs packets ok {g.packets_ok} bad {g.packets_bad}"
+        + (f", tlog {tlog_path}" if tlog_path else ""),
+        file=sys.stderr,
+    )
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

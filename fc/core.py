@@ -1,0 +1,278 @@
+"""The flight controller's state machine: arming, modes, targets, failsafes, one control step.
+
+Pure: no socket, no clock. Every method takes the times it needs: ``t_sim`` (s, simulation
+time, from the telemetry) and, where a timeout must also hold when simulation time stops (the
+simulator is gone) or when a peer runs on the wall clock (a ground station), ``t_wall`` (s).
+
+Timeouts (see docs/FLIGHT_CONTROLLER.md):
+
+- telemetry loss (simulator silent): wall clock, because simulation time stops with it;
+- setpoint loss in OFFBOARD: trips only when *both* clocks have passed the timeout since the
+  last setpoint. In real time both agree; in lockstep at any speed a wall-clock ground
+  station streaming at 20 Hz never trips it, and a stream that stops is noticed within the
+  timeout of whichever clock is slower. So it never trips spuriously at high speed factors.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import IntEnum
+
+from fc import quaternion as qm
+from fc.attitude import SlerpAttitudeController
+from fc.mixer import Mixer, MixerOutput
+from fc.params import AttitudeParams, hover_thrust_fraction
+
+ZERO3: qm.Vec3 = (0.0, 0.0, 0.0)
+
+
+class MainMode(IntEnum):
+    """PX4 main modes (custom_mode = main << 16 | sub << 24)."""
+
+    MANUAL = 1
+    ALTCTL = 2
+    POSCTL = 3
+    AUTO = 4
+    ACRO = 5
+    OFFBOARD = 6
+    STABILIZED = 7
+
+
+AUTO_LOITER = 3  # PX4 AUTO sub-mode LOITER: what MAVSDK asks for as HOLD
+
+
+@dataclass(frozen=True)
+class FcConfig:
+    """Process-level settings (all validated by the FC parameter table)."""
+
+    setpoint_timeout_s: float = 0.5  # OFFBOARD setpoint loss -> STABILIZED level
+    telemetry_timeout_s: float = 0.3  # wall clock: simulator silent -> motors off, disarm
+    arm_max_tilt_deg: float = 30.0  # pre-arm: refuse when tilted more than this
+    thrust_tilt_max_deg: float = 60.0  # cap of the hover tilt compensation
+    dt_min_s: float = 0.0005  # clamp of the law's dt taken from telemetry timestamps
+    dt_max_s: float = 0.02
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something to tell the ground station (STATUSTEXT): severity per MAV_SEVERITY."""
+
+    severity: int
+    text: str
+
+
+MAV_SEVERITY_CRITICAL = 2
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_NOTICE = 5
+MAV_SEVERITY_INFO = 6
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """The result of one control step."""
+
+    motors: tuple[float, float, float, float]  # [0, 1], PX4 order; zeros while disarmed
+    torque_demand: qm.Vec3  # N*m, what the law asked for
+    thrust_demand: float  # fraction of max total thrust
+    mix: MixerOutput | None
+    angle_error: float  # rad, remaining rotation to the target
+
+
+@dataclass
+class Target:
+    q: qm.Quat = qm.IDENTITY
+    thrust: float | None = None  # None: hover thrust compensated for tilt
+    w_ff: qm.Vec3 = ZERO3
+
+
+@dataclass
+class FlightCore:
+    """Arming, modes and the control step around the attitude law and the mixer."""
+
+    params: AttitudeParams
+    config: FcConfig = field(default_factory=FcConfig)
+    armed: bool = False
+    main_mode: int = MainMode.STABILIZED
+    sub_mode: int = 0
+    target: Target = field(default_factory=Target)
+    events: list[Event] = field(default_factory=list)
+    target_changed: bool = False  # set when q_B changes; the process sends ATTITUDE_TARGET now
+
+    def __post_init__(self) -> None:
+        self._build()
+        self.last_q: qm.Quat | None = None
+        self.last_w: qm.Vec3 = ZERO3
+        self.last_t_sim: float | None = None
+        self.last_telemetry_wall: float | None = None
+        self.telemetry_lost = True
+        self.last_setpoint_sim = -math.inf
+        self.last_setpoint_wall = -math.inf
+        self.last_step: ControlStep | None = None
+
+    # -- configuration -----------------------------------------------------------------------
+    def _build(self) -> None:
+        self.controller = SlerpAttitudeController(self.params)
+        self.mixer = Mixer(self.params)
+        self.hover = hover_thrust_fraction(self.params)
+        self._cos_tilt_cap = math.cos(math.radians(self.config.thrust_tilt_max_deg))
+
+    def set_params(self, params: AttitudeParams) -> None:
+        """Swap the parameter set (law and mixer rebuilt; integrator state reset)."""
+        self.params = params
+        self._build()
+
+    def set_config(self, config: FcConfig) -> None:
+        self.config = config
+        self._cos_tilt_cap = math.cos(math.radians(config.thrust_tilt_max_deg))
+
+    def _say(self, severity: int, text: str) -> None:
+        self.events.append(Event(severity, text))
+
+    def take_events(self) -> list[Event]:
+        out, self.events = self.events, []
+        return out
+
+    # -- modes and targets -------------------------------------------------------------------
+    @property
+    def custom_mode(self) -> int:
+        return (self.sub_mode << 24) | (self.main_mode << 16)
+
+    def mode_name(self) -> str:
+        if self.main_mode == MainMode.AUTO and self.sub_mode == AUTO_LOITER:
+            return "HOLD"
+        try:
+            return MainMode(self.main_mode).name
+        except ValueError:
+            return f"MODE{self.main_mode}"
+
+    def set_mode(self, main_mode: int, sub_mode: int = 0) -> tuple[bool, str]:
+        """Ask for a PX4 main/sub mode. Returns (accepted, reason)."""
+        if main_mode == MainMode.OFFBOARD:
+            pass
+        elif main_mode == MainMode.STABILIZED:
+            sub_mode = 0
+        elif main_mode == MainMode.AUTO and sub_mode == AUTO_LOITER:
+            pass
+        else:
+            return False, f"mode {main_mode}/{sub_mode} not supported (OFFBOARD, STABILIZED, HOLD)"
+        if (main_mode, sub_mode) != (self.main_mode, self.sub_mode):
+            self.main_mode, self.sub_mode = main_mode, sub_mode
+            self._say(MAV_SEVERITY_INFO, f"Mode: {self.mode_name()}")
+        return True, "ok"
+
+    def set_target(
+        self,
+        q: qm.Quat,
+        thrust: float | None = None,
+        w_ff: qm.Vec3 = ZERO3,
+        *,
+        t_sim: float,
+        t_wall: float,
+    ) -> None:
+        """Set the attitude target ``q_B`` (already validated unit), thrust and feed-forward."""
+        q = qm.canonical(q)
+        if q != self.target.q:
+            self.target_changed = True
+        self.target = Target(q=q, thrust=thrust, w_ff=w_ff)
+        self.last_setpoint_sim = t_sim
+        self.last_setpoint_wall = t_wall
+
+    def level_target(self) -> None:
+        """Stabilized level: keep the current yaw, zero roll and pitch, hover thrust."""
+        yaw = 0.0
+        if self.last_q is not None:
+            yaw = qm.to_euler(self.last_q)[2]
+        q = qm.canonical(qm.from_euler(0.0, 0.0, yaw))
+        if q != self.target.q:
+            self.target_changed = True
+        self.target = Target(q=q)
+
+    # -- arming --------------------------------------------------------------------------------
+    def arm(self, t_wall: float, force: bool = False) -> tuple[bool, str]:
+        """Arm after the pre-arm checks (fresh telemetry, level enough, valid target)."""
+        if self.armed:
+            return True, "already armed"
+        if not force:
+            if self.last_q is None or self.telemetry_lost:
+                return False, "Arming denied: no attitude telemetry"
+            assert self.last_telemetry_wall is not None
+            if t_wall - self.last_telemetry_wall > self.config.telemetry_timeout_s:
+                return False, "Arming denied: attitude telemetry stale"
+            r, p, _ = qm.to_euler(self.last_q)
+            tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(r) * math.cos(p)))))
+            if tilt > self.config.arm_max_tilt_deg:
+                return (
+                    False,
+                    f"Arming denied: tilted {tilt:.0f} deg"
+                    f" (max {self.config.arm_max_tilt_deg:.0f})",
+                )
+        if not all(math.isfinite(c) for c in self.target.q):
+            return False, "Arming denied: no valid attitude target"
+        self.armed = True
+        self.controller.reset()
+        self._say(MAV_SEVERITY_INFO, "Armed")
+        return True, "armed"
+
+    def disarm(self, reason: str = "Disarmed") -> None:
+        if self.armed:
+            self.armed = False
+            self._say(
+                MAV_SEVERITY_NOTICE if reason == "Disarmed" else MAV_SEVERITY_CRITICAL, reason
+            )
+        self.controller.reset()
+
+    # -- failsafes --------------------------------------------------------------------------
+    def check_failsafes(self, t_wall: float) -> None:
+        """Run the timeouts; called on every telemetry message and on every idle tick."""
+        if (
+            not self.telemetry_lost
+            and self.last_telemetry_wall is not None
+            and t_wall - self.last_telemetry_wall > self.config.telemetry_timeout_s
+        ):
+            self.telemetry_lost = True
+            self._say(MAV_SEVERITY_CRITICAL, "Simulator telemetry lost: motors off")
+            self.disarm("Failsafe: telemetry lost, disarmed")
+        if self.main_mode == MainMode.OFFBOARD and self.last_t_sim is not None:
+            timeout = self.config.setpoint_timeout_s
+            if (
+                self.last_t_sim - self.last_setpoint_sim > timeout
+                and t_wall - self.last_setpoint_wall > timeout
+            ):
+                self.main_mode, self.sub_mode = MainMode.STABILIZED, 0
+                self.level_target()
+                self._say(MAV_SEVERITY_WARNING, "Offboard setpoints lost: Mode: STABILIZED (level)")
+
+    # -- the control step -------------------------------------------------------------------
+    def on_attitude(self, t_sim: float, q: qm.Quat, w_body: qm.Vec3, t_wall: float) -> ControlStep:
+        """One control step for telemetry at ``t_sim`` (s); ``q`` is a valid unit quaternion."""
+        if self.telemetry_lost:
+            self.telemetry_lost = False
+            if self.last_telemetry_wall is not None:
+                self._say(MAV_SEVERITY_INFO, "Simulator telemetry back")
+        dt = 0.002 if self.last_t_sim is None else t_sim - self.last_t_sim
+        dt = min(max(dt, self.config.dt_min_s), self.config.dt_max_s)
+        self.last_q, self.last_w = q, w_body
+        self.last_t_sim = t_sim
+        self.last_telemetry_wall = t_wall
+        self.check_failsafes(t_wall)
+        tgt = self.target
+        if not self.armed:
+            angle = qm.angle_between(q, tgt.q)
+            step = ControlStep((0.0, 0.0, 0.0, 0.0), ZERO3, 0.0, None, angle)
+            self.last_step = step
+            return step
+        out = self.controller.update(q, w_body, tgt.q, dt, tgt.w_ff)
+        thrust = tgt.thrust
+        if thrust is None:
+            # hover thrust compensated for tilt, the compensation capped
+            c = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])  # cos(tilt) = R[2][2]
+            thrust = min(1.0, self.hover / max(c, self._cos_tilt_cap))
+        mix = self.mixer.mix(thrust, out.torque)
+        step = ControlStep(mix.motors, out.torque, thrust, mix, out.angle_remaining)
+        self.last_step = step
+        return step
+
+
+def with_config_value(config: FcConfig, field_name: str, value: float) -> FcConfig:
+    return replace(config, **{field_name: value})

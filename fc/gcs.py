@@ -1,0 +1,475 @@
+"""The ground-station side of the flight controller: what it answers and what it streams.
+
+No sockets here: `GcsProtocol.handle()` takes a decoded message and returns the messages to send
+back (to the sender, or to every ground station), and `GcsProtocol.streams()` returns the
+periodic telemetry that is due. The process (fc/process.py) moves the bytes.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from fc import quaternion as qm
+from fc.core import MAV_SEVERITY_WARNING, FlightCore, MainMode
+from fc.params import ParamError
+from fc.paramstore import ParamStore
+
+log = logging.getLogger(__name__)
+
+Msg = Any  # a pymavlink MAVLink_message
+
+# AUTOPILOT_VERSION capability bits (MAV_PROTOCOL_CAPABILITY)
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+)
+
+# SET_ATTITUDE_TARGET type_mask bits
+ATT_IGNORE_ROLL_RATE = 1
+ATT_IGNORE_PITCH_RATE = 2
+ATT_IGNORE_YAW_RATE = 4
+ATT_IGNORE_THRUST = 64
+ATT_IGNORE_ATTITUDE = 128
+
+DEFAULT_INTERVALS_US = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 20_000,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 20_000,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 20_000,
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 100_000,
+    mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET: 0,  # sent to the simulator link each step
+}
+WALL_CLOCK_STREAMS = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS}
+
+
+def encode_param_value(value: float, is_int: bool) -> tuple[float, int]:
+    """PX4's bytewise encoding: integers travel as their int32 bits in the float field."""
+    if is_int:
+        bits = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        return bits, mavlink.MAV_PARAM_TYPE_INT32
+    return float(value), mavlink.MAV_PARAM_TYPE_REAL32
+
+
+def decode_param_value(value: float, param_type: int, is_int: bool) -> float:
+    """Inverse of `encode_param_value` for an incoming PARAM_SET."""
+    if is_int and param_type in (
+        mavlink.MAV_PARAM_TYPE_INT32,
+        mavlink.MAV_PARAM_TYPE_UINT32,
+        mavlink.MAV_PARAM_TYPE_INT16,
+        mavlink.MAV_PARAM_TYPE_UINT16,
+        mavlink.MAV_PARAM_TYPE_INT8,
+        mavlink.MAV_PARAM_TYPE_UINT8,
+    ):
+        fmt = "<I" if param_type == mavlink.MAV_PARAM_TYPE_UINT32 else "<i"
+        return float(struct.unpack(fmt, struct.pack("<f", value))[0])
+    return float(value)
+
+
+def param_id_text(raw: Any) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", errors="replace")
+    return str(raw).split("\x00", 1)[0]
+
+
+@dataclass
+class LinkCounters:
+    """What the ground-station link refused (visible in SYS_STATUS and STATUSTEXT)."""
+
+    refused_setpoints: int = 0
+    refused_params: int = 0
+    foreign_target: int = 0
+    unsupported_commands: int = 0
+    by_kind: dict[str, int] = field(default_factory=dict)
+
+
+class GcsProtocol:
+    """Answers ground stations and decides which periodic messages are due.
+
+    Args:
+        core: the flight core (modes, arming, targets).
+        store: the parameter store (the core's params are refreshed from it on change).
+        system_id: our MAVLink system ID.
+        on_params_changed: called after an accepted PARAM_SET (the process saves the file).
+    """
+
+    def __init__(
+        self,
+        core: FlightCore,
+        store: ParamStore,
+        system_id: int = 1,
+        component_id: int = 1,
+        on_params_changed: Callable[[], None] | None = None,
+        bad_packet_count: Callable[[], int] | None = None,
+    ) -> None:
+        self.core = core
+        self.store = store
+        self.system_id = system_id
+        self.component_id = component_id
+        self.on_params_changed = on_params_changed
+        self.bad_packet_count = bad_packet_count or (lambda: 0)
+        self.counters = LinkCounters()
+        self.intervals_us = dict(DEFAULT_INTERVALS_US)
+        self._next_due: dict[int, float] = {}
+        # the last setpoint received outside OFFBOARD: flown once OFFBOARD is entered
+        self._pending: tuple[qm.Quat, float | None, qm.Vec3] | None = None
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _for_us(self, msg: Msg) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        return ts in (0, self.system_id) and tc in (0, self.component_id)
+
+    def _ack(self, msg: Msg, result: int) -> Msg:
+        return mavlink.MAVLink_command_ack_message(
+            msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+
+    def statustext(self, severity: int, text: str) -> Msg:
+        return mavlink.MAVLink_statustext_message(severity, text[:50].encode("ascii", "replace"))
+
+    def param_value(self, name: str) -> Msg | None:
+        entry = self.store.entry(name)
+        if entry is None:
+            return None
+        value, ptype = encode_param_value(entry.value, entry.spec.is_int)
+        return mavlink.MAVLink_param_value_message(
+            name.encode("ascii"), value, ptype, len(self.store), entry.index
+        )
+
+    # -- incoming ------------------------------------------------------------------------------
+    def handle(self, msg: Msg, t_sim: float, t_wall: float) -> list[tuple[Msg, bool]]:
+        """React to one message from a ground station.
+
+        Returns (message, to_sender_only) pairs: True = reply to the sender, False = broadcast.
+        """
+        kind = msg.get_type()
+        handler = _HANDLERS.get(kind)
+        if handler is None:
+            return []
+        return handler(self, msg, t_sim, t_wall)
+
+    def _on_command(self, msg: Msg, t_sim: float, t_wall: float) -> list[tuple[Msg, bool]]:
+        if not self._for_us(msg):
+            self.counters.foreign_target += 1
+            return []
+        cmd = msg.command
+        p = (msg.param1, msg.param2, msg.param3, msg.param4)
+        out: list[tuple[Msg, bool]] = []
+        result = mavlink.MAV_RESULT_ACCEPTED
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                ok, reason = self.core.arm(t_wall, force=(p[1] == 21196.0))
+                if not ok:
+                    result = mavlink.MAV_RESULT_DENIED
+                    out.append((self.statustext(mavlink.MAV_SEVERITY_CRITICAL, reason), False))
+            elif p[0] == 0.0:
+                self.core.disarm()
+            else:
+                result = mavlink.MAV_RESULT_DENIED
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            base = int(p[0]) if math.isfinite(p[0]) else 0
+            if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                result = mavlink.MAV_RESULT_DENIED
+                out.append((self.statustext(MAV_SEVERITY_WARNING, "Only custom modes"), True))
+            else:
+                main = int(p[1]) if math.isfinite(p[1]) else -1
+                sub = int(p[2]) if math.isfinite(p[2]) else -1
+                was = self.core.main_mode
+                ok, reason = self.core.set_mode(main, sub)
+                if not ok:
+                    result = mavlink.MAV_RESULT_DENIED
+                    out.append((self.statustext(MAV_SEVERITY_WARNING, reason), True))
+                elif main == MainMode.OFFBOARD and was != MainMode.OFFBOARD:
+                    # fly the setpoint streamed before the switch; the stream must keep coming
+                    if self._pending is not None:
+                        pq, pthrust, pff = self._pending
+                        self.core.set_target(pq, pthrust, pff, t_sim=t_sim, t_wall=t_wall)
+                    self._pending = None
+                    self.core.last_setpoint_sim = max(self.core.last_setpoint_sim, t_sim)
+                    self.core.last_setpoint_wall = max(self.core.last_setpoint_wall, t_wall)
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id = int(p[0]) if math.isfinite(p[0]) else -1
+            interval = p[1]
+            if msg_id not in DEFAULT_INTERVALS_US or not math.isfinite(interval):
+                result = mavlink.MAV_RESULT_DENIED
+            elif interval == -1:
+                self.intervals_us[msg_id] = 0
+            elif interval == 0:
+                self.intervals_us[msg_id] = DEFAULT_INTERVALS_US[msg_id]
+            elif interval < 1000 or interval > 60e6:
+                result = mavlink.MAV_RESULT_DENIED
+            else:
+                self.intervals_us[msg_id] = int(interval)
+                self._next_due.pop(msg_id, None)
+        elif cmd in (
+            mavlink.MAV_CMD_REQUEST_MESSAGE,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+        ):
+            msg_id = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+                msg_id = int(p[0]) if math.isfinite(p[0]) else -1
+            reply = self.make_message(msg_id, t_sim)
+            if reply is None:
+                result = mavlink.MAV_RESULT_UNSUPPORTED
+            else:
+                out.append((self._ack(msg, result), True))
+                out.append((reply, True))
+                return out
+        else:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+            self.counters.unsupported_commands += 1
+        out.insert(0, (self._ack(msg, result), True))
+        return out
+
+    def _on_set_attitude_target(
+        self, msg: Msg, t_sim: float, t_wall: float
+    ) -> list[tuple[Msg, bool]]:
+        if not self._for_us(msg):
+            self.counters.foreign_target += 1
+            return []
+        mask = msg.type_mask
+        core = self.core
+        q = core.target.q
+        if not mask & ATT_IGNORE_ATTITUDE:
+            try:
+                q = qm.validate_unit(tuple(msg.q), tolerance=0.05)
+            except ValueError as exc:
+                self.counters.refused_setpoints += 1
+                return [(self.statustext(MAV_SEVERITY_WARNING, f"Setpoint refused: {exc}"), True)]
+        thrust: float | None = core.target.thrust
+        if not mask & ATT_IGNORE_THRUST:
+            t = msg.thrust
+            if not (math.isfinite(t) and 0.0 <= t <= 1.0):
+                self.counters.refused_setpoints += 1
+                return [
+                    (
+                        self.statustext(
+                            MAV_SEVERITY_WARNING, f"Setpoint refused: thrust {t:g} not in [0,1]"
+                        ),
+                        True,
+                    )
+                ]
+            thrust = float(t)
+        rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+        ignore = (ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE)
+        ff = tuple(0.0 if mask & bit else float(r) for r, bit in zip(rates, ignore, strict=True))
+        if not all(math.isfinite(r) and abs(r) < 50.0 for r in ff):
+            self.counters.refused_setpoints += 1
+            return [
+                (self.statustext(MAV_SEVERITY_WARNING, "Setpoint refused: bad body rates"), True)
+            ]
+        if core.main_mode != MainMode.OFFBOARD:
+            # PX4 accepts the stream before OFFBOARD (needed to enter it) but does not fly it.
+            core.last_setpoint_sim, core.last_setpoint_wall = t_sim, t_wall
+            self._pending = (q, thrust, (ff[0], ff[1], ff[2]))
+            return []
+        core.set_target(q, thrust, (ff[0], ff[1], ff[2]), t_sim=t_sim, t_wall=t_wall)
+        return []
+
+    def _on_param_request_list(
+        self, msg: Msg, t_sim: float, t_wall: float
+    ) -> list[tuple[Msg, bool]]:
+        if not self._for_us(msg):
+            self.counters.foreign_target += 1
+            return []
+        out = []
+        for name in self.store.names:
+            pv = self.param_value(name)
+            if pv is not None:
+                out.append((pv, True))
+        return out
+
+    def _on_param_request_read(
+        self, msg: Msg, t_sim: float, t_wall: float
+    ) -> list[tuple[Msg, bool]]:
+        if not self._for_us(msg):
+            self.counters.foreign_target += 1
+            return []
+        if msg.param_index >= 0:
+            entry = self.store.entry(int(msg.param_index))
+        else:
+            entry = self.store.entry(param_id_text(msg.param_id))
+        if entry is None:
+            self.counters.refused_params += 1
+            return []
+        pv = self.param_value(entry.spec.name)
+        return [(pv, True)] if pv is not None else []
+
+    def _on_param_set(self, msg: Msg, t_sim: float, t_wall: float) -> list[tuple[Msg, bool]]:
+        if not self._for_us(msg):
+            self.counters.foreign_target += 1
+            return []
+        name = param_id_text(msg.param_id)
+        spec = self.store.spec(name)
+        if spec is None:
+            self.counters.refused_params += 1
+            return [(self.statustext(MAV_SEVERITY_WARNING, f"Unknown parameter {name}"), True)]
+        value = decode_param_value(msg.param_value, msg.param_type, spec.is_int)
+        out: list[tuple[Msg, bool]] = []
+        try:
+            self.store.set(name, value)
+        except ParamError as exc:
+            self.counters.refused_params += 1
+            out.append((self.statustext(MAV_SEVERITY_WARNING, f"Refused {exc}"), True))
+        else:
+            self.core.set_params(self.store.attitude)
+            self.core.set_config(self.store.config)
+            if self.on_params_changed is not None:
+                self.on_params_changed()
+        pv = self.param_value(name)
+        assert pv is not None
+        # The new (or kept) value goes to every ground station, as PX4 does.
+        out.insert(0, (pv, False))
+        return out
+
+    def _on_mission_request_list(
+        self, msg: Msg, t_sim: float, t_wall: float
+    ) -> list[tuple[Msg, bool]]:
+        if not self._for_us(msg):
+            return []
+        mission_type = getattr(msg, "mission_type", 0)
+        return [
+            (
+                mavlink.MAVLink_mission_count_message(
+                    msg.get_srcSystem(), msg.get_srcComponent(), 0, mission_type
+                ),
+                True,
+            )
+        ]
+
+    def _on_ping(self, msg: Msg, t_sim: float, t_wall: float) -> list[tuple[Msg, bool]]:
+        if msg.target_system != 0:
+            return []  # a reply to someone's ping, not a request
+        reply = mavlink.MAVLink_ping_message(
+            msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+        return [(reply, True)]
+
+    # -- outgoing ------------------------------------------------------------------------------
+    def heartbeat(self) -> Msg:
+        core = self.core
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if core.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if core.main_mode == MainMode.OFFBOARD:
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        status = mavlink.MAV_STATE_ACTIVE if core.armed else mavlink.MAV_STATE_STANDBY
+        if core.telemetry_lost and core.last_telemetry_wall is not None:
+            status = mavlink.MAV_STATE_CRITICAL
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR,
+            mavlink.MAV_AUTOPILOT_GENERIC,
+            base,
+            core.custom_mode,
+            status,
+            3,
+        )
+
+    def make_message(self, msg_id: int, t_sim: float) -> Msg | None:
+        """Build one message by ID (for streams and MAV_CMD_REQUEST_MESSAGE); None if unknown."""
+        core = self.core
+        t_ms = int(t_sim * 1000) & 0xFFFFFFFF
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return self.heartbeat()
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return mavlink.MAVLink_autopilot_version_message(
+                CAPABILITIES, 0x01000000, 0, 0, 0, bytes(8), bytes(8), bytes(8), 0, 0, 1
+            )
+        if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            sensors = (
+                mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+                | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+                | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+                | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            )
+            health = sensors if not core.telemetry_lost else 0
+            errors = self.bad_packet_count()
+            c = self.counters
+            refused = c.refused_setpoints + c.refused_params + c.foreign_target
+            return mavlink.MAVLink_sys_status_message(
+                sensors,
+                sensors,
+                health,
+                0,
+                0,
+                -1,
+                -1,
+                0,
+                min(errors, 65535),
+                min(refused, 65535),
+                0,
+                0,
+                0,
+            )
+        q = core.last_q
+        if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            if q is None:
+                return None
+            r, p, y = qm.to_euler(q)
+            w = core.last_w
+            return mavlink.MAVLink_attitude_message(t_ms, r, p, y, w[0], w[1], w[2])
+        if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            if q is None:
+                return None
+            w = core.last_w
+            return mavlink.MAVLink_attitude_quaternion_message(
+                t_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0, 0.0, 0.0, 0.0]
+            )
+        if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+            tgt = core.target
+            thrust = tgt.thrust if tgt.thrust is not None else core.hover
+            return mavlink.MAVLink_attitude_target_message(
+                t_ms, 0, list(tgt.q), tgt.w_ff[0], tgt.w_ff[1], tgt.w_ff[2], thrust
+            )
+        if msg_id == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            step = core.last_step
+            motors = step.motors if step is not None else (0.0, 0.0, 0.0, 0.0)
+            pwm = [int(1000 + 1000 * m) if core.armed else 900 for m in motors]
+            return mavlink.MAVLink_servo_output_raw_message(
+                int(t_sim * 1e6) & 0xFFFFFFFF, 0, pwm[0], pwm[1], pwm[2], pwm[3], 0, 0, 0, 0
+            )
+        return None
+
+    def streams(self, t_sim: float, t_wall: float) -> list[Msg]:
+        """The periodic messages due now: HEARTBEAT/SYS_STATUS on the wall clock, the rest on
+        simulation time (so a log at any speed has the same sample times)."""
+        out = []
+        for msg_id, interval in self.intervals_us.items():
+            if interval <= 0:
+                continue
+            now = t_wall if msg_id in WALL_CLOCK_STREAMS else t_sim
+            due = self._next_due.get(msg_id)
+            if due is not None and now < due:
+                continue
+            period = interval * 1e-6
+            # keep the phase; after a gap (or a clock jump) restart from now
+            self._next_due[msg_id] = (
+                now + period if due is None or now - due > period else due + period
+            )
+            m = self.make_message(msg_id, t_sim)
+            if m is not None:
+                out.append(m)
+        return out
+
+
+_HANDLERS: dict[str, Callable[[GcsProtocol, Msg, float, float], list[tuple[Msg, bool]]]] = {
+    "COMMAND_LONG": GcsProtocol._on_command,
+    "COMMAND_INT": GcsProtocol._on_command,
+    "SET_ATTITUDE_TARGET": GcsProtocol._on_set_attitude_target,
+    "PARAM_REQUEST_LIST": GcsProtocol._on_param_request_list,
+    "PARAM_REQUEST_READ": GcsProtocol._on_param_request_read,
+    "PARAM_SET": GcsProtocol._on_param_set,
+    "MISSION_REQUEST_LIST": GcsProtocol._on_mission_request_list,
+    "PING": GcsProtocol._on_ping,
+}

@@ -1,0 +1,221 @@
+"""All of the flight controller's parameters behind one name table, with persistence.
+
+Two typed tables are joined: the attitude law's (`fc.params.ATTITUDE_PARAMS`, gains, limits,
+airframe estimates) and the process's own (`FC_PARAMS`: timeouts, pre-arm limits). Values
+persist in MAVProxy's ``.parm`` format (``NAME VALUE`` per line, ``#`` comments), written
+atomically (temporary file, fsync, rename), so a crash mid-save leaves the old file intact.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fc.core import FcConfig
+from fc.params import (
+    ATTITUDE_PARAMS,
+    AttitudeParams,
+    ParamError,
+    ParamSpec,
+    check_table_specs,
+    params_from_mapping,
+    table_with,
+    with_param,
+)
+
+log = logging.getLogger(__name__)
+
+FC_PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec(
+        "COM_OF_LOSS_T",
+        "setpoint_timeout_s",
+        0.5,
+        0.05,
+        10.0,
+        "s",
+        "OFFBOARD setpoint loss timeout: back to STABILIZED level after this long",
+    ),
+    ParamSpec(
+        "COM_TEL_LOSS_T",
+        "telemetry_timeout_s",
+        0.3,
+        0.05,
+        5.0,
+        "s",
+        "Simulator telemetry loss (wall clock): motors off and disarm after this long",
+    ),
+    ParamSpec(
+        "COM_ARM_TILT",
+        "arm_max_tilt_deg",
+        30.0,
+        1.0,
+        180.0,
+        "deg",
+        "Pre-arm check: largest tilt at which arming is allowed",
+    ),
+    ParamSpec(
+        "MPC_THR_TILT",
+        "thrust_tilt_max_deg",
+        60.0,
+        0.0,
+        85.0,
+        "deg",
+        "Hover thrust is compensated for tilt up to this angle",
+    ),
+    ParamSpec(
+        "FC_DT_MIN",
+        "dt_min_s",
+        0.0005,
+        0.0001,
+        0.01,
+        "s",
+        "Lower clamp of the control period taken from telemetry timestamps",
+    ),
+    ParamSpec(
+        "FC_DT_MAX",
+        "dt_max_s",
+        0.02,
+        0.001,
+        0.1,
+        "s",
+        "Upper clamp of the control period taken from telemetry timestamps",
+    ),
+)
+
+check_table_specs(FcConfig, FC_PARAMS)
+
+
+@dataclass(frozen=True)
+class ParamEntry:
+    spec: ParamSpec
+    value: float
+    index: int
+
+
+class ParamStore:
+    """Name-indexed view over the attitude and process parameter tables.
+
+    Args:
+        path: the ``.parm`` file to load at start and save after every accepted change, or None
+            for no persistence.
+    """
+
+    def __init__(self, path: Path | None = None) -> None:
+        self.path = path
+        self.attitude: AttitudeParams = params_from_mapping({})
+        self.config = FcConfig()
+        self.specs: tuple[ParamSpec, ...] = tuple(ATTITUDE_PARAMS) + FC_PARAMS
+        self.names = [s.name for s in self.specs]
+        self._index = {s.name: i for i, s in enumerate(self.specs)}
+        self._fc_names = {s.name for s in FC_PARAMS}
+
+    # -- reading -----------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.specs)
+
+    def spec(self, name: str) -> ParamSpec | None:
+        i = self._index.get(name)
+        return None if i is None else self.specs[i]
+
+    def value(self, name: str) -> float:
+        spec = self.specs[self._index[name]]
+        obj: Any = self.config if name in self._fc_names else self.attitude
+        return float(getattr(obj, spec.field))
+
+    def entry(self, key: str | int) -> ParamEntry | None:
+        """By name or by index; None when there is no such parameter."""
+        if isinstance(key, int):
+            if not 0 <= key < len(self.specs):
+                return None
+            i = key
+        else:
+            found = self._index.get(key)
+            if found is None:
+                return None
+            i = found
+        spec = self.specs[i]
+        return ParamEntry(spec, self.value(spec.name), i)
+
+    def values(self) -> dict[str, float]:
+        return {n: self.value(n) for n in self.names}
+
+    # -- writing -----------------------------------------------------------------------------
+    def set(self, name: str, value: float) -> None:
+        """Set one parameter (validated); raises ParamError and changes nothing if refused."""
+        spec = self.spec(name)
+        if spec is None:
+            raise ParamError(f"unknown parameter {name!r}")
+        if name in self._fc_names:
+            self.config = table_with(self.config, FC_PARAMS, name, value)
+        else:
+            self.attitude = with_param(self.attitude, name, value)
+
+    def set_many(self, values: dict[str, float], source: str) -> list[str]:
+        """Apply several values; refused ones are skipped and returned as messages."""
+        problems = []
+        for name, v in values.items():
+            try:
+                self.set(name, v)
+            except ParamError as exc:
+                problems.append(f"{source}: {exc}")
+        return problems
+
+    # -- files -------------------------------------------------------------------------------
+    def load(self) -> list[str]:
+        """Load ``path`` if it exists. Returns the problems found (each refused line)."""
+        if self.path is None or not self.path.exists():
+            return []
+        values, problems = read_parm(self.path)
+        return problems + self.set_many(values, str(self.path))
+
+    def save(self) -> None:
+        """Write every value to ``path`` atomically (no-op without a path)."""
+        if self.path is not None:
+            write_parm(self.path, self.values())
+
+
+def read_parm(path: Path) -> tuple[dict[str, float], list[str]]:
+    """Read a MAVProxy ``.parm`` file: ``NAME VALUE`` (space, tab or comma separated)."""
+    values: dict[str, float] = {}
+    problems: list[str] = []
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise ParamError(f"cannot read parameter file {path}: {exc.strerror}") from None
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 2:
+            problems.append(f"{path}:{n}: expected 'NAME VALUE', got {line!r}")
+            continue
+        try:
+            values[parts[0]] = float(parts[1])
+        except ValueError:
+            problems.append(f"{path}:{n}: bad value {parts[1]!r} for {parts[0]}")
+    return values, problems
+
+
+def write_parm(path: Path, values: dict[str, float]) -> None:
+    """Write ``values`` as a ``.parm`` file atomically (temp file + fsync + rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = [f"{name:<16} {value:.9g}\n" for name, value in sorted(values.items())]
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write("# slerp-sitl flight controller parameters (MAVProxy .parm format)\n")
+            f.writelines(lines)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise

@@ -1,0 +1,326 @@
+"""The flight-controller process: sockets, clocks and the tlog around the pure core.
+
+One thread, one `selectors` loop. On every ATTITUDE_QUATERNION from the simulator it runs one
+control step and answers at once with HIL_ACTUATOR_CONTROLS (the hot path: nothing else is
+done before that answer), then serves the ground stations and the periodic streams.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import selectors
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from fc import quaternion as qm
+from fc.core import MAV_SEVERITY_WARNING, FlightCore, MainMode
+from fc.gcs import GcsProtocol
+from fc.paramstore import ParamStore
+from fc.scenario import Scenario, ScenarioPlayer
+from protocol.mavlink import (
+    HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    Endpoint,
+    MavCodec,
+    UdpLink,
+)
+
+log = logging.getLogger(__name__)
+
+SIM_COMPONENT_ID = 51
+UNSIGNED_OK = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS}
+
+
+def load_signing_key(path: Path) -> bytes:
+    """A 32-byte key from a file: raw 32 bytes, 64 hex characters, or a passphrase (its
+    SHA-256, as MAVProxy's ``signing setup PASSPHRASE`` does).
+
+    Raises:
+        ValueError: missing, unreadable or empty file.
+    """
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read signing key {path}: {exc.strerror}") from None
+    if len(raw) == 32:
+        return raw
+    text = raw.decode("utf-8", errors="replace").strip()
+    if not text:
+        raise ValueError(f"signing key file {path} is empty")
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    return hashlib.sha256(text.encode()).digest()
+
+
+@dataclass
+class FcOptions:
+    sim: Endpoint
+    gcs: list[tuple[Endpoint, list[tuple[str, int]]]]  # (bind endpoint, fixed targets)
+    system_id: int = 1
+    lockstep: bool = False
+    tlog_path: Path | None = None
+    params_path: Path | None = None
+    signing_key: bytes | None = None
+    scenario: Scenario | None = None
+    exit_after_scenario: bool = True
+    extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
+        default_factory=list
+    )
+
+
+class FlightController:
+    """Owns the links, the tlog and the loop. Open with `start()`, run with `run()`."""
+
+    def __init__(self, options: FcOptions) -> None:
+        self.opt = options
+        self.store = ParamStore(options.params_path)
+        self.core = FlightCore(self.store.attitude, self.store.config)
+        self.codec_sim = MavCodec(options.system_id, 1)
+        self.codec_gcs = MavCodec(
+            options.system_id,
+            1,
+            signing_key=options.signing_key,
+            allow_unsigned=(lambda msg_id: msg_id in UNSIGNED_OK) if options.signing_key else None,
+        )
+        self.gcs = GcsProtocol(
+            self.core,
+            self.store,
+            options.system_id,
+            on_params_changed=self._save_params,
+            bad_packet_count=lambda: (
+                self.codec_gcs.stats.packets_bad + self.codec_sim.stats.packets_bad
+            ),
+        )
+        self.sim_link: UdpLink | None = None
+        self.gcs_links: list[UdpLink] = []
+        self.tlog: Any = None
+        self.selector: selectors.BaseSelector | None = None
+        self.running = False
+        self.player = ScenarioPlayer(options.scenario) if options.scenario else None
+        self.scenario_done = False
+        self.steps = 0
+        self.last_answer: tuple[int, bytes] | None = None  # (t_ms, packet) for lockstep resends
+        self.t_sim = 0.0
+        self._next_sim_heartbeat = 0.0
+        self.errors: list[str] = []
+        self.can: Any = None  # fc.can_output.CanOutput when a CAN bus is configured
+
+    # -- life cycle ----------------------------------------------------------------------------
+    def start(self) -> None:
+        """Load parameters, open sockets and the tlog.
+
+        Raises:
+            LinkError: a socket could not be bound.
+        """
+        for problem in self.store.load():
+            log.warning("%s", problem)
+            self.errors.append(problem)
+        self.core.set_params(self.store.attitude)
+        self.core.set_config(self.store.config)
+        self.selector = selectors.DefaultSelector()
+        self.sim_link = UdpLink(self.opt.sim).open()
+        self.selector.register(self.sim_link.sock, selectors.EVENT_READ, "sim")  # type: ignore[arg-type]
+        for ep, targets in self.opt.gcs:
+            link = UdpLink(ep, targets).open()
+            self.gcs_links.append(link)
+            self.selector.register(link.sock, selectors.EVENT_READ, link)  # type: ignore[arg-type]
+        if self.opt.tlog_path is not None:
+            from protocol.tlog import TlogWriter
+
+            self.tlog = TlogWriter(self.opt.tlog_path)
+            self.tlog.open()
+        self.running = True
+
+    def close(self) -> None:
+        self.running = False
+        if self.tlog is not None:
+            self.tlog.close()
+            self.tlog = None
+        for link in [self.sim_link, *self.gcs_links]:
+            if link is not None:
+                link.close()
+        self.gcs_links = []
+        self.sim_link = None
+        if self.selector is not None:
+            self.selector.close()
+            self.selector = None
+
+    def stop(self, *_args: object) -> None:
+        self.running = False
+
+    def _save_params(self) -> None:
+        try:
+            self.store.save()
+        except OSError as exc:
+            log.error("cannot save parameters: %s", exc)
+            self._gcs_broadcast(self.gcs.statustext(MAV_SEVERITY_WARNING, "Param save failed"))
+
+    # -- sending -------------------------------------------------------------------------------
+    def _log(self, packet: bytes) -> None:
+        if self.tlog is not None:
+            self.tlog.write(packet)
+
+    def _send_sim(self, msg: Any) -> bytes:
+        buf = self.codec_sim.encode(msg)
+        assert self.sim_link is not None
+        self.sim_link.send(buf)
+        self._log(buf)
+        return buf
+
+    def _gcs_broadcast(self, msg: Any) -> None:
+        buf = self.codec_gcs.encode(msg)
+        for link in self.gcs_links:
+            link.send(buf)
+        self._log(buf)
+
+    def _gcs_reply(self, msg: Any, link: UdpLink, addr: tuple[str, int]) -> None:
+        buf = self.codec_gcs.encode(msg)
+        link.send(buf, addr)
+        self._log(buf)
+
+    # -- the hot path --------------------------------------------------------------------------
+    def _on_sim_datagram(self, data: bytes, t_wall: float) -> None:
+        for msg in self.codec_sim.decode(data):
+            self._log(msg.get_msgbuf())
+            if msg.get_type() == "ATTITUDE_QUATERNION":
+                self._on_attitude(msg, t_wall)
+
+    def _on_attitude(self, msg: Any, t_wall: float) -> None:
+        t_ms = msg.time_boot_ms
+        last = self.last_answer
+        if last is not None and last[0] == t_ms:
+            # the simulator repeated telemetry we answered: resend, do not step the law again
+            assert self.sim_link is not None
+            self.sim_link.send(last[1])
+            self._log(last[1])
+            return
+        if last is not None and t_ms < last[0] and last[0] - t_ms < 1000:
+            return  # a late duplicate of older telemetry
+        try:
+            q = qm.validate_unit((msg.q1, msg.q2, msg.q3, msg.q4), tolerance=0.05)
+        except ValueError:
+            self.codec_sim.stats.count_bad("bad attitude quaternion")
+            return
+        w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        if not (math.isfinite(w[0]) and math.isfinite(w[1]) and math.isfinite(w[2])):
+            self.codec_sim.stats.count_bad("bad body rates")
+            return
+        t_sim = t_ms * 1e-3
+        self.t_sim = t_sim
+        if self.player is not None:
+            self._play(t_sim, t_wall)
+        step = self.core.on_attitude(t_sim, q, w, t_wall)
+        m = step.motors
+        armed = self.core.armed
+        out = mavlink.MAVLink_hil_actuator_controls_message(
+            t_ms * 1000,
+            [m[0], m[1], m[2], m[3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            MAV_MODE_FLAG_SAFETY_ARMED if armed else 0,
+            HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if self.opt.lockstep else 0,
+        )
+        buf = self._send_sim(out)
+        self.last_answer = (t_ms, buf)
+        for sink in self.opt.extra_outputs:
+            sink(m, armed, t_sim)
+        self.steps += 1
+        if self.core.target_changed:
+            self.core.target_changed = False
+            tgt = self.gcs.make_message(mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, t_sim)
+            self._gcs_broadcast(tgt)
+        for s in self.gcs.streams(t_sim, t_wall):
+            self._gcs_broadcast(s)
+        self._flush_events()
+
+    def _play(self, t_sim: float, t_wall: float) -> None:
+        assert self.player is not None
+        for ev in self.player.due(t_sim):
+            if ev.arm:
+                ok, reason = self.core.arm(t_wall)
+                if not ok:
+                    self.errors.append(reason)
+                    log.error("scenario: %s", reason)
+                    self._gcs_broadcast(self.gcs.statustext(2, reason))
+            if ev.disarm:
+                self.core.disarm()
+            if ev.q is not None or ev.thrust is not None:
+                if self.core.main_mode == MainMode.OFFBOARD:
+                    self.core.set_mode(MainMode.STABILIZED)
+                q = ev.q if ev.q is not None else self.core.target.q
+                self.core.set_target(q, ev.thrust, t_sim=t_sim, t_wall=t_wall)
+        if self.player.finished(t_sim) and not self.scenario_done:
+            self.scenario_done = True
+            if self.opt.exit_after_scenario:
+                self.running = False
+
+    def _flush_events(self) -> None:
+        if self.core.events:
+            for ev in self.core.take_events():
+                log.info("%s", ev.text)
+                self._gcs_broadcast(self.gcs.statustext(ev.severity, ev.text))
+
+    # -- ground stations -----------------------------------------------------------------------
+    def _on_gcs_datagram(
+        self, link: UdpLink, data: bytes, addr: tuple[str, int], t_wall: float
+    ) -> None:
+        for msg in self.codec_gcs.decode(data):
+            self._log(msg.get_msgbuf())
+            if msg.get_srcSystem() == self.opt.system_id and msg.get_srcComponent() == 1:
+                continue  # our own packets echoed by a router
+            for reply, to_sender in self.gcs.handle(msg, self.t_sim, t_wall):
+                if to_sender:
+                    self._gcs_reply(reply, link, addr)
+                else:
+                    self._gcs_broadcast(reply)
+        self._flush_events()
+
+    # -- the loop ------------------------------------------------------------------------------
+    def run(self) -> int:
+        """Run until stopped (signal, scenario end). Returns the process exit code."""
+        assert self.selector is not None and self.sim_link is not None
+        sel = self.selector
+        sim_link = self.sim_link
+        heartbeat_period = 1.0
+        while self.running:
+            t_wall = time.monotonic()
+            if t_wall >= self._next_sim_heartbeat:
+                # tells the simulator we are here (it sends nothing before it hears from us)
+                self._send_sim(self.gcs.heartbeat())
+                self._next_sim_heartbeat = t_wall + heartbeat_period
+            events = sel.select(0.01)
+            t_wall = time.monotonic()
+            for key, _mask in events:
+                if key.data == "sim":
+                    for data, _addr in sim_link.recv_all():
+                        self._on_sim_datagram(data, t_wall)
+                else:
+                    link = key.data
+                    for data, addr in link.recv_all():
+                        self._on_gcs_datagram(link, data, addr, t_wall)
+            if not events or not self.core.last_telemetry_wall or self.core.telemetry_lost:
+                # idle: wall-clock streams and failsafes still run without the simulator
+                self.core.check_failsafes(t_wall)
+                for s in self.gcs.streams(self.t_sim, t_wall):
+                    if (
+                        s.get_msgId()
+                        in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS)
+                        or not self.core.telemetry_lost
+                    ):
+                        self._gcs_broadcast(s)
+                self._flush_events()
+        return 0
+
+
+def install_signal_handlers(fc: FlightController) -> None:
+    signal.signal(signal.SIGINT, fc.stop)
+    signal.signal(signal.SIGTERM, fc.stop)
