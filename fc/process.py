@@ -257,7 +257,8 @@ class FlightController:
                 if self.core.main_mode == MainMode.OFFBOARD:
                     self.core.set_mode(MainMode.STABILIZED)
                 q = ev.q if ev.q is not None else self.core.target.q
-                self.core.set_target(q, ev.thrust, t_sim=t_sim, t_wall=t_wall)
+                thrust = ev.thrust if ev.thrust is not None else self.player.scenario.thrust
+                self.core.set_target(q, thrust, t_sim=t_sim, t_wall=t_wall)
         if self.player.finished(t_sim) and not self.scenario_done:
             self.scenario_done = True
             if self.opt.exit_after_scenario:

@@ -7,6 +7,8 @@ time and in lockstep at any speed. Format::
     description = "..."
     duration_s = 20.0          # optional; default: last event + settle_s
     settle_s = 2.0             # optional: how long after the last event the run ends
+    thrust = 0.52              # optional: collective for every event that gives none
+                               # (omitted: hover thrust compensated for tilt)
 
     [[event]]
     t = 0.5                    # s of simulation time from the first telemetry
@@ -56,6 +58,7 @@ class Scenario:
     events: tuple[ScenarioEvent, ...]
     duration_s: float
     description: str = ""
+    thrust: float | None = None  # default collective (fraction); None = hover compensation
 
     def targets(self) -> list[ScenarioEvent]:
         """Events that set an attitude target, in time order."""
@@ -83,7 +86,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     Raises:
         ScenarioError: naming the event and field at fault.
     """
-    known = {"name", "description", "duration_s", "settle_s", "event"}
+    known = {"name", "description", "duration_s", "settle_s", "thrust", "event"}
     unknown = set(data) - known
     if unknown:
         raise ScenarioError(f"{source}: unknown key(s) {sorted(unknown)}")
@@ -135,11 +138,22 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         duration = _number(data["duration_s"], f"{source}: duration_s")
         if duration < events[-1].t:
             raise ScenarioError(f"{source}: duration_s ends before the last event")
+    default_thrust = None
+    if "thrust" in data:
+        default_thrust = _number(data["thrust"], f"{source}: thrust")
+        if not 0.0 <= default_thrust <= 1.0:
+            raise ScenarioError(f"{source}: thrust must be in [0, 1], got {default_thrust}")
     name = data.get("name", Path(source).stem)
     description = data.get("description", "")
     if not isinstance(name, str) or not isinstance(description, str):
         raise ScenarioError(f"{source}: name and description must be strings")
-    return Scenario(name=name, events=tuple(events), duration_s=duration, description=description)
+    return Scenario(
+        name=name,
+        events=tuple(events),
+        duration_s=duration,
+        description=description,
+        thrust=default_thrust,
+    )
 
 
 def load_scenario(path: str | Path) -> Scenario:
