@@ -122,6 +122,10 @@ class SlerpAttitudeController:
         self._margin = params.accel_margin
         self._k_ang = params.angle_gain
         self._k_rate = params.rate_gain
+        # torque lag estimate: mean rotor time constant, scaled by ATT_LAG_COMP
+        self._lag = params.lag_comp * 0.5 * (params.motor_tau_up + params.motor_tau_down)
+        self._tex = self._tey = self._tez = 0.0
+        self._tcx = self._tcy = self._tcz = 0.0
         self._k_i = params.rate_int_gain
         self._int_zone = math.radians(params.int_zone_deg)
         self._ilim = (
@@ -136,6 +140,8 @@ class SlerpAttitudeController:
         """Clear the integrator and the saturation flag."""
         self._ix = self._iy = self._iz = 0.0
         self._saturated = False
+        self._tex = self._tey = self._tez = 0.0
+        self._tcx = self._tcy = self._tcz = 0.0
 
     def set_saturated(self, saturated: bool) -> None:
         """Report whether the mixer saturated on the last step (freezes the integrator)."""
@@ -179,6 +185,22 @@ class SlerpAttitudeController:
         if not 0.0 <= dt < _INF:
             raise ValueError(f"dt must be finite and >= 0, got {dt}")
         wx, wy, wz = w_body
+        # actuator-lag compensation: estimate the torque the rotors deliver now (first-order
+        # lag of what was asked) and steer on the rate that torque is carrying the body to
+        jx, jy, jz = self._jx, self._jy, self._jz
+        hx, hy, hz = jx * wx, jy * wy, jz * wz
+        gx, gy, gz = wy * hz - wz * hy, wz * hx - wx * hz, wx * hy - wy * hx
+        lag = self._lag
+        if lag > 0.0:
+            f = dt / (lag + dt)
+            self._tex += f * (self._tcx - self._tex)
+            self._tey += f * (self._tcy - self._tey)
+            self._tez += f * (self._tcz - self._tez)
+            px = wx + lag * (self._tex - gx) / jx
+            py = wy + lag * (self._tey - gy) / jy
+            pz = wz + lag * (self._tez - gz) / jz
+        else:
+            px, py, pz = wx, wy, wz
 
         # difference q_ab = q_B * conj(q_A), shortest path
         dw = (tw * qw + tx * qx + ty * qy + tz * qz) / n
@@ -218,16 +240,17 @@ class SlerpAttitudeController:
         qpar = (k * qs0, k * qs1, k * qs2, k * qs3)
 
         # along-track speed profile (braking curve) and its slope d(w_sp)/d(phi)
-        w_par = wx * bx + wy * by + wz * bz
+        w_par = px * bx + py * by + pz * bz
         if phi > 0.0:
             a = self._margin * a_full
             kang = self._k_ang
             phi_lin = a / (kang * kang)
-            if phi <= phi_lin:
-                w_sp = kang * phi
+            phi_p = phi
+            if phi_p <= phi_lin:
+                w_sp = kang * phi_p
                 slope = kang
             else:
-                w_sp = math.sqrt(2.0 * a * (phi - 0.5 * phi_lin))
+                w_sp = math.sqrt(2.0 * a * (phi_p - 0.5 * phi_lin))
                 slope = a / w_sp
             if w_sp >= self._rate_max:
                 w_sp = self._rate_max
@@ -237,7 +260,7 @@ class SlerpAttitudeController:
 
         fx, fy, fz = w_ff
         sx, sy, sz = w_sp * bx + fx, w_sp * by + fy, w_sp * bz + fz
-        ex, ey, ez = sx - wx, sy - wy, sz - wz
+        ex, ey, ez = sx - px, sy - py, sz - pz
         e_par = ex * bx + ey * by + ez * bz
         kr = self._k_rate
         # along track: feedback plus the curve's deceleration d(w_sp)/dt = -slope * phi_dot
@@ -260,11 +283,14 @@ class SlerpAttitudeController:
             and not self._saturated
             and self._k_i > 0.0
         ):
-            ki_dt = self._k_i * dt
+            # integrand: the feedback acceleration over k_rate, i.e. the rate error net of the
+            # curve's feed-forward. Along a nominal approach it integrates to zero (no
+            # overshoot from the integrator); at rest it is k_ang * phi * v_b.
+            ki_dt = self._k_i * dt / kr
             lx, ly, lz = self._ilim
-            ix = self._ix + ki_dt * ex
-            iy = self._iy + ki_dt * ey
-            iz = self._iz + ki_dt * ez
+            ix = self._ix + ki_dt * ax
+            iy = self._iy + ki_dt * ay
+            iz = self._iz + ki_dt * az
             self._ix = lx if ix > lx else (-lx if ix < -lx else ix)
             self._iy = ly if iy > ly else (-ly if iy < -ly else iy)
             self._iz = lz if iz > lz else (-lz if iz < -lz else iz)
@@ -273,13 +299,12 @@ class SlerpAttitudeController:
         az += self._iz
 
         # torque = J alpha + w x (J w)
-        jx, jy, jz = self._jx, self._jy, self._jz
-        hx, hy, hz = jx * wx, jy * wy, jz * wz
-        torque = (
-            jx * ax + (wy * hz - wz * hy),
-            jy * ay + (wz * hx - wx * hz),
-            jz * az + (wx * hy - wy * hx),
-        )
+        torque = (jx * ax + gx, jy * ay + gy, jz * az + gz)
+        # the lag model sees the command without the integral, which only cancels the
+        # (unmodelled) disturbance: at rest under a constant disturbance it predicts w exactly
+        self._tcx = torque[0] - jx * self._ix
+        self._tcy = torque[1] - jy * self._iy
+        self._tcz = torque[2] - jz * self._iz
         qd = (qd0, qd1, qd2, qd3)
         return AttitudeOutput(
             torque,

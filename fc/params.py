@@ -271,9 +271,10 @@ class AttitudeParams:
     # law: limits and gains
     rate_max_dps: float = 220.0
     accel_margin: float = 0.8
-    angle_gain: float = 18.0
-    rate_gain: float = 45.0
-    rate_int_gain: float = 150.0
+    lag_comp: float = 0.7
+    angle_gain: float = 20.0
+    rate_gain: float = 80.0
+    rate_int_gain: float = 300.0
     int_limit: float = 0.5
     int_zone_deg: float = 15.0
     # mixer
@@ -365,6 +366,10 @@ ATTITUDE_PARAMS: tuple[ParamSpec, ...] = (
     _spec(
         "ATT_ACC_MARGIN", "accel_margin", 0.05, 1.0, "",
         "Fraction of the torque-limited angular acceleration the braking curve plans with",
+    ),
+    _spec(
+        "ATT_LAG_COMP", "lag_comp", 0.0, 2.0, "",
+        "Rotor-lag compensation: fraction of the mean of MOT_TAU_UP/DN the law predicts over",
     ),
     _spec("ATT_ANG_K", "angle_gain", 0.1, 100.0, "1/s", "Angle gain near the target"),
     _spec("ATT_RATE_K", "rate_gain", 0.1, 500.0, "1/s", "Body-rate loop gain"),

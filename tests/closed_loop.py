@@ -81,14 +81,17 @@ def simulate(
     dt_ctrl: float = 0.002,
     dt_phys: float = 0.001,
     controller: SlerpAttitudeController | None = None,
+    plant: AttitudeParams | None = None,
 ) -> Trace:
     """Fly the law from ``q0`` (rotors spinning at hover) toward ``q_target``.
 
     ``disturbance`` is a constant body torque, N*m. With ``negate_every_step`` the law sees
-    ``-q`` on every other control step (it must not care).
+    ``-q`` on every other control step (it must not care). ``plant`` (default ``params``) is
+    the vehicle actually flown, so the law's airframe estimates can be made wrong on purpose.
     """
     ctl = controller or SlerpAttitudeController(params)
     mixer = Mixer(params)
+    params = plant or params
     rows = allocation_matrix(params)
     k_f = params.k_f
     jx, jy, jz = params.ixx, params.iyy, params.izz
