@@ -236,7 +236,11 @@ def start_hub(port: int = 0, host: str = "127.0.0.1", *, timeout_s: float = 10.0
     last_error = ""
     for _ in range(attempts):
         chosen = port or _free_port(host)
-        log_file: IO[bytes] | None = open(log_path, "ab") if log_path is not None else None  # noqa: SIM115
+        if not _port_free(host, chosen):
+            # Checked first: otherwise the readiness probe below would find the other listener.
+            last_error = f"port {host}:{chosen} is already in use"
+            continue
+        log_file: IO[bytes] | None = open(log_path, "ab") if log_path is not None else None
         cmd = [sys.executable, "-m", "can_remote", "--interface=virtual", "--channel=0",
                "--host", host, "--port", str(chosen)]
         process = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -265,6 +269,16 @@ def start_hub(port: int = 0, host: str = "127.0.0.1", *, timeout_s: float = 10.0
             last_error = f"hub did not accept connections on {host}:{chosen} in {timeout_s} s"
         hub.stop()
     raise CanBusError(f"cannot start the CAN hub: {last_error}")
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+        return True
 
 
 def _drain(stream: IO[bytes]) -> None:
