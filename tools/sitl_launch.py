@@ -1,0 +1,392 @@
+#!/usr/bin/env python3
+"""Launch the SITL: the simulator and the flight controller as two processes.
+
+With no arguments: flies the default demo (scenarios/default.toml) in lockstep on the attitude
+test stand, prints a table per step, writes the tlog under logs/ and exits 0 only if every step
+settled within 2 degrees. With ``--gcs``: starts both in real time and stays up for ground
+stations (QGroundControl/MAVProxy on UDP 14550, MAVSDK on 14540) until Ctrl-C.
+
+Exit codes: 0 success; 1 a step did not settle (or the analysis failed); 2 bad arguments or
+files; 3 a child process died or failed; 4 timed out; 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from analysis.flightlog import FlightLogError, load_flight  # noqa: E402
+from analysis.steps import format_table, step_metrics  # noqa: E402
+from fc.scenario import ScenarioError, load_scenario  # noqa: E402
+from protocol.tlog import TlogError, new_log_path  # noqa: E402
+
+EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTED = (
+    0,
+    1,
+    2,
+    3,
+    4,
+    130,
+)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Child:
+    """A child process whose stderr is relayed with a prefix; watches for a marker line."""
+
+    def __init__(self, name: str, argv: list[str], quiet: bool, marker: str | None = None):
+        self.name = name
+        self.argv = argv
+        self.quiet = quiet
+        self.marker = marker
+        self.seen_marker = threading.Event()
+        self.lines: list[str] = []
+        self.proc: subprocess.Popen[str] | None = None
+
+    def start(self) -> None:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+        self.proc = subprocess.Popen(
+            self.argv,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=str(ROOT),
+            start_new_session=True,
+        )
+        threading.Thread(target=self._relay, daemon=True).start()
+
+    def _relay(self) -> None:
+        assert self.proc is not None and self.proc.stderr is not None
+        for line in self.proc.stderr:
+            line = line.rstrip("\n")
+            self.lines.append(line)
+            if self.marker and self.marker in line:
+                self.seen_marker.set()
+            if not self.quiet:
+                print(f"[{self.name}] {line}", file=sys.stderr, flush=True)
+
+    def poll(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description="Start the SITL simulator and the flight controller; fly a scenario or "
+        "stay up for ground stations.",
+    )
+    p.add_argument(
+        "--scenario",
+        type=Path,
+        default=ROOT / "scenarios" / "default.toml",
+        help="scenario TOML to fly (default: scenarios/default.toml)",
+    )
+    p.add_argument(
+        "--gcs",
+        action="store_true",
+        help="no scenario: stay up for ground stations until Ctrl-C (real time)",
+    )
+    p.add_argument("--vehicle", help="vehicle TOML file or name (default: the Iris-class)")
+    p.add_argument(
+        "--free-flight",
+        action="store_true",
+        help="fly free instead of on the attitude test stand (starts at --altitude)",
+    )
+    p.add_argument(
+        "--altitude",
+        type=float,
+        default=50.0,
+        help="free-flight start height, m (default %(default)s)",
+    )
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument(
+        "--lockstep", action="store_true", default=None, help="lockstep (default for scenarios)"
+    )
+    clock.add_argument("--realtime", action="store_true", help="real time (default with --gcs)")
+    p.add_argument("--speed", type=float, default=1.0, help="real-time speed factor (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed for noise and disturbances")
+    p.add_argument("--disturbance", type=Path, help="simulator disturbance/noise TOML")
+    p.add_argument(
+        "--duration",
+        type=float,
+        help="stop after this many simulated seconds (default: the scenario's length)",
+    )
+    p.add_argument(
+        "--log-dir", type=Path, default=ROOT / "logs", help="where the tlog goes (default logs/)"
+    )
+    p.add_argument(
+        "--sim-port",
+        type=int,
+        default=0,
+        help="simulator UDP port (default: a free port; 4560 with --gcs)",
+    )
+    p.add_argument(
+        "--gcs-port",
+        action="append",
+        metavar="PORT[:LOCAL]",
+        help="ground-station endpoint for the FC (default 14550:18570, 14540:14580)",
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="flight-controller parameter; repeatable",
+    )
+    p.add_argument(
+        "--params",
+        default="none",
+        help="FC parameter file to load and save (default none: defaults)",
+    )
+    p.add_argument(
+        "--can",
+        default="none",
+        help="CAN bus: 'auto' (vcan0 if present, else a loopback hub), "
+        "INTERFACE:CHANNEL, or 'none' (default %(default)s)",
+    )
+    p.add_argument(
+        "--actuators",
+        choices=("mavlink", "can", "auto"),
+        default="mavlink",
+        help="the simulator's motor command source (default %(default)s)",
+    )
+    p.add_argument("--json", action="store_true", help="print the step table as JSON on stdout")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        help="wall-clock limit in s (default: generous, from the scenario length)",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="relay the children's logs")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    py = sys.executable
+    scenario = None
+    if not args.gcs:
+        try:
+            scenario = load_scenario(args.scenario)
+        except ScenarioError as exc:
+            print(f"sitl_launch: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    lockstep = (
+        (not args.gcs) if args.lockstep is None and not args.realtime else bool(args.lockstep)
+    )
+    if args.speed <= 0:
+        print("sitl_launch: --speed must be > 0", file=sys.stderr)
+        return EXIT_USAGE
+    sim_port = args.sim_port or (4560 if args.gcs else free_udp_port())
+    gcs_ports = args.gcs_port or ["14550:18570", "14540:14580"]
+    try:
+        tlog = new_log_path(args.log_dir, "fc")
+    except OSError as exc:
+        print(f"sitl_launch: cannot create the log directory: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+    hub = None
+    can_spec = "none"
+    if args.can != "none" or args.actuators != "mavlink":
+        from protocol.canbus import CanBusError, default_can_spec, start_hub
+
+        try:
+            if args.can in ("auto", "none"):
+                can_spec = default_can_spec() or ""
+                if not can_spec:
+                    hub = start_hub()
+                    can_spec = hub.spec
+            else:
+                can_spec = args.can
+        except CanBusError as exc:
+            print(f"sitl_launch: {exc}", file=sys.stderr)
+            return EXIT_CHILD
+
+    sim_argv = [py, "-m", "sitl", "--link", f"udpin:127.0.0.1:{sim_port}", "--seed", str(args.seed)]
+    if lockstep:
+        sim_argv.append("--lockstep")
+    else:
+        sim_argv += ["--speed", str(args.speed)]
+    if args.free_flight:
+        sim_argv += ["--altitude", str(args.altitude)]
+    else:
+        sim_argv.append("--stand")
+    if args.vehicle:
+        sim_argv += ["--vehicle", args.vehicle]
+    if args.disturbance:
+        sim_argv += ["--scenario", str(args.disturbance)]
+    if can_spec != "none":
+        sim_argv += ["--can", can_spec, "--actuators", args.actuators]
+
+    fc_argv = [
+        py,
+        "-m",
+        "fc",
+        "--sim",
+        f"udpout:127.0.0.1:{sim_port}",
+        "--tlog",
+        str(tlog),
+        "--params",
+        args.params,
+    ]
+    for g in gcs_ports:
+        fc_argv += ["--gcs", g]
+    if lockstep:
+        fc_argv.append("--lockstep")
+    if scenario is not None:
+        fc_argv += ["--scenario", str(args.scenario)]
+    for item in args.param:
+        fc_argv += ["--param", item]
+    if can_spec != "none":
+        fc_argv += ["--can", can_spec, "--can-log", str(tlog.with_suffix(".asc"))]
+
+    quiet = not args.verbose
+    sim = Child("sitl", sim_argv, quiet, marker="heard from the flight controller")
+    fc = Child("fc", fc_argv, quiet)
+    interrupted = threading.Event()
+
+    def on_signal(_sig: int, _frame: object) -> None:
+        interrupted.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    code = EXIT_OK
+    started = time.monotonic()
+    try:
+        sim.start()
+        time.sleep(0.2)
+        fc.start()
+        if not sim.seen_marker.wait(20.0):
+            print(
+                "sitl_launch: the simulator and the flight controller did not link", file=sys.stderr
+            )
+            _dump(sim, fc)
+            return EXIT_CHILD
+        if args.gcs:
+            print(
+                f"sitl_launch: linked; simulator on 127.0.0.1:{sim_port}, flight controller "
+                f"sends to UDP {', '.join(g.split(':')[0] for g in gcs_ports)}; "
+                f"tlog {tlog}. Ctrl-C stops.",
+                file=sys.stderr,
+            )
+        sim_s = scenario.duration_s if scenario else (args.duration or 0.0)
+        limit = args.timeout or (120.0 + 4.0 * sim_s / (args.speed if not lockstep else 1.0))
+        while True:
+            if interrupted.wait(0.05):
+                code = EXIT_INTERRUPTED
+                break
+            if fc.poll() is not None:
+                if fc.poll() != 0:
+                    print(
+                        f"sitl_launch: flight controller exited with {fc.poll()}", file=sys.stderr
+                    )
+                    _dump(sim, fc)
+                    code = EXIT_CHILD
+                break
+            if sim.poll() is not None:
+                print(f"sitl_launch: simulator exited with {sim.poll()}", file=sys.stderr)
+                _dump(sim, fc)
+                code = EXIT_CHILD
+                break
+            if not args.gcs and time.monotonic() - started > limit:
+                print(f"sitl_launch: timed out after {limit:.0f} s", file=sys.stderr)
+                code = EXIT_TIMEOUT
+                break
+            if args.gcs and args.duration and time.monotonic() - started > args.duration:
+                break
+    finally:
+        fc.stop()
+        sim.stop()
+        if hub is not None:
+            hub.stop()
+    wall = time.monotonic() - started
+    if code != EXIT_OK or scenario is None:
+        return code
+    return report(tlog, scenario.name, wall, args.json, fc)
+
+
+def _dump(*children: Child) -> None:
+    for c in children:
+        for line in c.lines[-15:]:
+            print(f"[{c.name}] {line}", file=sys.stderr)
+
+
+def report(tlog: Path, name: str, wall_s: float, as_json: bool, fc: Child) -> int:
+    try:
+        flight = load_flight(tlog)
+    except (TlogError, FlightLogError) as exc:
+        print(f"sitl_launch: cannot analyse {tlog}: {exc}", file=sys.stderr)
+        return EXIT_NOT_SETTLED
+    steps = step_metrics(
+        flight.t,
+        flight.q,
+        flight.t_target,
+        flight.q_target,
+        flight.w,
+        flight.t_motors,
+        flight.motors,
+    )
+    sim_s = float(flight.t[-1] - flight.t[0]) if len(flight.t) else 0.0
+    settled = all(s.settling_time_s is not None for s in steps) and len(steps) > 0
+    if as_json:
+        print(
+            json.dumps(
+                {
+                    "scenario": name,
+                    "tlog": str(tlog),
+                    "sim_time_s": sim_s,
+                    "wall_time_s": wall_s,
+                    "settled": settled,
+                    "steps": [s.as_dict() for s in steps],
+                },
+                indent=1,
+            )
+        )
+    else:
+        print(
+            format_table(
+                steps,
+                f"{name}: {len(steps)} steps, {sim_s:.1f} s simulated in "
+                f"{wall_s:.1f} s wall ({sim_s / max(wall_s, 1e-9):.1f}x real time)",
+            )
+        )
+        print(f"\ntlog: {tlog}")
+        print("every step settled within 2 degrees" if settled else "NOT every step settled")
+    return EXIT_OK if settled else EXIT_NOT_SETTLED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
