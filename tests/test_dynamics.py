@@ -398,3 +398,104 @@ def test_rotate_matches_quaternion_sandwich() -> None:
     vb = (0.4, -1.2, 2.0)
     full = qm.mul(qm.mul(q, (0.0, *vb)), qm.conj(q))
     assert np.allclose(rotate(q, vb), full[1:], atol=1e-14)
+
+
+# ------------------------------------------------------------------ disturbances, noise
+
+
+def _noisy_run(seed: int) -> list[tuple]:
+    from sitl.disturbance import Disturbances, Scenario
+
+    sc = Scenario.from_dict(
+        {
+            "torque_random_std": 0.01,
+            "force_random_std": 0.2,
+            "wind_world": [2.0, 0.0, 0.0],
+            "wind_gust_std": 1.0,
+            "gyro_noise_std": 0.01,
+            "gyro_bias_std": 0.02,
+            "attitude_noise_std": 0.01,
+        }
+    )
+    dist = Disturbances.seeded(sc, seed)
+    v = default_vehicle()
+    u = hover_command(v)
+    s = initial_state(v, (0, 0, -10), rotor_speed=v.rotor_speed_for(u))
+    out = []
+    for _ in range(200):
+        d = dist.sample(s.time)
+        s = step(
+            v,
+            s,
+            (u,) * 4,
+            DT,
+            external_force_world=d.force_world,
+            external_torque_body=d.torque_body,
+            wind_world=d.wind_world,
+        )
+        out.append((s.position, s.q, *dist.measure(s)))
+    return out
+
+
+def test_noise_and_disturbances_reproducible_by_seed() -> None:
+    a, b, c = _noisy_run(42), _noisy_run(42), _noisy_run(43)
+    assert a == b
+    assert a != c
+
+
+def test_sensor_noise_statistics_and_bias() -> None:
+    from sitl.disturbance import Scenario, draw_gyro_bias, measure
+
+    sc = Scenario(gyro_noise_std=0.01, gyro_bias=(0.1, 0.0, -0.1), attitude_noise_std=0.02)
+    rng = np.random.default_rng(0)
+    v = default_vehicle()
+    q0 = (math.cos(0.4), 0.0, math.sin(0.4), 0.0)
+    s = initial_state(v, q=q0, w_body=(1.0, 2.0, 3.0), on_ground=False)
+    bias = draw_gyro_bias(sc, rng)
+    assert bias == (0.1, 0.0, -0.1)  # no random part requested
+    ws, angles = [], []
+    for _ in range(4000):
+        qm_, wm = measure(sc, s, rng, bias)
+        assert abs(sum(c * c for c in qm_) - 1.0) < 1e-12
+        ws.append(wm)
+        # body-frame error rotation conj(q0) * qm: angle per axis ~ N(0, std)
+        from fc import quaternion as qm
+
+        e = qm.mul(qm.conj(q0), qm_)
+        angles.append([2 * c for c in e[1:]])
+    ws_a = np.array(ws)
+    np.testing.assert_allclose(ws_a.mean(0), (1.1, 2.0, 2.9), atol=1e-3)
+    np.testing.assert_allclose(ws_a.std(0), 0.01, rtol=0.1)
+    np.testing.assert_allclose(np.array(angles).std(0), 0.02, rtol=0.1)
+
+
+def test_torque_step_from_scenario_matches_j_alpha_after_its_time() -> None:
+    from sitl.disturbance import Disturbances, Scenario
+
+    sc = Scenario(torque_step_body=(0.0, 0.04, 0.0), torque_step_time=0.1)
+    dist = Disturbances(sc, np.random.default_rng(0))
+    v = _bare(default_vehicle())
+    s = initial_state(v, rotor_speed=0.0, on_ground=False)
+    for _ in range(300):
+        d = dist.sample(s.time)
+        s = step(v, s, (0,) * 4, DT, armed=False, stand=True, external_torque_body=d.torque_body)
+    # steps starting at t >= 0.1 s carry the torque: 0.2 s of it
+    assert s.w_body[1] == pytest.approx(0.04 / v.inertia[1][1] * 0.2, rel=1e-6)
+
+
+def test_scenario_errors_name_the_field(tmp_path) -> None:
+    from sitl.disturbance import Scenario, ScenarioError, load_scenario
+
+    with pytest.raises(ScenarioError, match="wind_gusts"):
+        Scenario.from_dict({"wind_gusts": 1.0})
+    with pytest.raises(ScenarioError, match="gyro_noise_std"):
+        Scenario.from_dict({"gyro_noise_std": -1.0})
+    with pytest.raises(ScenarioError, match="wind_world"):
+        Scenario.from_dict({"wind_world": [1.0, 2.0]})
+    p = tmp_path / "s.toml"
+    p.write_text("[disturbance]\nwind_world = [1.0, 0.0, 0.0]\ntorque_step_time = 'soon'\n")
+    with pytest.raises(ScenarioError, match="torque_step_time"):
+        load_scenario(p)
+    p.write_text("[disturbance]\nwind_world = [1.0, 0.0, 0.0]\n")
+    assert load_scenario(p).wind_world == (1.0, 0.0, 0.0)
+    assert Scenario().is_quiet
