@@ -367,11 +367,13 @@ def read_can_log(path: str | os.PathLike[str]) -> Iterator[can.Message]:
 @dataclass(frozen=True, slots=True)
 class PortCounters:
     """Counts of a :class:`DroneCanPort`: frames and transfers sent, send failures, and the
-    receive side's :class:`protocol.dronecan.RxCounters`."""
+    receive side's :class:`protocol.dronecan.RxCounters`; ``rx_errors`` counts polls that
+    the bus failed (for example a hub that went away)."""
 
     tx_transfers: int
     tx_frames: int
     tx_errors: int
+    rx_errors: int
     rx: dronecan.RxCounters
 
 
@@ -381,9 +383,9 @@ class DroneCanPort:
     ``bus`` is any python-can bus (the port does not open it; :meth:`open` does both).
     ``node_id`` 1..127 is the source of everything sent; frames from that node coming back
     (a bus with ``receive_own_messages``) are dropped. Transfer IDs are kept per data type.
-    ``log``, if given, gets every frame sent and received. Send failures (a hub gone away, a
-    full queue) are counted and logged, never raised; bad frames received are counted in
-    ``counters.rx``. Not thread-safe: use it from one thread.
+    ``log``, if given, gets every frame sent and received. Send and receive failures (a hub
+    gone away, a full queue: whatever the backend raises) are counted and logged, never raised;
+    bad frames received are counted in ``counters.rx``. Not thread-safe: use it from one thread.
     """
 
     def __init__(self, bus: can.BusABC, node_id: int, *, log: CanLogWriter | None = None,
@@ -400,6 +402,7 @@ class DroneCanPort:
         self._tx_transfers = 0
         self._tx_frames = 0
         self._tx_errors = 0
+        self._rx_errors = 0
 
     @classmethod
     def open(cls, spec: str, node_id: int, *, log_path: str | os.PathLike[str] | None = None,
@@ -414,11 +417,13 @@ class DroneCanPort:
     @property
     def counters(self) -> PortCounters:
         return PortCounters(self._tx_transfers, self._tx_frames, self._tx_errors,
-                            self._rx.counters)
+                            self._rx_errors, self._rx.counters)
 
     def send(self, message: dronecan.AnyMessage,
              priority: int = dronecan.DEFAULT_PRIORITY) -> bool:
-        """Broadcast ``message``; True when every frame was handed to the bus."""
+        """Broadcast ``message``; True when every frame was handed to the bus.
+
+        Raises ValueError only for a priority outside 0..31 (a programming error)."""
         import can
 
         dtid = message.DATA_TYPE_ID
@@ -430,7 +435,7 @@ class DroneCanPort:
                               is_extended_id=True, is_rx=False)
             try:
                 self.bus.send(msg)
-            except (can.CanError, OSError, ValueError) as exc:
+            except Exception as exc:  # backends raise CanError, OSError, their own errors...
                 self._tx_errors += 1
                 if self._tx_errors == 1 or self._tx_errors % 1000 == 0:
                     log.warning("CAN send failed (%d so far): %s", self._tx_errors, exc)
@@ -445,16 +450,16 @@ class DroneCanPort:
              max_frames: int = 1000) -> list[dronecan.ReceivedTransfer]:
         """Read the frames waiting on the bus (waiting up to ``timeout_s`` for the first one),
         at most ``max_frames``, and return the transfers they complete. Transfer timestamps
-        are ``time.monotonic()`` at reception. Receive errors are logged, not raised."""
-        import can
-
+        are ``time.monotonic()`` at reception. Receive errors are counted, not raised."""
         done: list[dronecan.ReceivedTransfer] = []
         wait = timeout_s
         for _ in range(max_frames):
             try:
                 msg = self.bus.recv(wait)
-            except (can.CanError, OSError, ValueError) as exc:
-                log.warning("CAN receive failed: %s", exc)
+            except Exception as exc:  # e.g. can_remote's WebsocketClosed when the hub is gone
+                self._rx_errors += 1
+                if self._rx_errors == 1 or self._rx_errors % 1000 == 0:
+                    log.warning("CAN receive failed (%d so far): %s", self._rx_errors, exc)
                 break
             if msg is None:
                 break
@@ -472,8 +477,15 @@ class DroneCanPort:
     def close(self) -> None:
         """Shut the bus down (if the port opened it) and close the log (idempotent)."""
         if self._owns_bus:
-            self.bus.shutdown()
             self._owns_bus = False
+            try:
+                self.bus.shutdown()
+            except Exception as exc:  # a remote bus whose hub is gone fails to say goodbye
+                log.info("CAN bus shutdown: %s", exc)
+                import can
+
+                with contextlib.suppress(Exception):
+                    can.BusABC.shutdown(self.bus)  # mark it shut down (no retry in __del__)
         if self.log is not None:
             self.log.close()
 

@@ -256,8 +256,26 @@ def test_port_counts_send_failures() -> None:
     assert port.send(dc.EscStatus(0, 0.0, 0.0, 0.0, 0, 0, 0)) is False
     assert port.poll(0.0) == []
     assert port.counters.tx_errors == 1 and port.counters.tx_frames == 0
+    assert port.counters.rx_errors == 1
     with pytest.raises(ValueError):
         canbus.DroneCanPort(Broken(), node_id=0)
+
+
+def test_port_survives_the_hub_going_away() -> None:
+    h = canbus.start_hub()
+    port = canbus.DroneCanPort.open(h.spec, node_id=10)
+    try:
+        assert port.send(dc.NodeStatus(1))
+        h.stop()
+        results = []
+        for _ in range(3):  # the first send after the loss may still be buffered by the kernel
+            results.append(port.send(dc.NodeStatus(2)))
+            assert port.poll(0.05) == []
+        assert results[-1] is False
+        assert port.counters.tx_errors >= 1 and port.counters.rx_errors >= 1
+    finally:
+        port.close()  # does not raise either
+        h.stop()
 
 
 # ---------------------------------------------------------------------------------------------
