@@ -14,11 +14,13 @@ from __future__ import annotations
 import errno
 import logging
 import socket
+import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.generator.mavcrc import x25crc
 
 log = logging.getLogger(__name__)
 
@@ -174,6 +176,94 @@ class MavCodec:
         if mav.buf_len() > 0:
             self.stats.count_bad("trailing bytes")
         return out
+
+
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+_HIL_ACTUATOR_CONTROLS = mavlink.MAVLink_hil_actuator_controls_message
+_HAC_LEN = _HIL_ACTUATOR_CONTROLS.unpacker.size
+_HAC_CRC_EXTRA = bytes([_HIL_ACTUATOR_CONTROLS.crc_extra])
+_HAC_ID = _HIL_ACTUATOR_CONTROLS.id
+
+
+def _crc16(data: bytes) -> int:
+    """CRC-16/MCRF4XX (MAVLink's X.25 checksum), via pymavlink (fastcrc-backed when present)."""
+    return int(x25crc(data).crc)
+
+
+crc16: Callable[[bytes], int] = _crc16
+try:  # the same CRC without pymavlink's object, about 10x cheaper per call
+    import fastcrc as _fastcrc
+
+    _crc16_fast: Callable[[bytes], int] = _fastcrc.crc16.mcrf4xx
+    if _crc16_fast(b"123456789") == _crc16(b"123456789"):
+        crc16 = _crc16_fast
+except ImportError:  # pragma: no cover - fastcrc is a dependency
+    pass
+
+
+class FastPacker:
+    """Encode one message type from its field values in wire order, without a message object.
+
+    Byte-identical to ``msg.pack(mav)`` followed by `MavCodec.encode`'s sequence increment for
+    an unsigned link (MAVLink 2, trailing zero bytes of the payload stripped, at least one
+    kept). Field values go in the dialect's wire order (``msg_cls.ordered_fieldnames``) with
+    arrays flattened, e.g. ATTITUDE_QUATERNION: ``time_boot_ms, q1..q4, rollspeed, pitchspeed,
+    yawspeed, repr_offset_q[0..3]``.
+
+    Raises:
+        ValueError: if the codec signs outgoing packets (use `MavCodec.encode` then).
+    """
+
+    def __init__(self, codec: MavCodec, msg_cls: type[mavlink.MAVLink_message]) -> None:
+        if codec.mav.signing.sign_outgoing:
+            raise ValueError("FastPacker does not sign; use MavCodec.encode on a signed link")
+        self._mav = codec.mav
+        self._pack = msg_cls.unpacker.pack
+        self._crc_extra = bytes([msg_cls.crc_extra])
+        self._id_lo = msg_cls.id & 0xFFFF
+        self._id_hi = msg_cls.id >> 16
+        self._sys = codec.mav.srcSystem
+        self._comp = codec.mav.srcComponent
+
+    def pack(self, *values: Any) -> bytes:
+        """One packet with the codec's next sequence number."""
+        payload = self._pack(*values).rstrip(b"\0") or b"\0"
+        mav = self._mav
+        seq = mav.seq
+        mav.seq = (seq + 1) & 255
+        header = _V2_HEADER.pack(
+            253, len(payload), 0, 0, seq, self._sys, self._comp, self._id_lo, self._id_hi
+        )
+        body = header + payload
+        crc = crc16(body[1:] + self._crc_extra)
+        return body + bytes((crc & 0xFF, crc >> 8))
+
+
+def decode_hil_actuator_controls(
+    codec: MavCodec, data: bytes
+) -> tuple[int, int, int, tuple[float, ...], int, int] | None:
+    """Fast path for a datagram holding exactly one unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS.
+
+    Returns ``(src_system, src_component, time_usec, controls[16], mode, flags)`` and counts
+    the packet in ``codec.stats``; returns None (counting nothing) for anything else, including
+    a bad CRC, signed packets or a signing codec: the caller then uses `MavCodec.decode`, which
+    counts and explains it.
+    """
+    n = len(data)
+    if n < 13 or data[0] != 253 or data[2] != 0 or data[7] != _HAC_ID or data[8] or data[9]:
+        return None
+    plen = data[1]
+    if n != 12 + plen or plen > _HAC_LEN or codec.mav.signing.secret_key is not None:
+        return None
+    end = 10 + plen
+    if crc16(data[1:end] + _HAC_CRC_EXTRA) != data[end] | (data[end + 1] << 8):
+        return None
+    payload = data[10:end]
+    if plen < _HAC_LEN:
+        payload = payload + bytes(_HAC_LEN - plen)
+    f = _HIL_ACTUATOR_CONTROLS.unpacker.unpack(payload)
+    codec.stats.packets_ok += 1
+    return data[5], data[6], f[0], f[2:18], f[18], f[1]
 
 
 class UdpLink:

@@ -191,7 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     tlog = None
     if args.tlog is not None:
         try:
-            from protocol.tlog import TlogWriter  # type: ignore[import-not-found,unused-ignore]
+            from protocol.tlog import TlogWriter
         except ImportError:
             return _fail("--tlog: protocol/tlog.py (TlogWriter) is not available")
         try:

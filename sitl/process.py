@@ -30,8 +30,10 @@ from typing import Any, NamedTuple, Protocol
 from protocol.mavlink import (
     Address,
     Endpoint,
+    FastPacker,
     MavCodec,
     UdpLink,
+    decode_hil_actuator_controls,
     mavlink,
 )
 from sitl import dynamics
@@ -451,12 +453,9 @@ class TelemetryEncoder:
     def __init__(self, codec: MavCodec) -> None:
         self.codec = codec
         self._mav = codec.mav
-        self._aq = mavlink.MAVLink_attitude_quaternion_message(
-            0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0]
-        )
-        self._hs = mavlink.MAVLink_hil_state_quaternion_message(
-            0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
-        )
+        # Byte-identical to pymavlink's msg.pack (tested), about 4x cheaper.
+        self._aq = FastPacker(codec, mavlink.MAVLink_attitude_quaternion_message).pack
+        self._hs = FastPacker(codec, mavlink.MAVLink_hil_state_quaternion_message).pack
         self._hb = mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
             mavlink.MAV_AUTOPILOT_INVALID,
@@ -477,35 +476,40 @@ class TelemetryEncoder:
         return buf
 
     def attitude(self, tel: Telemetry) -> bytes:
-        m = self._aq
-        m.time_boot_ms = (tel.time_us // 1000) & 0xFFFFFFFF
-        m.q1, m.q2, m.q3, m.q4 = tel.q
-        m.rollspeed, m.pitchspeed, m.yawspeed = tel.rates
-        return self._pack(m)
+        """ATTITUDE_QUATERNION: measured q and body rates, ``time_boot_ms`` = t_k."""
+        q = tel.q
+        r = tel.rates
+        return self._aq(
+            (tel.time_us // 1000) & 0xFFFFFFFF,
+            q[0], q[1], q[2], q[3], r[0], r[1], r[2], 0.0, 0.0, 0.0, 0.0,
+        )
 
     def truth(self, tr: Truth, time_us: int) -> bytes:
-        m = self._hs
-        m.time_usec = time_us
-        m.attitude_quaternion = list(tr.q)
-        m.rollspeed, m.pitchspeed, m.yawspeed = tr.w_body
+        """HIL_STATE_QUATERNION: true attitude, rates, position (lat/lon/alt about HOME_*),
+        NED velocity (cm/s), airspeed (cm/s) and specific force (mG, body FRD)."""
+        q = tr.q
+        w = tr.w_body
         n, e, d = tr.position
-        m.lat = _clamp_int(HOME_LAT_DEG * 1e7 + n * self._lat_per_m, -900_000_000, 900_000_000)
-        m.lon = _clamp_int(HOME_LON_DEG * 1e7 + e * self._lon_per_m, -1_800_000_000,
-                           1_800_000_000)
-        m.alt = _clamp_int((HOME_ALT_M - d) * 1000.0, -(2**31), 2**31 - 1)
         vn, ve, vd = tr.velocity
-        m.vx = _clamp_int(vn * 100.0, -32768, 32767)
-        m.vy = _clamp_int(ve * 100.0, -32768, 32767)
-        m.vz = _clamp_int(vd * 100.0, -32768, 32767)
         air = _clamp_int(tr.airspeed * 100.0, 0, 65535)
-        m.ind_airspeed = air
-        m.true_airspeed = air
         g_to_mg = 1000.0 / GRAVITY
         fx, fy, fz = tr.specific_force_body
-        m.xacc = _clamp_int(fx * g_to_mg, -32768, 32767)
-        m.yacc = _clamp_int(fy * g_to_mg, -32768, 32767)
-        m.zacc = _clamp_int(fz * g_to_mg, -32768, 32767)
-        return self._pack(m)
+        return self._hs(
+            time_us,
+            q[0], q[1], q[2], q[3], w[0], w[1], w[2],
+            _clamp_int(HOME_LAT_DEG * 1e7 + n * self._lat_per_m, -900_000_000, 900_000_000),
+            _clamp_int(HOME_LON_DEG * 1e7 + e * self._lon_per_m, -1_800_000_000,
+                       1_800_000_000),
+            _clamp_int((HOME_ALT_M - d) * 1000.0, -(2**31), 2**31 - 1),
+            _clamp_int(vn * 100.0, -32768, 32767),
+            _clamp_int(ve * 100.0, -32768, 32767),
+            _clamp_int(vd * 100.0, -32768, 32767),
+            air,
+            air,
+            _clamp_int(fx * g_to_mg, -32768, 32767),
+            _clamp_int(fy * g_to_mg, -32768, 32767),
+            _clamp_int(fz * g_to_mg, -32768, 32767),
+        )
 
     def heartbeat(self) -> bytes:
         return self._pack(self._hb)
@@ -664,10 +668,22 @@ class SimulatorProcess:
     def _handle_datagram(self, data: bytes, addr: Address) -> int:
         """Decode one datagram; returns the best `on_actuator` result seen, or -1."""
         self.stats.datagrams_in += 1
+        fsys, fcomp = self.fc_identity
+        fast = decode_hil_actuator_controls(self.codec, data)
+        if fast is not None:  # the hot path: one actuator message per datagram
+            if fast[0] != fsys or fast[1] != fcomp:
+                self.stats.foreign += 1
+                return -1
+            self.peer = addr
+            if not self.started:
+                self.started = True
+                log.info("heard from the flight controller at %s:%d", addr[0], addr[1])
+            if self.tlog is not None:
+                self.tlog.write(data)
+            return self.core.on_actuator(fast[2], fast[3], fast[4])
         msgs = self.codec.decode(data)
         if not msgs:
             return -1
-        fsys, fcomp = self.fc_identity
         result = -1
         core = self.core
         for m in msgs:
@@ -679,12 +695,12 @@ class SimulatorProcess:
             if not self.started:
                 self.started = True
                 log.info("heard from the flight controller at %s:%d", addr[0], addr[1])
+            if self.tlog is not None:
+                self.tlog.write(m.get_msgbuf())
             if m.id == MSG_ID_HIL_ACTUATOR_CONTROLS:
                 r = core.on_actuator(m.time_usec, m.controls, m.mode)
                 if result != CURRENT:
                     result = r
-        if self.tlog is not None and self.peer == addr:
-            self.tlog.write(data)
         return result
 
     def _drain_wake(self) -> None:
