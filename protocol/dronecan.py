@@ -390,6 +390,20 @@ class EscStatus:
         _check_uint("power_rating_pct", self.power_rating_pct, 7)
         _check_uint("esc_index", self.esc_index, 5)
 
+    @classmethod
+    def saturated(cls, *, rpm: float, voltage: float = 0.0, current: float = 0.0,
+                  temperature: float = 0.0, power_rating_pct: float = 0.0, esc_index: int = 0,
+                  error_count: int = 0) -> EscStatus:
+        """From simulated (float) values: ``rpm`` and ``power_rating_pct`` rounded, and every
+        integer clamped to its wire range (DSDL's saturated cast); NaN integers read as 0."""
+        def sat(x: float, lo: int, hi: int) -> int:
+            return 0 if math.isnan(x) else round(min(max(x, lo), hi))
+
+        return cls(error_count=sat(error_count, 0, 2**32 - 1), voltage=voltage, current=current,
+                   temperature=temperature, rpm=sat(rpm, -(2**17), 2**17 - 1),
+                   power_rating_pct=sat(power_rating_pct, 0, 127),
+                   esc_index=sat(esc_index, 0, 31))
+
     def encode(self) -> bytes:
         w = _BitWriter()
         w.uint(self.error_count, 32)

@@ -218,6 +218,14 @@ def test_message_validation() -> None:
     assert dc.RawCommand([1, 2]).cmd == (1, 2)  # type: ignore[arg-type]  # lists are frozen
 
 
+def test_esc_status_saturated_constructor() -> None:
+    s = dc.EscStatus.saturated(rpm=math.inf, power_rating_pct=140.4, esc_index=3, voltage=15.2)
+    assert (s.rpm, s.power_rating_pct, s.esc_index) == (2**17 - 1, 127, 3)
+    s = dc.EscStatus.saturated(rpm=-1234.6, power_rating_pct=math.nan, error_count=-1)
+    assert (s.rpm, s.power_rating_pct, s.error_count) == (-1235, 0, 0)
+    assert dc.EscStatus.decode(s.encode()) == s
+
+
 def test_float16_saturates_like_dsdl() -> None:
     s = dc.EscStatus.decode(dc.EscStatus(0, 1e6, -math.inf, math.nan, 0, 0, 0).encode())
     assert s.voltage == 65504.0 and s.current == -65504.0 and math.isnan(s.temperature)
