@@ -240,7 +240,18 @@ class FlightController:
             self._gcs_broadcast(tgt)
         for s in self.gcs.streams(t_sim, t_wall):
             self._gcs_broadcast(s)
+        if self.can is not None:
+            self._service_can(t_sim, t_wall)
         self._flush_events()
+
+    def _service_can(self, t_sim: float, t_wall: float) -> None:
+        """Read ESC status from the bus; tell the ground station about ESC health changes."""
+        for severity, text in self.can.service(t_sim, t_wall):
+            log.warning("%s", text)
+            self._gcs_broadcast(self.gcs.statustext(severity, text))
+        esc = self.can.esc_status_message(t_sim)
+        if esc is not None:
+            self._gcs_broadcast(esc)
 
     def _play(self, t_sim: float, t_wall: float) -> None:
         assert self.player is not None
@@ -311,6 +322,8 @@ class FlightController:
             if not events or not self.core.last_telemetry_wall or self.core.telemetry_lost:
                 # idle: wall-clock streams and failsafes still run without the simulator
                 self.core.check_failsafes(t_wall)
+                if self.can is not None:
+                    self._service_can(self.t_sim, t_wall)
                 for s in self.gcs.streams(self.t_sim, t_wall):
                     if (
                         s.get_msgId()
