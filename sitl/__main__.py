@@ -182,10 +182,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(str(exc))
     environment = None
     if args.scenario is not None:
-        from sitl.process import ScenarioError, load_environment
+        from sitl.disturbance import ScenarioError
+        from sitl.process import load_environment
 
         try:
-            environment = load_environment(args.scenario, vehicle, config, seed=args.seed)
+            environment = load_environment(args.scenario, seed=args.seed)
         except ScenarioError as exc:
             return _fail(f"--scenario: {exc}")
     tlog = None

@@ -37,6 +37,7 @@ from protocol.mavlink import (
     mavlink,
 )
 from sitl import dynamics
+from sitl.disturbance import Disturbances, load_scenario
 from sitl.dynamics import State
 from sitl.vehicle import GRAVITY, Vehicle
 
@@ -893,20 +894,35 @@ class SimulatorProcess:
 # Scenarios (sitl/disturbance.py)
 
 
-class ScenarioError(ValueError):
-    """A disturbance scenario file could not be loaded (the message names file and field)."""
+class DisturbanceEnvironment:
+    """`Environment` over `sitl.disturbance.Disturbances` (a scenario bound to its generator).
+
+    ``wind_now`` is the wind of the last physics step (m/s NED), for the airspeed in the truth.
+    """
+
+    def __init__(self, disturbances: Disturbances) -> None:
+        self.disturbances = disturbances
+        self.wind_now: Vec3 = ZERO3
+        self._sample = disturbances.sample
+        self._measure = disturbances.measure
+
+    def wrench(self, t: float, state: State) -> tuple[Vec3, Vec3, Vec3]:
+        d = self._sample(t)
+        self.wind_now = d.wind_world
+        return d.force_world, d.torque_body, d.wind_world
+
+    def sense(self, t: float, state: State) -> tuple[Quat, Vec3]:
+        return self._measure(state)
 
 
-def load_environment(
-    path: str, vehicle: Vehicle, config: SimConfig, *, seed: int = 0
-) -> Environment:
-    """Load a disturbance scenario TOML as an `Environment` seeded with ``seed``.
+def load_environment(path: str, *, seed: int = 0) -> DisturbanceEnvironment | None:
+    """Load a disturbance scenario TOML (its ``[disturbance]`` table, see sitl/disturbance.py)
+    bound to ``numpy.random.default_rng(seed)``; None if it disturbs nothing (fast path).
 
     Raises:
-        ScenarioError: unreadable or invalid file, or no disturbance module.
+        ScenarioError: unreadable or invalid file (the message names file and field).
     """
-    try:
-        from sitl import disturbance  # noqa: F401
-    except ImportError:
-        raise ScenarioError("scenarios need sitl/disturbance.py, which is not available") from None
-    raise ScenarioError("scenario support is not wired up yet")
+    scenario = load_scenario(path)
+    if scenario.is_quiet:
+        return None
+    return DisturbanceEnvironment(Disturbances.seeded(scenario, seed))

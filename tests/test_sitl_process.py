@@ -30,6 +30,7 @@ from sitl.process import (
     SimConfig,
     SimulatorCore,
     TelemetryEncoder,
+    load_environment,
 )
 from sitl.vehicle import GRAVITY, default_vehicle, hover_command
 
@@ -210,6 +211,59 @@ def test_config_errors_name_the_flag() -> None:
         SimConfig(truth_divider=0)
     with pytest.raises(ConfigError, match="--altitude"):
         SimConfig(altitude_m=-1.0)
+
+
+def _write(tmp_path: Path, text: str) -> str:
+    p = tmp_path / "scenario.toml"
+    p.write_text(text)
+    return str(p)
+
+
+def test_core_scenario_torque_step_gives_j_alpha(tmp_path: Path) -> None:
+    tau = 0.02  # N*m about body x, from t = 0.1 s
+    env = load_environment(_write(tmp_path, f"""
+[disturbance]
+torque_step_body = [{tau}, 0.0, 0.0]
+torque_step_time = 0.1
+"""))
+    assert env is not None
+    core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, stand=True), env,
+                         initial=hover_state(0.0, stand=True))
+    for _ in range(50):  # 0.1 s: nothing yet
+        core.on_actuator(core.time_us, controls([HOVER] * 4), 128)
+        core.advance_period()
+    assert core.state.w_body == (0.0, 0.0, 0.0)
+    for _ in range(25):  # 50 ms of the step
+        core.on_actuator(core.time_us, controls([HOVER] * 4), 128)
+        core.advance_period()
+    p = core.state.w_body[0]
+    jxx = VEHICLE.inertia[0][0]
+    assert p == pytest.approx(tau / jxx * 0.05, rel=0.02)  # small drag_angular aside
+
+
+def test_core_sensor_noise_is_reproducible_by_seed_and_truth_stays_clean(tmp_path: Path) -> None:
+    path = _write(tmp_path, "[disturbance]\ngyro_noise_std = 0.01\nattitude_noise_std = 0.002\n")
+
+    def run(seed: int) -> list[tuple[float, ...]]:
+        core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, truth_divider=1),
+                             load_environment(path, seed=seed))
+        out: list[tuple[float, ...]] = []
+        for _ in range(20):
+            tel = core.telemetry()
+            assert tel.truth is not None and tel.truth.w_body == (0.0, 0.0, 0.0)
+            out.append((*tel.q, *tel.rates))
+            core.on_actuator(core.time_us, IDLE4, 0)
+            core.advance_period()
+        return out
+
+    a, b, c = run(1), run(1), run(2)
+    assert a == b and a != c
+    rates = [r[4:] for r in a]
+    assert max(abs(x) for r in rates for x in r) > 0.0
+
+
+def test_quiet_scenario_is_the_fast_path(tmp_path: Path) -> None:
+    assert load_environment(_write(tmp_path, "[disturbance]\n")) is None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -554,6 +608,26 @@ def test_process_realtime_runs_its_own_clock(sim_factory: Callable[..., Sim]) ->
     assert rc == 0
 
 
+def test_process_writes_a_tlog_of_both_directions(
+    sim_factory: Callable[..., Sim], tmp_path: Path
+) -> None:
+    from pymavlink import mavutil
+
+    path = tmp_path / "sim.tlog"
+    sim = sim_factory("--lockstep", "--tlog", str(path))
+    sim.heartbeat()
+    sim.fly(30, lambda _t: [0.0] * 4, mode=0)
+    rc, _ = sim.stop()
+    assert rc == 0
+    conn = mavutil.mavlink_connection(str(path))
+    seen: dict[str, int] = {}
+    while (m := conn.recv_match()) is not None:
+        seen[m.get_type()] = seen.get(m.get_type(), 0) + 1
+    assert seen.get("HIL_ACTUATOR_CONTROLS") == 30
+    assert seen.get("ATTITUDE_QUATERNION", 0) >= 30
+    assert seen.get("HEARTBEAT", 0) >= 2  # ours and the FC's
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [
@@ -572,6 +646,14 @@ def test_process_bad_flags_exit_nonzero_with_one_clear_line(args: list[str], nee
     assert "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+def test_process_bad_scenario_field_is_named(tmp_path: Path) -> None:
+    bad = _write(tmp_path, "[disturbance]\ngyro_noise_std = -1.0\n")
+    r = subprocess.run([PYTHON, "-m", "sitl", "--scenario", bad], cwd=ROOT, capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "gyro_noise_std" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_process_help_documents_every_flag_with_units() -> None:
