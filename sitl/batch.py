@@ -190,12 +190,23 @@ def _matvec(M: F64, nz: list[list[bool]], x0: F64, x1: F64, x2: F64) -> tuple[F6
     xs = (x0, x1, x2)
     out = []
     for i in range(3):
-        acc = M[i, i] * xs[i]
-        for j in range(3):
-            if j != i and nz[i][j]:
-                acc += M[i, j] * xs[j]
+        acc = M[i, 0] * x0 if nz[i][0] else None
+        for j in (1, 2):
+            if nz[i][j]:
+                if acc is None:
+                    acc = M[i, j] * xs[j]
+                else:
+                    acc += M[i, j] * xs[j]
+        assert acc is not None  # the diagonal of a positive-definite tensor is non-zero
         out.append(acc)
     return out[0], out[1], out[2]
+
+
+def _axpy(a: float, x: F64, y: F64) -> F64:
+    """``y + a * x`` with one temporary."""
+    t = x * a
+    t += y
+    return t
 
 
 def step_batch(
@@ -258,23 +269,23 @@ def step_batch(
     F = _rows(external_force_world, n, 3)
     TQ = _rows(external_torque_body, n, 3)
     WD = _rows(wind_world, n, 3)
-    ax, ay, az = params.ax, params.ay, params.az
 
-    def wrench(om: F64) -> tuple[F64, F64, F64, F64]:
-        s = om * om
-        T = params.kf_m * (s[0] + s[1] + s[2] + s[3])
-        tx = ax[0] * s[0] + ax[1] * s[1] + ax[2] * s[2] + ax[3] * s[3]
-        ty = ay[0] * s[0] + ay[1] * s[1] + ay[2] * s[2] + ay[3] * s[3]
-        tz = az[0] * s[0] + az[1] * s[1] + az[2] * s[2] + az[3] * s[3]
-        if TQ is not None:
-            tx += TQ[0]
-            ty += TQ[1]
-            tz += TQ[2]
-        return T, tx, ty, tz
-
-    Ta, txa, tya, tza = wrench(o)
-    Tb, txb, tyb, tzb = wrench(om_mid)
-    Tc, txc, tyc, tzc = wrench(om_end)
+    # Rotor wrench at the three stage times at once: S is (3 stages, 4 rotors, N).
+    S = np.stack((o, om_mid, om_end))
+    S *= S
+    thrust = S.sum(axis=1)
+    thrust *= params.kf_m
+    tqx = (params.ax * S).sum(axis=1)
+    tqy = (params.ay * S).sum(axis=1)
+    tqz = (params.az * S).sum(axis=1)
+    if TQ is not None:
+        tqx += TQ[0]
+        tqy += TQ[1]
+        tqz += TQ[2]
+    Ta, Tb, Tc = thrust
+    txa, txb, txc = tqx
+    tya, tyb, tyc = tqy
+    tza, tzb, tzc = tqz
 
     J, Jnz, I, Inz, ca = params.J, params._jnz, params.I, params._inz, params.ca
     damp = bool(np.any(ca != 0.0))
@@ -283,33 +294,58 @@ def step_batch(
         qw: F64, qx: F64, qy: F64, qz: F64, wx: F64, wy: F64, wz: F64, tx: F64, ty: F64, tz: F64
     ) -> tuple[F64, F64, F64, F64, F64, F64, F64]:
         hx, hy, hz = _matvec(J, Jnz, wx, wy, wz)
-        mx = tx - (wy * hz - wz * hy)
-        my = ty - (wz * hx - wx * hz)
-        mz = tz - (wx * hy - wy * hx)
+        # m = tau - w x (J w) - c w, built in place on fresh temporaries
+        mx = wz * hy
+        mx -= wy * hz
+        mx += tx
+        my = wx * hz
+        my -= wz * hx
+        my += ty
+        mz = wy * hx
+        mz -= wx * hy
+        mz += tz
         if damp:
             mx -= ca * wx
             my -= ca * wy
             mz -= ca * wz
         dwx, dwy, dwz = _matvec(I, Inz, mx, my, mz)
-        dqw = -0.5 * (qx * wx + qy * wy + qz * wz)
-        dqx = 0.5 * (qw * wx + qy * wz - qz * wy)
-        dqy = 0.5 * (qw * wy - qx * wz + qz * wx)
-        dqz = 0.5 * (qw * wz + qx * wy - qy * wx)
+        # q_dot = 0.5 q (0, w), with the 0.5 folded into half rates
+        hwx = 0.5 * wx
+        hwy = 0.5 * wy
+        hwz = 0.5 * wz
+        dqw = qx * hwx
+        dqw += qy * hwy
+        dqw += qz * hwz
+        np.negative(dqw, out=dqw)
+        dqx = qw * hwx
+        dqx += qy * hwz
+        dqx -= qz * hwy
+        dqy = qw * hwy
+        dqy -= qx * hwz
+        dqy += qz * hwx
+        dqz = qw * hwz
+        dqz += qx * hwy
+        dqz -= qy * hwx
         return dqw, dqx, dqy, dqz, dwx, dwy, dwz
 
     qw, qx, qy, qz = y[6], y[7], y[8], y[9]
     wx, wy, wz = y[10], y[11], y[12]
     k1 = rot(qw, qx, qy, qz, wx, wy, wz, txa, tya, tza)
-    b2 = (qw + h2 * k1[0], qx + h2 * k1[1], qy + h2 * k1[2], qz + h2 * k1[3])
-    k2 = rot(*b2, wx + h2 * k1[4], wy + h2 * k1[5], wz + h2 * k1[6], txb, tyb, tzb)
-    b3 = (qw + h2 * k2[0], qx + h2 * k2[1], qy + h2 * k2[2], qz + h2 * k2[3])
-    k3 = rot(*b3, wx + h2 * k2[4], wy + h2 * k2[5], wz + h2 * k2[6], txb, tyb, tzb)
-    b4 = (qw + h * k3[0], qx + h * k3[1], qy + h * k3[2], qz + h * k3[3])
-    k4 = rot(*b4, wx + h * k3[4], wy + h * k3[5], wz + h * k3[6], txc, tyc, tzc)
+    b2 = (_axpy(h2, k1[0], qw), _axpy(h2, k1[1], qx), _axpy(h2, k1[2], qy), _axpy(h2, k1[3], qz))
+    k2 = rot(*b2, _axpy(h2, k1[4], wx), _axpy(h2, k1[5], wy), _axpy(h2, k1[6], wz), txb, tyb, tzb)
+    b3 = (_axpy(h2, k2[0], qw), _axpy(h2, k2[1], qx), _axpy(h2, k2[2], qy), _axpy(h2, k2[3], qz))
+    k3 = rot(*b3, _axpy(h2, k2[4], wx), _axpy(h2, k2[5], wy), _axpy(h2, k2[6], wz), txb, tyb, tzb)
+    b4 = (_axpy(h, k3[0], qw), _axpy(h, k3[1], qx), _axpy(h, k3[2], qy), _axpy(h, k3[3], qz))
+    k4 = rot(*b4, _axpy(h, k3[4], wx), _axpy(h, k3[5], wy), _axpy(h, k3[6], wz), txc, tyc, tzc)
 
     out = np.empty_like(y)
     for r, base in enumerate((qw, qx, qy, qz, wx, wy, wz)):
-        out[6 + r] = base + h6 * (k1[r] + 2.0 * (k2[r] + k3[r]) + k4[r])
+        acc_r = k2[r] + k3[r]
+        acc_r *= 2.0
+        acc_r += k1[r]
+        acc_r += k4[r]
+        acc_r *= h6
+        np.add(base, acc_r, out=out[6 + r])
     qn = out[_Q]
     qn *= 1.0 / np.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
     out[_R] = om_end
@@ -329,9 +365,19 @@ def step_batch(
     def acc(
         T: F64, bw: F64, bx: F64, by: F64, bz: F64, vx: F64, vy: F64, vz: F64
     ) -> tuple[F64, F64, F64]:
-        a_x = -T * 2.0 * (bx * bz + bw * by)
-        a_y = -T * 2.0 * (by * bz - bw * bx)
-        a_z = -T * (bw * bw - bx * bx - by * by + bz * bz)
+        nT2 = -2.0 * T
+        a_x = bx * bz
+        a_x += bw * by
+        a_x *= nT2
+        a_y = by * bz
+        a_y -= bw * bx
+        a_y *= nT2
+        a_z = bw * bw
+        a_z -= bx * bx
+        a_z -= by * by
+        a_z += bz * bz
+        a_z *= T
+        np.negative(a_z, out=a_z)
         if drag:
             if WD is not None:
                 a_x -= cl * (vx - WD[0])
@@ -348,16 +394,26 @@ def step_batch(
         return a_x, a_y, a_z
 
     a1 = acc(Ta, qw, qx, qy, qz, ux, uy, uz)
-    v2 = (ux + h2 * a1[0], uy + h2 * a1[1], uz + h2 * a1[2])
+    v2 = (_axpy(h2, a1[0], ux), _axpy(h2, a1[1], uy), _axpy(h2, a1[2], uz))
     a2 = acc(Tb, *b2, *v2)
-    v3 = (ux + h2 * a2[0], uy + h2 * a2[1], uz + h2 * a2[2])
+    v3 = (_axpy(h2, a2[0], ux), _axpy(h2, a2[1], uy), _axpy(h2, a2[2], uz))
     a3 = acc(Tb, *b3, *v3)
-    v4 = (ux + h * a3[0], uy + h * a3[1], uz + h * a3[2])
+    v4 = (_axpy(h, a3[0], ux), _axpy(h, a3[1], uy), _axpy(h, a3[2], uz))
     a4 = acc(Tc, *b4, *v4)
     vel0 = (ux, uy, uz)
     for r in range(3):
-        out[r] = y[r] + h6 * (vel0[r] + 2.0 * (v2[r] + v3[r]) + v4[r])
-        out[3 + r] = vel0[r] + h6 * (a1[r] + 2.0 * (a2[r] + a3[r]) + a4[r])
+        acc_r = v2[r] + v3[r]
+        acc_r *= 2.0
+        acc_r += vel0[r]
+        acc_r += v4[r]
+        acc_r *= h6
+        np.add(y[r], acc_r, out=out[r])
+        acc_r = a2[r] + a3[r]
+        acc_r *= 2.0
+        acc_r += a1[r]
+        acc_r += a4[r]
+        acc_r *= h6
+        np.add(vel0[r], acc_r, out=out[3 + r])
 
     # ---- stand and ground ----
     on_ground = np.zeros(n, dtype=bool)
