@@ -271,9 +271,9 @@ class AttitudeParams:
     # law: limits and gains
     rate_max_dps: float = 220.0
     accel_margin: float = 0.8
-    lag_comp: float = 0.7
+    lag_comp: float = 0.5
     angle_gain: float = 20.0
-    rate_gain: float = 80.0
+    rate_gain: float = 100.0
     rate_int_gain: float = 300.0
     int_limit: float = 0.5
     int_zone_deg: float = 15.0
