@@ -598,6 +598,32 @@ def test_process_duration_exits_zero_by_itself(sim_factory: Callable[..., Sim]) 
     assert rc == 0 and "duration reached" in err
 
 
+def test_process_udpout_announces_until_the_fc_answers() -> None:
+    fc = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    fc.bind(("127.0.0.1", 0))
+    fc.settimeout(5.0)
+    port = fc.getsockname()[1]
+    proc = subprocess.Popen([PYTHON, "-m", "sitl", "--lockstep", "--quiet",
+                             "--link", f"udpout:127.0.0.1:{port}"], cwd=ROOT,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        codec = MavCodec(1, 1)
+        data, addr = fc.recvfrom(65535)
+        (hb,) = codec.decode(data)
+        assert hb.get_type() == "HEARTBEAT" and hb.get_srcComponent() == 51
+        fc.sendto(codec.encode(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)), addr)
+        while True:
+            msgs = codec.decode(fc.recvfrom(65535)[0])
+            if msgs and msgs[0].get_type() == "ATTITUDE_QUATERNION":
+                assert msgs[0].time_boot_ms == 0
+                break
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=10)
+        fc.close()
+    assert proc.returncode == 0, err
+
+
 def test_process_realtime_runs_its_own_clock(sim_factory: Callable[..., Sim]) -> None:
     sim = sim_factory("--speed", "4")
     sim.heartbeat()

@@ -51,11 +51,8 @@ def physics_cost_us(steps_per_period: int, periods: int, stand: bool) -> float:
     return (time.process_time() - t) / periods * 1e6
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--periods", type=int, default=5000)
-    ap.add_argument("--stand", action="store_true")
-    args = ap.parse_args()
+def run_once(args: argparse.Namespace) -> tuple[float, float]:
+    """One run: (wall us per period round trip, simulator CPU us per period)."""
     port = free_port()
     launcher = os.environ.get("SITL_BENCH_CMD", "-m sitl").split()  # e.g. a profiler script
     cmd = [sys.executable, *launcher, "--lockstep", "--quiet", "--altitude", "10",
@@ -104,8 +101,21 @@ def main() -> int:
     finally:
         proc.terminate()
         proc.wait(5)
-    phys = physics_cost_us(2, args.periods, args.stand)
-    print(f"periods {args.periods}, cores {os.cpu_count()}")
+    return wall, cpu
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--periods", type=int, default=5000)
+    ap.add_argument("--repeat", type=int, default=3, help="runs; the best is reported")
+    ap.add_argument("--stand", action="store_true")
+    args = ap.parse_args()
+    runs = [run_once(args) for _ in range(args.repeat)]
+    wall = min(r[0] for r in runs)
+    cpu = min(r[1] for r in runs)
+    phys = min(physics_cost_us(2, args.periods, args.stand) for _ in range(args.repeat))
+    print(f"periods {args.periods} x {args.repeat} runs (best), cores {os.cpu_count()}, "
+          f"load {os.getloadavg()[0]:.2f}")
     print(f"wall per period (round trip, both sides): {wall:7.1f} us  "
           f"({2000.0 / wall:.1f}x real time at 500 Hz)")
     print(f"simulator CPU per period:                 {cpu:7.1f} us")
