@@ -20,7 +20,10 @@ when no thrust level can hold them). The remaining trade is set by two bits:
 
 ``MIX_SAT_MODE = 0`` is PX4's default: keep roll/pitch, give up yaw first, only reduce thrust.
 Every reduction is exact along its own axis: scaling roll/pitch keeps their ratio, shifting
-thrust uses the zero-torque thrust direction, so what is kept is delivered undistorted.
+thrust uses the zero-torque thrust direction, so what is kept is delivered undistorted. Each
+stage is decided with the lower-priority demands absent, and later stages fit into what is
+left without changing earlier decisions (as PX4 does); nothing is given up when the request
+is feasible.
 """
 
 from __future__ import annotations

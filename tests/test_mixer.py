@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -97,11 +98,28 @@ def test_saturation_priorities_hold_past_every_limit(thrust, tx, ty, tz, mode):
         # only ever reduced, except when the request is below the idle floor
         idle_floor = (p.omega_idle / p.omega_max) ** 2
         assert out.thrust <= max(req, idle_floor) + 1e-9
-    # giving anything up is saturation, and saturation means some rotor sits on a limit
+    # giving anything up is saturation, and happens only when the request is infeasible
     gave_up = out.yaw_reduced or out.thrust_reduced or out.roll_pitch_reduced or out.thrust_raised
     assert out.saturated == gave_up
-    if out.saturated:
-        assert min(out.motors) < 1e-9 or max(out.motors) > 1 - 1e-9
+    assert out.saturated == (not feasible(p, req, (tx, ty, tz)))
+    if out.yaw_reduced and not mode & 2:
+        # yaw given up first: it is the most that fits at the thrust and roll/pitch kept
+        more = az + 1e-3 * math.copysign(1.0, tz)
+        assert not feasible(p, out.thrust, (ax, ay, more))
+
+
+def feasible(p: AttitudeParams, thrust: float, torque) -> bool:
+    """Independent check: do the exact rotor thrusts for (thrust, torque) lie in range?"""
+    spin = (1, 1, -1, -1)
+    m = np.array([
+        [1.0] * 4,
+        [-y for _, y in p.rotor_positions],
+        [x for x, _ in p.rotor_positions],
+        [s * p.k_m for s in spin],
+    ])
+    t = np.linalg.solve(m, np.array([thrust * 4 * p.k_f * p.omega_max**2, *torque]))
+    lo, hi = p.k_f * p.omega_idle**2, p.k_f * p.omega_max**2
+    return bool(np.all(t >= lo - 1e-9) and np.all(t <= hi + 1e-9))
 
 
 def test_pure_thrust_limits():
