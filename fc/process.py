@@ -198,6 +198,9 @@ class FlightController:
 
     def _on_attitude(self, msg: Any, t_wall: float) -> None:
         t_ms = msg.time_boot_ms
+        if self.core.telemetry_lost:
+            # a (re)started simulator: its clock starts again, forget the old period
+            self.last_answer = None
         last = self.last_answer
         if last is not None and last[0] == t_ms:
             # the simulator repeated telemetry we answered: resend, do not step the law again
