@@ -141,7 +141,7 @@ class TlogWriter:
         self._file: BinaryIO | None = None
         self._buf = bytearray()
         self._pending = 0
-        self._last_flush_us = 0
+        self._last_flush_us = -1
         self._records_written = 0
         self._bytes_written = 0
 
@@ -171,7 +171,7 @@ class TlogWriter:
         self._path.parent.mkdir(parents=True, exist_ok=True)
         # Unbuffered: the bytearray is the buffer, so each flush is a single write() call.
         self._file = open(self._path, "ab" if self._append else "wb", buffering=0)
-        self._last_flush_us = time.time_ns() // 1000
+        self._last_flush_us = -1  # the first record's stamp starts the flush interval
         return self
 
     def write(self, packet: bytes | bytearray | memoryview, t_us: int | None = None) -> None:
@@ -187,6 +187,8 @@ class TlogWriter:
         self._records_written += 1
         self._bytes_written += 8 + len(packet)
         self._pending += 1
+        if self._last_flush_us < 0:
+            self._last_flush_us = t_us
         if (
             self._pending >= self._flush_records
             or len(buf) >= self._flush_bytes
@@ -197,7 +199,7 @@ class TlogWriter:
     def flush(self) -> None:
         """Write the buffered records to the file (no fsync)."""
         if self._file is not None:
-            self._flush(time.time_ns() // 1000)
+            self._flush(-1)
 
     def _flush(self, t_us: int) -> None:
         assert self._file is not None
@@ -266,8 +268,7 @@ class MessageArrays:
     @property
     def t_s(self) -> NDArray[np.float64]:
         """The tlog stamps in seconds since the Unix epoch (float64)."""
-        result: NDArray[np.float64] = self.timestamp_us * 1e-6
-        return result
+        return np.multiply(self.timestamp_us, 1e-6, dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -665,9 +666,9 @@ def _scan_block(buf: NDArray[np.uint8], lo: int, hi: int, n: int) -> _Candidates
         pos, end, h, ts, chain_ok = pos[keep], end[keep], h[keep], ts[keep], chain_ok[keep]
     v2 = (h & 0xFF) == _MAGIC_V2
     # MAVLink 2: the 24-bit ID is bytes 15..17; MAVLink 1: the ID is byte 13.
-    msgid = np.where(
-        v2, _byte_view(buf, 15, "<u4")[pos] & 0xFFFFFF, (h >> 40) & 0xFF
-    ).astype(np.int64)
+    msgid = np.where(v2, _byte_view(buf, 15, "<u4")[pos] & 0xFFFFFF, (h >> 40) & 0xFF).astype(
+        np.int64
+    )
     return _Candidates(
         pos=pos,
         end=end,
@@ -903,9 +904,7 @@ def _decode_type(
     return out
 
 
-def _resolve_types(
-    message_types: Iterable[str] | str | None, dialect: _Dialect
-) -> set[str] | None:
+def _resolve_types(message_types: Iterable[str] | str | None, dialect: _Dialect) -> set[str] | None:
     if message_types is None:
         return None
     names = {message_types} if isinstance(message_types, str) else set(message_types)

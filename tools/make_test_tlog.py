@@ -75,8 +75,14 @@ def generate_records(
             norm = float(np.sqrt(w * w + x * x + y * y + z * z)) or 1.0
             yawspeed = 0.0 if r[5] < 0.3 else float(r[6] - 0.5)
             msg = plain.attitude_quaternion_encode(
-                t_boot_ms, w / norm, x / norm, y / norm, z / norm,
-                float(r[7] - 0.5), float(r[8] - 0.5), yawspeed,
+                t_boot_ms,
+                w / norm,
+                x / norm,
+                y / norm,
+                z / norm,
+                float(r[7] - 0.5),
+                float(r[8] - 0.5),
+                yawspeed,
             )
         elif slot in (1, 3, 5, 7):
             controls = [float(v) for v in r[9:13]] + [0.0] * 12
@@ -86,8 +92,13 @@ def generate_records(
             kind = int(r[14] * 3)
             if kind == 0:
                 msg = plain.attitude_target_encode(
-                    t_boot_ms, 7, [1.0, float(r[15] - 0.5), 0.0, float(r[16] - 0.5)],
-                    0.0, 0.0, 0.0, float(r[17]),
+                    t_boot_ms,
+                    7,
+                    [1.0, float(r[15] - 0.5), 0.0, float(r[16] - 0.5)],
+                    0.0,
+                    0.0,
+                    0.0,
+                    float(r[17]),
                 )
             elif kind == 1:
                 controls8 = [float(v) for v in r[15:19]] + [0.0] * 4
@@ -95,7 +106,13 @@ def generate_records(
             else:
                 pwm = [1000 + int(v * 1000) for v in r[15:19]]
                 msg = plain.servo_output_raw_encode(
-                    (t_us - t0_us) & 0xFFFFFFFF, 0, *pwm, 0, 0, 0, 0,
+                    (t_us - t0_us) & 0xFFFFFFFF,
+                    0,
+                    *pwm,
+                    0,
+                    0,
+                    0,
+                    0,
                 )
         draw = r[20]
         mav = plain
