@@ -117,6 +117,7 @@ class SlerpAttitudeController:
     def __init__(self, params: AttitudeParams) -> None:
         self.params = params
         self._cap = _Capacity(params)
+        self._cap_rows = (self._cap.ax, self._cap.ay, self._cap.az, self._cap.up, self._cap.dn)
         self._jx, self._jy, self._jz = params.ixx, params.iyy, params.izz
         self._rate_max = math.radians(params.rate_max_dps)
         self._margin = params.accel_margin
@@ -179,8 +180,8 @@ class SlerpAttitudeController:
             raise ValueError(f"attitude quaternion is zero or not finite: {q}")
         qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
         tw, tx, ty, tz = q_target
-        n = math.sqrt(tw * tw + tx * tx + ty * ty + tz * tz)
-        if not 1e-12 < n < _INF:
+        # the target's scale cancels in atan2 and in the axis: only check it
+        if not 1e-24 < tw * tw + tx * tx + ty * ty + tz * tz < _INF:
             raise ValueError(f"target quaternion is zero or not finite: {q_target}")
         if not 0.0 <= dt < _INF:
             raise ValueError(f"dt must be finite and >= 0, got {dt}")
@@ -203,14 +204,14 @@ class SlerpAttitudeController:
             px, py, pz = wx, wy, wz
 
         # difference q_ab = q_B * conj(q_A), shortest path
-        dw = (tw * qw + tx * qx + ty * qy + tz * qz) / n
-        dx = (-tw * qx + tx * qw - ty * qz + tz * qy) / n
-        dy = (-tw * qy + tx * qz + ty * qw - tz * qx) / n
-        dz = (-tw * qz - tx * qy + ty * qx + tz * qw) / n
+        dw = tw * qw + tx * qx + ty * qy + tz * qz
+        dx = -tw * qx + tx * qw - ty * qz + tz * qy
+        dy = -tw * qy + tx * qz + ty * qw - tz * qx
+        dz = -tw * qz - tx * qy + ty * qx + tz * qw
         if dw <= 0.0:
             dw, dx, dy, dz = canonical((dw, dx, dy, dz))
         s = math.sqrt(dx * dx + dy * dy + dz * dz)
-        if s > 1e-15:
+        if s > 1e-15 * (s + abs(dw)):
             phi = 2.0 * math.atan2(s, dw)
             vx, vy, vz = dx / s, dy / s, dz / s
             # v_b = conj(q) v q  (rotate by the inverse)
@@ -220,7 +221,19 @@ class SlerpAttitudeController:
             bx = vx + qw * t_x + (-qy * t_z + qz * t_y)
             by = vy + qw * t_y + (-qz * t_x + qx * t_z)
             bz = vz + qw * t_z + (-qx * t_y + qy * t_x)
-            a_full = self._cap.about(bx, by, bz)
+            # acceleration capacity about v_b (unrolled _Capacity.about)
+            cax, cay, caz, cup, cdn = self._cap_rows
+            a_full = _INF
+            for i in (0, 1, 2, 3):
+                c = cax[i] * bx + cay[i] * by + caz[i] * bz
+                if c > 1e-15:
+                    c = cup[i] / c
+                elif c < -1e-15:
+                    c = -cdn[i] / c
+                else:
+                    continue
+                if c < a_full:
+                    a_full = c
         else:
             phi = 0.0
             vx = vy = vz = bx = by = bz = 0.0

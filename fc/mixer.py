@@ -117,8 +117,8 @@ class Mixer:
         self._s_full = max_total_thrust(params)
         self._w_idle = params.omega_idle
         self._w_span = params.omega_max - params.omega_idle
-        self._lo = tuple(self._t_min / c for c in c0)  # per-rotor bounds in units of S
-        self._hi = tuple(self._t_max / c for c in c0)
+        self._lo: Col4 = tuple(self._t_min / c for c in c0)  # type: ignore[assignment]
+        self._hi: Col4 = tuple(self._t_max / c for c in c0)  # type: ignore[assignment]
         self._s_min0 = max(self._lo)  # pure-thrust range (zero torque)
         self._s_max0 = min(self._hi)
         self._may_rise = bool(params.mixer_sat_mode & 1)
@@ -172,41 +172,66 @@ class Mixer:
 
     # ---------------------------------------------------------------- saturation handling
     def _mix_saturated(self, s_req: float, tx: float, ty: float, tz: float) -> MixerOutput:
-        c0 = self._c0
+        c0, cx, cy, cz = self._c0, self._cx, self._cy, self._cz
         # Work in units of S: rotor i is feasible iff lo_i <= S + base_i + g*d_i <= hi_i.
-        rho = [(self._cx[i] * tx + self._cy[i] * ty) / c0[i] for i in range(4)]
-        zeta = [self._cz[i] * tz / c0[i] for i in range(4)]
+        rho = (
+            (cx[0] * tx + cy[0] * ty) / c0[0],
+            (cx[1] * tx + cy[1] * ty) / c0[1],
+            (cx[2] * tx + cy[2] * ty) / c0[2],
+            (cx[3] * tx + cy[3] * ty) / c0[3],
+        )
+        zeta = (cz[0] * tz / c0[0], cz[1] * tz / c0[1], cz[2] * tz / c0[2], cz[3] * tz / c0[3])
         s_cap = min(max(s_req, self._s_min0), self._s_max0)
-        upper = None if self._may_rise else s_cap
+        upper = _INF if self._may_rise else s_cap
 
-        zero = [0.0, 0.0, 0.0, 0.0]
-        g_rp = self._max_gain_free(zero, rho, upper)
-        base = [g_rp * r for r in rho]
-        s1 = self._closest_s(base, s_cap, upper)
+        g_rp = _max_gain_free(self._lo, self._hi, _ZERO4, rho, upper)
+        base = (g_rp * rho[0], g_rp * rho[1], g_rp * rho[2], g_rp * rho[3])
+        s1 = _closest_s(self._lo, self._hi, base, s_cap, upper)
         if self._thrust_before_yaw:
-            g_y = self._max_gain_free(base, zeta, upper)
-            base = [b + g_y * z for b, z in zip(base, zeta, strict=True)]
-            s = self._closest_s(base, s_cap, upper)
+            g_y = _max_gain_free(self._lo, self._hi, base, zeta, upper)
+            base = _axpy(base, g_y, zeta)
+            s = _closest_s(self._lo, self._hi, base, s_cap, upper)
         else:
-            g_y = self._max_gain_fixed(base, zeta, s1)
-            base = [b + g_y * z for b, z in zip(base, zeta, strict=True)]
+            g_y = _max_gain_fixed(self._lo, self._hi, base, zeta, s1)
+            base = _axpy(base, g_y, zeta)
             s = s1
 
         lo, hi, k_f, w0, span = self._t_min, self._t_max, self._k_f, self._w_idle, self._w_span
-        t = [min(max(c0[i] * (s + base[i]), lo), hi) for i in range(4)]
-        motors = tuple(min(max((math.sqrt(ti / k_f) - w0) / span, 0.0), 1.0) for ti in t)
-        rows = self._rows
-        total = sum(t)
-        achieved = tuple(sum(r[i] * t[i] for i in range(4)) for r in rows[1:])
+        # clip round-off at the rotor limits (inline: builtin min/max calls are slow here)
+        t1 = c0[0] * (s + base[0])
+        t1 = lo if t1 < lo else (hi if t1 > hi else t1)
+        t2 = c0[1] * (s + base[1])
+        t2 = lo if t2 < lo else (hi if t2 > hi else t2)
+        t3 = c0[2] * (s + base[2])
+        t3 = lo if t3 < lo else (hi if t3 > hi else t3)
+        t4 = c0[3] * (s + base[3])
+        t4 = lo if t4 < lo else (hi if t4 > hi else t4)
+        sq = math.sqrt
+        u1 = (sq(t1 / k_f) - w0) / span
+        u2 = (sq(t2 / k_f) - w0) / span
+        u3 = (sq(t3 / k_f) - w0) / span
+        u4 = (sq(t4 / k_f) - w0) / span
+        motors = (
+            0.0 if u1 < 0.0 else (1.0 if u1 > 1.0 else u1),
+            0.0 if u2 < 0.0 else (1.0 if u2 > 1.0 else u2),
+            0.0 if u3 < 0.0 else (1.0 if u3 > 1.0 else u3),
+            0.0 if u4 < 0.0 else (1.0 if u4 > 1.0 else u4),
+        )
+        _, rx, ry, rz = self._rows
+        achieved = (
+            rx[0] * t1 + rx[1] * t2 + rx[2] * t3 + rx[3] * t4,
+            ry[0] * t1 + ry[1] * t2 + ry[2] * t3 + ry[3] * t4,
+            rz[0] * t1 + rz[1] * t2 + rz[2] * t3 + rz[3] * t4,
+        )
         eps = self._eps
         thrust_reduced = s < s_req - eps
         thrust_raised = s > s_req + eps
         yaw_reduced = g_y < 1.0 - 1e-12 and tz != 0.0
         rp_reduced = g_rp < 1.0 - 1e-12 and (tx != 0.0 or ty != 0.0)
         return MixerOutput(
-            motors,  # type: ignore[arg-type]
-            total / self._s_full,
-            achieved,  # type: ignore[arg-type]
+            motors,
+            (t1 + t2 + t3 + t4) / self._s_full,
+            achieved,
             thrust_reduced or thrust_raised or yaw_reduced or rp_reduced,
             yaw_reduced,
             thrust_reduced,
@@ -214,38 +239,64 @@ class Mixer:
             thrust_raised,
         )
 
-    def _max_gain_fixed(self, base: list[float], d: list[float], s: float) -> float:
-        """Largest g in [0, 1] with every rotor in range at thrust ``s`` fixed."""
-        g = 1.0
-        for i in range(4):
-            di = d[i]
-            if di > 0.0:
-                g = min(g, (self._hi[i] - s - base[i]) / di)
-            elif di < 0.0:
-                g = min(g, (self._lo[i] - s - base[i]) / di)
-        return max(g, 0.0)
 
-    def _max_gain_free(self, base: list[float], d: list[float], upper: float | None) -> float:
-        """Largest g in [0, 1] for which some thrust S (<= ``upper`` if given) keeps every
-        rotor in range (a 2-variable LP solved exactly over the rotor pairs)."""
-        lo, hi = self._lo, self._hi
-        g = 1.0
-        for i in range(4):
-            for j in range(4):
-                # need lo_i - b_i - g d_i <= hi_j - b_j - g d_j
-                dd = d[j] - d[i]
-                if dd > 0.0:
-                    g = min(g, (hi[j] - base[j] - lo[i] + base[i]) / dd)
-            if upper is not None and d[i] < 0.0:
-                # need lo_i - b_i - g d_i <= upper
-                g = min(g, (upper - lo[i] + base[i]) / -d[i])
-        return max(g, 0.0)
+_INF = math.inf
+_ZERO4: Col4 = (0.0, 0.0, 0.0, 0.0)
 
-    def _closest_s(self, base: list[float], s_cap: float, upper: float | None) -> float:
-        """Thrust closest to ``s_cap`` that keeps every rotor in range (within ``upper``)."""
-        s_lo = max(self._lo[i] - base[i] for i in range(4))
-        s_hi = min(self._hi[i] - base[i] for i in range(4))
-        if upper is not None:
-            s_hi = min(s_hi, upper)
-        s = min(max(s_cap, s_lo), s_hi)
-        return s
+
+def _axpy(b: Col4, g: float, d: Col4) -> Col4:
+    return (b[0] + g * d[0], b[1] + g * d[1], b[2] + g * d[2], b[3] + g * d[3])
+
+
+def _max_gain_fixed(lo: Col4, hi: Col4, base: Col4, d: Col4, s: float) -> float:
+    """Largest g in [0, 1] with every rotor in range at thrust ``s`` fixed."""
+    g = 1.0
+    for i in range(4):
+        di = d[i]
+        if di > 0.0:
+            x = (hi[i] - s - base[i]) / di
+        elif di < 0.0:
+            x = (lo[i] - s - base[i]) / di
+        else:
+            continue
+        if x < g:
+            g = x
+    return g if g > 0.0 else 0.0
+
+
+def _max_gain_free(lo: Col4, hi: Col4, base: Col4, d: Col4, upper: float) -> float:
+    """Largest g in [0, 1] for which some thrust S (<= ``upper``) keeps every rotor in range.
+
+    A two-variable LP solved exactly: for every rotor pair (i, j) the lowest S rotor i allows
+    must not exceed the highest S rotor j allows, ``lo_i - b_i - g d_i <= hi_j - b_j - g d_j``,
+    and the lowest S must not exceed ``upper``.
+    """
+    # fast accept: everything fits at g = 1
+    l1 = max(lo[0] - base[0] - d[0], lo[1] - base[1] - d[1], lo[2] - base[2] - d[2],
+             lo[3] - base[3] - d[3])
+    u1 = min(hi[0] - base[0] - d[0], hi[1] - base[1] - d[1], hi[2] - base[2] - d[2],
+             hi[3] - base[3] - d[3])
+    if l1 <= u1 and l1 <= upper:
+        return 1.0
+    g = 1.0
+    for i in range(4):
+        di = d[i]
+        low_i = lo[i] - base[i]
+        for j in range(4):
+            dd = d[j] - di
+            if dd > 0.0:
+                x = (hi[j] - base[j] - low_i) / dd
+                if x < g:
+                    g = x
+        if di < 0.0 and upper < _INF:
+            x = (upper - low_i) / -di
+            if x < g:
+                g = x
+    return g if g > 0.0 else 0.0
+
+
+def _closest_s(lo: Col4, hi: Col4, base: Col4, s_cap: float, upper: float) -> float:
+    """Thrust closest to ``s_cap`` that keeps every rotor in range (and <= ``upper``)."""
+    s_lo = max(lo[0] - base[0], lo[1] - base[1], lo[2] - base[2], lo[3] - base[3])
+    s_hi = min(hi[0] - base[0], hi[1] - base[1], hi[2] - base[2], hi[3] - base[3], upper)
+    return min(max(s_cap, s_lo), s_hi)

@@ -1,0 +1,149 @@
+"""Benchmark: cost of one SLERP attitude-law update plus one mixer mix, in microseconds.
+
+Usage: .venv/bin/python tools/bench_law.py [--steps N] [--rounds R] [--quick]
+
+Times many consecutive steps with ``time.perf_counter_ns`` and reports the median per-step cost
+over R rounds, next to baselines measured in the same run (a bare Python function-call loop and
+one ``fc.quaternion.mul``), so the ratio is comparable across machines. The states cycle through
+a precomputed set of attitudes/rates (small and large errors, a saturating step), so both the
+mixer's fast path and its desaturation path are exercised.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fc import quaternion as qm  # noqa: E402
+from fc.attitude import SlerpAttitudeController  # noqa: E402
+from fc.mixer import Mixer  # noqa: E402
+from fc.params import default_params, hover_thrust_fraction  # noqa: E402
+
+
+def _states(n: int, big: bool) -> list[tuple[qm.Quat, qm.Vec3, qm.Quat]]:
+    """``n`` (attitude, body rate, target) triples.
+
+    ``big=False``: tracking errors of a few tenths of a degree and small rates (the mixer's
+    fast path, the usual case). ``big=True``: large steps at speed (the mixer desaturates).
+    """
+    out = []
+    for i in range(n):
+        a = 2.0 * math.pi * i / n
+        q = qm.from_euler(0.3 * math.sin(a), 0.2 * math.cos(3 * a), a)
+        if big:
+            w = (6.0 * math.sin(5 * a), -5.0 * math.cos(2 * a), 2.0 * math.sin(a))
+            qt = qm.from_euler(2.5, -0.1, a + 1.5)
+        else:
+            w = (0.05 * math.sin(5 * a), -0.04 * math.cos(2 * a), 0.02 * math.sin(a))
+            qt = qm.from_euler(0.3 * math.sin(a) + 0.004, 0.2 * math.cos(3 * a) - 0.003, a + 0.003)
+        out.append((q, w, qt))
+    return out
+
+
+def _time_per_step(fn: Callable[[int], None], steps: int, rounds: int) -> float:
+    per = []
+    for _ in range(rounds):
+        t0 = time.perf_counter_ns()
+        fn(steps)
+        per.append((time.perf_counter_ns() - t0) / steps / 1000.0)
+    return statistics.median(per)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=50_000, help="steps per round")
+    ap.add_argument("--rounds", type=int, default=7, help="timed rounds (median reported)")
+    ap.add_argument("--quick", action="store_true", help="5,000 steps x 3 rounds")
+    args = ap.parse_args()
+    steps, rounds = (5_000, 3) if args.quick else (args.steps, args.rounds)
+
+    p = default_params()
+    law = SlerpAttitudeController(p)
+    mixer = Mixer(p)
+    hover = hover_thrust_fraction(p)
+    mask = 63
+    dt = 0.002
+
+    def stepper(states: list[tuple[qm.Quat, qm.Vec3, qm.Quat]]) -> Callable[[int], None]:
+        def run(n: int) -> None:
+            upd, mix = law.update, mixer.mix
+            for i in range(n):
+                q, w, qt = states[i & mask]
+                mix(hover, upd(q, w, qt, dt).torque)
+
+        return run
+
+    typical, big = _states(64, big=False), _states(64, big=True)
+
+    def law_only(n: int) -> None:
+        upd = law.update
+        for i in range(n):
+            q, w, qt = typical[i & mask]
+            upd(q, w, qt, dt)
+
+    law.reset()
+    torques = [law.update(q, w, qt, dt).torque for q, w, qt in typical]
+    n_sat_typ = sum(mixer.mix(hover, t).saturated for t in torques)
+    law.reset()
+    n_sat_big = sum(mixer.mix(hover, law.update(q, w, qt, dt).torque).saturated
+                    for q, w, qt in big)
+
+    def mix_only(n: int) -> None:
+        mix = mixer.mix
+        for i in range(n):
+            mix(hover, torques[i & mask])
+
+    def noop(_a: object, _b: object, _c: object, _d: float) -> None:
+        return None
+
+    def call_loop(n: int) -> None:
+        for i in range(n):
+            q, w, qt = typical[i & mask]
+            noop(q, w, qt, dt)
+
+    def mul_loop(n: int) -> None:
+        mul = qm.mul
+        for i in range(n):
+            q, _w, qt = typical[i & mask]
+            mul(q, qt)
+
+    stepper(typical)(1000)  # warm up
+    rows = [
+        ("law update + mixer mix (the step, tracking)", _time_per_step(stepper(typical), steps,
+                                                                        rounds)),
+        ("law update + mixer mix (large steps, mixer desaturating)",
+         _time_per_step(stepper(big), steps, rounds)),
+        ("law update only", _time_per_step(law_only, steps, rounds)),
+        ("mixer mix only (fast path)", _time_per_step(mix_only, steps, rounds)),
+        ("baseline: bare Python call loop (4 args)", _time_per_step(call_loop, steps, rounds)),
+        ("baseline: one fc.quaternion.mul", _time_per_step(mul_loop, steps, rounds)),
+    ]
+    step_us = rows[0][1]
+    mul_us = rows[5][1]
+    call_us = rows[4][1]
+    print(f"Python {platform.python_version()} on {platform.machine()}, "
+          f"{steps} steps x {rounds} rounds (median); mixer saturates on {n_sat_typ}/64 "
+          f"tracking states and {n_sat_big}/64 large-step states")
+    print()
+    print("| what | us per step | x quaternion.mul | x call loop |")
+    print("| --- | ---: | ---: | ---: |")
+    for name, us in rows:
+        print(f"| {name} | {us:.2f} | {us / mul_us:.1f} | {us / call_us:.1f} |")
+    print()
+    budget = 10.0
+    verdict = "within" if step_us <= budget else "OVER"
+    print(f"step = {step_us:.2f} us: {verdict} the {budget:g} us target "
+          f"({100 * step_us / 1000:.2f}% of a 1 kHz loop)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
