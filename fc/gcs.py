@@ -3,6 +3,15 @@
 No sockets here: `GcsProtocol.handle()` takes a decoded message and returns the messages to send
 back (to the sender, or to every ground station), and `GcsProtocol.streams()` returns the
 periodic telemetry that is due. The process (fc/process.py) moves the bytes.
+
+Notes on what ground stations send (see ../shared/INTEROP.md):
+
+- SET_ATTITUDE_TARGET may carry the MAVLink 2 ``thrust_body`` extension (MAVSDK sends it);
+  the installed common.xml lacks it and pymavlink drops the extra payload bytes, so it is
+  ignored here, as PX4 ignores it for multicopters: the collective comes from ``thrust``.
+- MAV_CMD_REQUEST_MESSAGE: a message we can build is sent after an ACCEPTED ACK; a message we
+  know but cannot send now (HOME_POSITION: no position estimate, so no home; attitude before
+  the first telemetry) is DENIED, as PX4 does; anything else is UNSUPPORTED.
 """
 
 from __future__ import annotations
@@ -44,13 +53,36 @@ ATT_IGNORE_ATTITUDE = 128
 DEFAULT_INTERVALS_US = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1_000_000,
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1_000_000,  # PX4 streams it; MAVSDK asks for it
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 20_000,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 20_000,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 20_000,
     mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 100_000,
     mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET: 0,  # sent to the simulator link each step
 }
-WALL_CLOCK_STREAMS = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS}
+WALL_CLOCK_STREAMS = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+}
+# Messages MAV_CMD_REQUEST_MESSAGE may name that we know but cannot always send: DENIED then.
+# HOME_POSITION: there is no position estimate, so no home (PX4 denies it until home is set).
+KNOWN_UNAVAILABLE = {
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+}
+UINT16_MAX = 65535
+
+_INT_TYPES = {
+    # MAV_PARAM_TYPE -> struct format of the value in the low bytes of the little-endian word
+    mavlink.MAV_PARAM_TYPE_UINT8: "<Bxxx",
+    mavlink.MAV_PARAM_TYPE_INT8: "<bxxx",
+    mavlink.MAV_PARAM_TYPE_UINT16: "<Hxx",
+    mavlink.MAV_PARAM_TYPE_INT16: "<hxx",
+    mavlink.MAV_PARAM_TYPE_UINT32: "<I",
+    mavlink.MAV_PARAM_TYPE_INT32: "<i",
+}
 
 
 def encode_param_value(value: float, is_int: bool) -> tuple[float, int]:
@@ -61,19 +93,37 @@ def encode_param_value(value: float, is_int: bool) -> tuple[float, int]:
     return float(value), mavlink.MAV_PARAM_TYPE_REAL32
 
 
+def float32_decimal(value: float) -> float:
+    """The shortest decimal that is the same float32 as ``value`` (0.800000011920929 -> 0.8).
+
+    A PARAM_SET carries a float32; keeping its exact binary value would put digits nobody
+    typed into the parameter file. The result encodes to the very same float32 bits.
+    Non-finite values and values outside the float32 range are returned unchanged.
+    """
+    if not math.isfinite(value):
+        return value
+    try:
+        bits = struct.pack("<f", value)
+    except OverflowError:
+        return value
+    for digits in range(1, 10):
+        candidate = float(f"{value:.{digits}g}")
+        if struct.pack("<f", candidate) == bits:
+            return candidate
+    return float(struct.unpack("<f", bits)[0])
+
+
 def decode_param_value(value: float, param_type: int, is_int: bool) -> float:
-    """Inverse of `encode_param_value` for an incoming PARAM_SET."""
-    if is_int and param_type in (
-        mavlink.MAV_PARAM_TYPE_INT32,
-        mavlink.MAV_PARAM_TYPE_UINT32,
-        mavlink.MAV_PARAM_TYPE_INT16,
-        mavlink.MAV_PARAM_TYPE_UINT16,
-        mavlink.MAV_PARAM_TYPE_INT8,
-        mavlink.MAV_PARAM_TYPE_UINT8,
-    ):
-        fmt = "<I" if param_type == mavlink.MAV_PARAM_TYPE_UINT32 else "<i"
+    """Inverse of `encode_param_value` for an incoming PARAM_SET.
+
+    Integer types are read bytewise (PX4, MAVProxy for PX4 and MAVSDK): the value sits in the
+    low bytes of the 32-bit word, signed or not as the type says. A REAL32 is taken as the
+    shortest decimal of its float32 (see `float32_decimal`).
+    """
+    fmt = _INT_TYPES.get(param_type)
+    if is_int and fmt is not None:
         return float(struct.unpack(fmt, struct.pack("<f", value))[0])
-    return float(value)
+    return float32_decimal(float(value))
 
 
 def param_id_text(raw: Any) -> str:
@@ -121,6 +171,7 @@ class GcsProtocol:
         self.counters = LinkCounters()
         self.intervals_us = dict(DEFAULT_INTERVALS_US)
         self._next_due: dict[int, float] = {}
+        self._last_state: tuple[bool, int, int] | None = None  # HEARTBEAT at once on change
         # the last setpoint received outside OFFBOARD: flown once OFFBOARD is entered
         self._pending: tuple[qm.Quat, float | None, qm.Vec3] | None = None
 
@@ -221,7 +272,10 @@ class GcsProtocol:
                 msg_id = int(p[0]) if math.isfinite(p[0]) else -1
             reply = self.make_message(msg_id, t_sim)
             if reply is None:
-                result = mavlink.MAV_RESULT_UNSUPPORTED
+                known = msg_id in KNOWN_UNAVAILABLE
+                result = mavlink.MAV_RESULT_DENIED if known else mavlink.MAV_RESULT_UNSUPPORTED
+                if not known:
+                    self.counters.unsupported_commands += 1
             else:
                 out.append((self._ack(msg, result), True))
                 out.append((reply, True))
@@ -337,6 +391,7 @@ class GcsProtocol:
         self, msg: Msg, t_sim: float, t_wall: float
     ) -> list[tuple[Msg, bool]]:
         if not self._for_us(msg):
+            self.counters.foreign_target += 1
             return []
         mission_type = getattr(msg, "mission_type", 0)
         return [
@@ -402,15 +457,20 @@ class GcsProtocol:
                 sensors,
                 health,
                 0,
+                UINT16_MAX,  # voltage_battery: not sent
+                -1,  # current_battery: not sent
+                -1,  # battery_remaining: not sent
                 0,
-                -1,
-                -1,
-                0,
-                min(errors, 65535),
-                min(refused, 65535),
+                min(errors, UINT16_MAX),
+                min(refused, UINT16_MAX),
                 0,
                 0,
                 0,
+            )
+        if msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            # no VTOL; no land detector (an attitude-only vehicle does not know its height)
+            return mavlink.MAVLink_extended_sys_state_message(
+                mavlink.MAV_VTOL_STATE_UNDEFINED, mavlink.MAV_LANDED_STATE_UNDEFINED
             )
         q = core.last_q
         if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE:
@@ -443,7 +503,14 @@ class GcsProtocol:
 
     def streams(self, t_sim: float, t_wall: float) -> list[Msg]:
         """The periodic messages due now: HEARTBEAT/SYS_STATUS on the wall clock, the rest on
-        simulation time (so a log at any speed has the same sample times)."""
+        simulation time (so a log at any speed has the same sample times). A change of armed
+        state or mode makes the HEARTBEAT due at once (a ground station waiting for the new
+        mode, as MAVSDK's offboard start does, need not wait for the next second)."""
+        core = self.core
+        state = (core.armed, int(core.main_mode), int(core.sub_mode))
+        if state != self._last_state:
+            self._last_state = state
+            self._next_due.pop(mavlink.MAVLINK_MSG_ID_HEARTBEAT, None)
         out = []
         for msg_id, interval in self.intervals_us.items():
             if interval <= 0:

@@ -178,8 +178,24 @@ class ParamStore:
             write_parm(self.path, self.values())
 
 
+def parse_parm_value(text: str) -> float:
+    """A ``.parm`` value: a decimal number, or ``0x...`` hexadecimal as MAVProxy accepts.
+
+    Raises:
+        ValueError: not a number.
+    """
+    if text.lower().startswith("0x"):
+        return float(int(text[2:], 16))
+    return float(text)
+
+
 def read_parm(path: Path) -> tuple[dict[str, float], list[str]]:
-    """Read a MAVProxy ``.parm`` file: ``NAME VALUE`` (space, tab or comma separated)."""
+    """Read a MAVProxy ``.parm`` file: ``NAME VALUE`` (space, tab or comma separated; ``#``
+    starts a comment; ``0x`` hexadecimal values as MAVProxy reads them).
+
+    Raises:
+        ParamError: the file cannot be read.
+    """
     values: dict[str, float] = {}
     problems: list[str] = []
     try:
@@ -195,27 +211,53 @@ def read_parm(path: Path) -> tuple[dict[str, float], list[str]]:
             problems.append(f"{path}:{n}: expected 'NAME VALUE', got {line!r}")
             continue
         try:
-            values[parts[0]] = float(parts[1])
+            values[parts[0]] = parse_parm_value(parts[1])
         except ValueError:
             problems.append(f"{path}:{n}: bad value {parts[1]!r} for {parts[0]}")
     return values, problems
 
 
 def write_parm(path: Path, values: dict[str, float]) -> None:
-    """Write ``values`` as a ``.parm`` file atomically (temp file + fsync + rename)."""
+    """Write ``values`` as a ``.parm`` file atomically (temp file + fsync + rename + fsync of
+    the folder), so a crash at any moment leaves either the old file or the new one, whole.
+    An existing file's permissions are kept (a new one gets 0644).
+
+    Raises:
+        OSError: the folder or the file cannot be written (the old file is left as it was).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [f"{name:<16} {value:.9g}\n" for name, value in sorted(values.items())]
+    try:
+        mode = path.stat().st_mode & 0o777
+    except OSError:
+        mode = 0o644
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
     try:
+        os.fchmod(fd, mode)  # mkstemp makes 0600
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write("# slerp-sitl flight controller parameters (MAVProxy .parm format)\n")
             f.writelines(lines)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        _fsync_dir(path.parent)
     except BaseException:
         try:
             os.unlink(tmp)
         except OSError:
             pass
         raise
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (best effort where folders cannot be opened)."""
+    try:
+        dfd = os.open(str(folder), os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dfd)
+    except OSError:
+        pass
+    finally:
+        os.close(dfd)

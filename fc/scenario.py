@@ -133,6 +133,8 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         events.append(ScenarioEvent(t=t, q=q, thrust=thrust, arm=arm, disarm=disarm))
     events.sort(key=lambda e: e.t)
     settle = _number(data.get("settle_s", 2.0), f"{source}: settle_s")
+    if settle < 0:
+        raise ScenarioError(f"{source}: settle_s must be >= 0, got {settle}")
     duration = events[-1].t + settle
     if "duration_s" in data:
         duration = _number(data["duration_s"], f"{source}: duration_s")
