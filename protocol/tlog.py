@@ -758,7 +758,7 @@ def _scan(
     path: str | os.PathLike[str],
     dialect: _Dialect,
     progress: Callable[[int, int], None] | None,
-    block_size: int = 32 << 20,
+    block_size: int = 128 << 20,
 ) -> _Index:
     p = Path(path)
     if not p.exists():
@@ -808,7 +808,7 @@ def _scan(
     valid_idx = np.flatnonzero(crc_ok)
     keep = _drop_overlaps(cand.pos[valid_idx], cand.end[valid_idx])
     valid_idx = valid_idx[keep]
-    records = cand.take(valid_idx)
+    records = cand if valid_idx.shape[0] == len(cand) else cand.take(valid_idx)
 
     # Unknown IDs: accepted when they sit in a gap between valid records and end where another
     # packet starts (or at EOF); their CRC cannot be checked.
@@ -864,12 +864,16 @@ def _no_valid_error(index: _Index) -> TlogError:
 # --------------------------------------------------------------------------------------------
 
 
-def _header_byte(
-    buf: NDArray[np.uint8], rec: _Candidates, offset_v2: int, offset_v1: int
-) -> NDArray[np.uint8]:
-    """One header byte per record (sysid, compid, seq sit at different offsets in v1 and v2)."""
-    result: NDArray[np.uint8] = buf[rec.pos + np.where(rec.v2, offset_v2, offset_v1)]
-    return result
+def _header_ids(
+    buf: NDArray[np.uint8], rec: _Candidates
+) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint8]]:
+    """(sysid, compid, seq) per record: header bytes 4, 5, 3 (MAVLink 2) or 3, 4, 2 (v1)."""
+    word = _byte_view(buf, 10, "<u8")[rec.pos]  # v1: seq at +10; v2: flags, compat, seq
+    word >>= np.where(rec.v2, np.uint64(16), np.uint64(0))
+    seq = (word & 0xFF).astype(np.uint8)
+    sysid = ((word >> 8) & 0xFF).astype(np.uint8)
+    compid = ((word >> 16) & 0xFF).astype(np.uint8)
+    return sysid, compid, seq
 
 
 def _decode_chars(column: NDArray[Any]) -> NDArray[np.str_]:
@@ -889,10 +893,13 @@ def _decode_type(
         return {}
     starts = rec.pos + np.where(rec.v2, 18, 14)
     rows = sliding_window_view(buf, spec.size)[starts]  # (n, size) copy
-    short = rec.plen < spec.size
-    if short.any():
+    shortest = int(rec.plen.min())
+    if shortest < spec.size:
         # MAVLink 2 drops trailing zero bytes (and MAVLink 1 lacks extensions): zero-pad.
-        np.multiply(rows, np.arange(spec.size)[None, :] < rec.plen[:, None], out=rows)
+        # Only columns past the shortest payload can need it (uint8: payloads are <= 255 B).
+        tail = rows[:, shortest:]
+        cols = np.arange(shortest, spec.size, dtype=np.uint8)
+        np.multiply(tail, cols[None, :] < rec.plen.astype(np.uint8)[:, None], out=tail)
     table = rows.view(spec.dtype).reshape(n)
     out: dict[str, NDArray[Any]] = {}
     for name in spec.fieldnames:
@@ -951,14 +958,15 @@ def read_tlog(
             continue
         idx = order[a:b]
         sub = rec.take(idx)
+        sysid, compid, seq = _header_ids(index.buf, sub)
         messages[spec.name] = MessageArrays(
             name=spec.name,
             msgid=spec.msgid,
             timestamp_us=sub.ts.astype(np.int64),
             record_index=idx.astype(np.int64),
-            sysid=_header_byte(index.buf, sub, 13, 11),
-            compid=_header_byte(index.buf, sub, 14, 12),
-            seq=_header_byte(index.buf, sub, 12, 10),
+            sysid=sysid,
+            compid=compid,
+            seq=seq,
             signed=sub.signed,
             fields=_decode_type(index.buf, spec, sub),
         )
