@@ -72,6 +72,25 @@ class AttitudeOutput:
     rate_setpoint: Vec3
 
 
+_new = object.__new__
+_set = object.__setattr__
+
+
+def _fast_output(
+    torque: Vec3, phi: float, axis_world: Vec3, axis_body: Vec3, q_dot: Quat, q_dot_par: Quat,
+    q_dot_perp: Quat, rate_setpoint: Vec3,
+) -> AttitudeOutput:
+    """``AttitudeOutput(...)`` built without the frozen dataclass's per-field
+    ``object.__setattr__`` calls (half the cost on the hot path); identical result."""
+    out = _new(AttitudeOutput)
+    _set(out, "__dict__", {
+        "torque": torque, "angle_remaining": phi, "axis_world": axis_world,
+        "axis_body": axis_body, "q_dot": q_dot, "q_dot_par": q_dot_par,
+        "q_dot_perp": q_dot_perp, "rate_setpoint": rate_setpoint,
+    })
+    return out
+
+
 def accel_capacity(params: AttitudeParams, axis_body: Vec3) -> float:
     """Largest angular acceleration (rad/s^2) about unit body axis ``axis_body`` the airframe
     can produce with the collective at hover (rotor thrusts within their limits), ignoring
@@ -319,7 +338,7 @@ class SlerpAttitudeController:
         self._tcy = torque[1] - jy * self._iy
         self._tcz = torque[2] - jz * self._iz
         qd = (qd0, qd1, qd2, qd3)
-        return AttitudeOutput(
+        return _fast_output(
             torque,
             phi,
             (vx, vy, vz),

@@ -62,6 +62,25 @@ class MixerOutput:
     thrust_raised: bool = False
 
 
+_new = object.__new__
+_set = object.__setattr__
+
+
+def _fast_output(
+    motors: Motors, thrust: float, torque: Vec3, saturated: bool, yaw_reduced: bool,
+    thrust_reduced: bool, roll_pitch_reduced: bool = False, thrust_raised: bool = False,
+) -> MixerOutput:
+    """``MixerOutput(...)`` built without the frozen dataclass's per-field
+    ``object.__setattr__`` calls (half the cost on the hot path); identical result."""
+    out = _new(MixerOutput)
+    _set(out, "__dict__", {
+        "motors": motors, "thrust": thrust, "torque": torque, "saturated": saturated,
+        "yaw_reduced": yaw_reduced, "thrust_reduced": thrust_reduced,
+        "roll_pitch_reduced": roll_pitch_reduced, "thrust_raised": thrust_raised,
+    })
+    return out
+
+
 def allocation_matrix(p: AttitudeParams) -> tuple[Col4, Col4, Col4, Col4]:
     """Rows ``(sum T, tau_x, tau_y, tau_z)`` as linear maps of the rotor thrusts ``T_i`` (N)."""
     pos = p.rotor_positions
@@ -155,7 +174,7 @@ class Mixer:
             lo <= t1 <= hi and lo <= t2 <= hi and lo <= t3 <= hi and lo <= t4 <= hi
         ):  # fast path: nothing saturates
             k_f, w0, span = self._k_f, self._w_idle, self._w_span
-            return MixerOutput(
+            return _fast_output(
                 (
                     (math.sqrt(t1 / k_f) - w0) / span,
                     (math.sqrt(t2 / k_f) - w0) / span,
@@ -228,7 +247,7 @@ class Mixer:
         thrust_raised = s > s_req + eps
         yaw_reduced = g_y < 1.0 - 1e-12 and tz != 0.0
         rp_reduced = g_rp < 1.0 - 1e-12 and (tx != 0.0 or ty != 0.0)
-        return MixerOutput(
+        return _fast_output(
             motors,
             (t1 + t2 + t3 + t4) / self._s_full,
             achieved,

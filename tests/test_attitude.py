@@ -228,3 +228,15 @@ def test_integrator_is_clamped_and_frozen_while_saturated():
     ctl.set_saturated(False)
     ctl.update(qm.IDENTITY, (0.0, 0.0, 0.0), qm.from_euler(0.05, 0.0, 0.0), 0.002)
     assert ctl.integral_torque[0] > 0.0
+
+
+def test_hot_path_output_is_a_normal_frozen_dataclass():
+    import dataclasses
+
+    out = SlerpAttitudeController(P).update(
+        qm.IDENTITY, (0.1, 0.0, 0.0), qm.from_euler(0.2, 0.0, 0.0), 0.002
+    )
+    rebuilt = type(out)(**{f.name: getattr(out, f.name) for f in dataclasses.fields(out)})
+    assert out == rebuilt and repr(out) == repr(rebuilt) and hash(out) == hash(rebuilt)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.torque = (0.0, 0.0, 0.0)  # type: ignore[misc]

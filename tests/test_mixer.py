@@ -169,3 +169,14 @@ def test_thrust_before_yaw_mode_keeps_more_yaw():
     assert thrust_first.torque[2] > yaw_first.torque[2] + 1e-3
     assert thrust_first.thrust < yaw_first.thrust
     assert abs(thrust_first.torque[0] - 2.0) < 1e-9
+
+
+@pytest.mark.parametrize("torque", [(0.1, 0.0, 0.0), (9.0, 0.0, 0.9)])
+def test_outputs_are_normal_frozen_dataclasses(torque):
+    import dataclasses
+
+    out = Mixer(P).mix(HOVER, torque)
+    rebuilt = MixerOutput(**{f.name: getattr(out, f.name) for f in dataclasses.fields(out)})
+    assert out == rebuilt and repr(out) == repr(rebuilt) and hash(out) == hash(rebuilt)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.thrust = 0.0  # type: ignore[misc]

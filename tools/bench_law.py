@@ -48,13 +48,16 @@ def _states(n: int, big: bool) -> list[tuple[qm.Quat, qm.Vec3, qm.Quat]]:
     return out
 
 
-def _time_per_step(fn: Callable[[int], None], steps: int, rounds: int) -> float:
-    per = []
+def _time_per_step(fns: list[Callable[[int], None]], steps: int, rounds: int) -> list[float]:
+    """Median microseconds per step of each ``fn(steps)``; rounds are interleaved across the
+    functions so a change in machine load hits all of them alike."""
+    per: list[list[float]] = [[] for _ in fns]
     for _ in range(rounds):
-        t0 = time.perf_counter_ns()
-        fn(steps)
-        per.append((time.perf_counter_ns() - t0) / steps / 1000.0)
-    return statistics.median(per)
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter_ns()
+            fn(steps)
+            per[k].append((time.perf_counter_ns() - t0) / steps / 1000.0)
+    return [statistics.median(p) for p in per]
 
 
 def main() -> int:
@@ -62,6 +65,8 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=50_000, help="steps per round")
     ap.add_argument("--rounds", type=int, default=7, help="timed rounds (median reported)")
     ap.add_argument("--quick", action="store_true", help="5,000 steps x 3 rounds")
+    ap.add_argument("--settling", action="store_true",
+                    help="also fly steps in the test integrator and compare with the bound")
     args = ap.parse_args()
     steps, rounds = (5_000, 3) if args.quick else (args.steps, args.rounds)
 
@@ -74,9 +79,14 @@ def main() -> int:
 
     def stepper(states: list[tuple[qm.Quat, qm.Vec3, qm.Quat]]) -> Callable[[int], None]:
         def run(n: int) -> None:
-            upd, mix = law.update, mixer.mix
+            # the states are not a trajectory: restart the law's state (integrator, lag model)
+            # every pass so it does not drift into states the loop would never reach
+            upd, mix, reset = law.update, mixer.mix, law.reset
             for i in range(n):
-                q, w, qt = states[i & mask]
+                j = i & mask
+                if not j:
+                    reset()
+                q, w, qt = states[j]
                 mix(hover, upd(q, w, qt, dt).torque)
 
         return run
@@ -84,9 +94,12 @@ def main() -> int:
     typical, big = _states(64, big=False), _states(64, big=True)
 
     def law_only(n: int) -> None:
-        upd = law.update
+        upd, reset = law.update, law.reset
         for i in range(n):
-            q, w, qt = typical[i & mask]
+            j = i & mask
+            if not j:
+                reset()
+            q, w, qt = typical[j]
             upd(q, w, qt, dt)
 
     law.reset()
@@ -116,16 +129,16 @@ def main() -> int:
             mul(q, qt)
 
     stepper(typical)(1000)  # warm up
-    rows = [
-        ("law update + mixer mix (the step, tracking)", _time_per_step(stepper(typical), steps,
-                                                                        rounds)),
-        ("law update + mixer mix (large steps, mixer desaturating)",
-         _time_per_step(stepper(big), steps, rounds)),
-        ("law update only", _time_per_step(law_only, steps, rounds)),
-        ("mixer mix only (fast path)", _time_per_step(mix_only, steps, rounds)),
-        ("baseline: bare Python call loop (4 args)", _time_per_step(call_loop, steps, rounds)),
-        ("baseline: one fc.quaternion.mul", _time_per_step(mul_loop, steps, rounds)),
+    named = [
+        ("law update + mixer mix (the step, tracking)", stepper(typical)),
+        ("law update + mixer mix (large steps, mixer desaturating)", stepper(big)),
+        ("law update only", law_only),
+        ("mixer mix only (fast path)", mix_only),
+        ("baseline: bare Python call loop (4 args)", call_loop),
+        ("baseline: one fc.quaternion.mul", mul_loop),
     ]
+    costs = _time_per_step([fn for _, fn in named], steps, rounds)
+    rows = [(name, us) for (name, _), us in zip(named, costs, strict=True)]
     step_us = rows[0][1]
     mul_us = rows[5][1]
     call_us = rows[4][1]
@@ -142,7 +155,41 @@ def main() -> int:
     verdict = "within" if step_us <= budget else "OVER"
     print(f"step = {step_us:.2f} us: {verdict} the {budget:g} us target "
           f"({100 * step_us / 1000:.2f}% of a 1 kHz loop)")
+    if args.settling:
+        print()
+        _settling_table()
     return 0
+
+
+def _settling_table() -> None:
+    """Rest-to-rest steps flown in tests/closed_loop.py (rotor lag, mixer in the loop):
+    settling to 2 deg vs the bang-bang bound (hover-collective torque, rate limit)."""
+    from fc.attitude import accel_capacity
+    from fc.params import with_param
+    from tests.closed_loop import bang_bang_time, simulate, step_metrics
+
+    print("| step | ATT_RATE_MAX | settle to 2 deg | bang-bang bound | ratio | overshoot "
+          "| great-circle dev |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    base = default_params()
+    yaw120 = qm.from_axis_angle((0.0, 0.0, 1.0), math.radians(120))
+    tilt60 = qm.from_axis_angle((1.0, 0.0, 0.0), math.radians(60))
+    combo_axis, combo_half = qm.axis_half_angle(qm.mul(yaw120, tilt60))
+    cases = [(f"{name} {deg:g} deg", axis, math.radians(deg))
+             for name, axis in (("roll", (1.0, 0.0, 0.0)), ("pitch", (0.0, 1.0, 0.0)))
+             for deg in (30.0, 90.0, 180.0)]
+    cases += [("yaw 90 deg", (0.0, 0.0, 1.0), math.radians(90)),
+              ("60 tilt + 120 yaw", combo_axis, 2 * combo_half)]
+    for rate in (220.0, 720.0):
+        p = with_param(base, "ATT_RATE_MAX", rate)
+        for name, axis, ang in cases:
+            qt = qm.from_axis_angle(axis, ang)
+            tr = simulate(p, qm.IDENTITY, qt, 2.0)
+            ts = tr.settling_time(math.radians(2.0))
+            bound = bang_bang_time(ang, accel_capacity(p, axis), p.rate_max)
+            over, dev = step_metrics(tr, qm.IDENTITY, qt)
+            print(f"| {name} | {rate:g} deg/s | {ts:.3f} s | {bound:.3f} s | {ts / bound:.2f} "
+                  f"| {100 * over / ang:.2f}% | {math.degrees(dev):.2f} deg |")
 
 
 if __name__ == "__main__":
