@@ -20,13 +20,22 @@ The law therefore
    airframe can produce about ``v_b`` with the collective at hover (through the mixer geometry
    and rotor limits, divided by the inertia about that axis).
 
-The rate loop is ``alpha = k_rate * (w_sp_vec - w) + dw_sp/dt (the curve's own deceleration,
+The rate loop is ``alpha = k_rate * (w_sp_vec - w_p) + dw_sp/dt (the curve's own deceleration,
 feed-forward) + integral``, the along-track part clamped to ``+-a_max(v_b)`` so a large step
 accelerates at the full bound, cruises at the rate limit and brakes on the curve, without
 asking the mixer for torque it cannot give. Torque demand is ``J * alpha + w x (J w)``.
 
-The integral term (on the body-rate error, which at rest is ``k_ang * phi * v_b``) removes the
-steady error under a constant disturbance torque. Anti-windup: each axis is clamped to
+Rotor lag: the rotors reach a new speed only after ``MOT_TAU_UP``/``MOT_TAU_DN``, so the torque
+the body feels trails the demand. The law keeps a first-order model of that lag (time constant
+``T = ATT_LAG_COMP * mean(MOT_TAU_UP, MOT_TAU_DN)``) driven by its own demands, and steers on
+the predicted rate ``w_p = w + T * alpha_est`` instead of the measured ``w``; for a first-order
+lag this cancels the lag pole, so braking starts on time and the approach does not overshoot.
+(The integral part is kept out of the model: at rest under a constant disturbance ``w_p = w``.)
+
+The integral term removes the steady error under a constant disturbance torque. Its integrand
+is the feedback acceleration over ``k_rate`` (the rate error net of the curve's feed-forward),
+which integrates to about zero along a nominal approach (so the integral does not cause
+overshoot) and equals ``k_ang * phi * v_b`` at rest. Anti-windup: each axis is clamped to
 ``ATT_INT_LIM`` (as torque), and integration freezes while the remaining angle exceeds
 ``ATT_INT_ZONE``, while the along-track acceleration is clamped, or while the caller reports
 mixer saturation (:meth:`SlerpAttitudeController.set_saturated`).
@@ -131,7 +140,8 @@ class _Capacity:
 
 
 class SlerpAttitudeController:
-    """The SLERP attitude law; see the module docstring. Holds only the integrator state."""
+    """The SLERP attitude law; see the module docstring. State: the integrator and the rotor-lag
+    model (both cleared by :meth:`reset`)."""
 
     def __init__(self, params: AttitudeParams) -> None:
         self.params = params
@@ -157,15 +167,22 @@ class SlerpAttitudeController:
         self._ix = self._iy = self._iz = 0.0
 
     def reset(self) -> None:
-        """Clear the integrator and the saturation flag."""
+        """Clear the integrator, the rotor-lag model and the saturation flag."""
         self._ix = self._iy = self._iz = 0.0
         self._saturated = False
         self._tex = self._tey = self._tez = 0.0
         self._tcx = self._tcy = self._tcz = 0.0
 
-    def set_saturated(self, saturated: bool) -> None:
-        """Report whether the mixer saturated on the last step (freezes the integrator)."""
+    def set_saturated(self, saturated: bool, achieved_torque: Vec3 | None = None) -> None:
+        """Report the mixer's result for the last demand: ``saturated`` freezes the integrator;
+        ``achieved_torque`` (N*m, body; the mixer's ``torque``), if given, replaces the demand
+        as the input of the rotor-lag model, so the prediction follows what the rotors were
+        actually asked for."""
         self._saturated = saturated
+        if achieved_torque is not None and saturated:
+            self._tcx = achieved_torque[0] - self._jx * self._ix
+            self._tcy = achieved_torque[1] - self._jy * self._iy
+            self._tcz = achieved_torque[2] - self._jz * self._iz
 
     @property
     def integral_torque(self) -> Vec3:

@@ -82,12 +82,14 @@ def simulate(
     dt_phys: float = 0.001,
     controller: SlerpAttitudeController | None = None,
     plant: AttitudeParams | None = None,
+    feed_back_achieved: bool = True,
 ) -> Trace:
     """Fly the law from ``q0`` (rotors spinning at hover) toward ``q_target``.
 
     ``disturbance`` is a constant body torque, N*m. With ``negate_every_step`` the law sees
     ``-q`` on every other control step (it must not care). ``plant`` (default ``params``) is
     the vehicle actually flown, so the law's airframe estimates can be made wrong on purpose.
+    ``feed_back_achieved`` passes the mixer's achieved torque back to the law each step.
     """
     ctl = controller or SlerpAttitudeController(params)
     mixer = Mixer(params)
@@ -115,7 +117,7 @@ def simulate(
         q_seen = (-q[0], -q[1], -q[2], -q[3]) if (negate_every_step and k % 2) else q
         out = ctl.update(q_seen, (wx, wy, wz), q_target, dt_ctrl)
         mo = mixer.mix(hover, out.torque)
-        ctl.set_saturated(mo.saturated)
+        ctl.set_saturated(mo.saturated, mo.torque if feed_back_achieved else None)
         tr.saturated_steps += mo.saturated
         cmd = [w_idle + span * u for u in mo.motors]
         tr.t.append(t)
