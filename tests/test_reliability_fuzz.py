@@ -1,0 +1,174 @@
+"""Fuzz: hostile MAVLink datagrams at both processes during a lockstep flight (real processes).
+
+The simulator (lockstep, test stand) and the flight controller fly a held 20 degree roll. While
+they fly, 100,000 seeded datagrams go to the FC's ground-station port and 100,000 to the
+simulator's port (tests/fuzz_frames.py: bit flips, truncation, wrong length and CRC, unknown
+IDs, MAVLink 1 garbage, bytes between frames, valid frames with random payloads, valid frames
+with hostile values addressed to the FC). Asserted: neither process crashes or stalls, the true
+attitude (the simulator's HIL_STATE_QUATERNION) stays within 2 degrees of the target
+throughout, the vehicle stays armed, lockstep neither skips nor repeats a period, every
+malformed datagram is counted, and the count is visible in SYS_STATUS ``errors_comm``.
+
+The simulator obeys a valid HIL_ACTUATOR_CONTROLS from system 1 component 1 (the FC's identity;
+an unsigned link cannot tell it apart), so the frames sent to the simulator come from other
+identities or are invalid.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from fc import quaternion as qm  # noqa: E402
+from protocol.tlog import read_tlog  # noqa: E402
+from tests.fuzz_frames import datagrams  # noqa: E402
+from tests.reliability_util import (  # noqa: E402
+    Sender,
+    angle_deg,
+    fc_argv,
+    fc_summary,
+    free_ports,
+    processes,
+    sim_argv,
+    sim_summary,
+    udp_drops,
+    write_scenario,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+N_FRAMES = 100_000
+TARGET_ROLL_DEG = 20.0
+RESULTS = Path(os.environ.get("RELIABILITY_RESULTS", "")) if os.environ.get(
+    "RELIABILITY_RESULTS") else None
+
+
+def _record(name: str, data: dict[str, object]) -> None:
+    """Figures for docs/RELIABILITY.md when RELIABILITY_RESULTS names a directory."""
+    if RESULTS is not None:
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        (RESULTS / f"{name}.json").write_text(json.dumps(data, indent=1))
+
+
+def _recv(gcs, kind: str, timeout: float, cond=None):  # type: ignore[no-untyped-def]
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        m = gcs.recv_match(type=kind, blocking=True, timeout=0.1)
+        if m is not None and (cond is None or cond(m)):
+            return m
+    return None
+
+
+@pytest.mark.slow
+def test_mavlink_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
+    sim_port, gcs_port, fc_local = free_ports(3)
+    scen = write_scenario(tmp_path / "hold.toml",
+                          ["t = 0.2\narm = true",
+                           f"t = 0.5\neuler_deg = [{TARGET_ROLL_DEG}, 0, 0]"],
+                          duration_s=3600.0)
+    target = qm.from_euler(np.radians(TARGET_ROLL_DEG), 0.0, 0.0)
+    sent = {"fc": {"malformed": 0, "valid": 0, "hostile": 0}, "sim": {"malformed": 0, "valid": 0}}
+    kinds: dict[str, int] = {}
+    with processes(tmp_path) as procs:
+        procs.start("sim", sim_argv(sim_port, "--tlog", str(tmp_path / "sim.tlog")))
+        time.sleep(0.3)
+        procs.start("fc", fc_argv(sim_port, f"{gcs_port}:{fc_local}", tmp_path,
+                                  "--scenario", str(scen)))
+        gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255,
+                                         source_component=190, dialect="common")
+        try:
+            assert gcs.wait_heartbeat(timeout=10) is not None, procs.logs()
+            # settled on the target before the fuzz starts (sim time 2 s)
+            assert _recv(gcs, "ATTITUDE", 20.0, lambda m: m.time_boot_ms >= 2000), procs.logs()
+            before = _recv(gcs, "SYS_STATUS", 3.0)
+            assert before is not None and before.errors_comm == 0
+            rng = np.random.default_rng(20261213)
+            tx = Sender()
+            t_fuzz0 = time.time()
+            try:
+                gen_fc = datagrams(rng, N_FRAMES, for_fc=True)
+                gen_sim = datagrams(rng, N_FRAMES, for_fc=False)
+                for i, (d_fc, d_sim) in enumerate(zip(gen_fc, gen_sim, strict=True)):
+                    for d, port, side in ((d_fc, fc_local, "fc"), (d_sim, sim_port, "sim")):
+                        while not tx.send(d.data, port):
+                            time.sleep(0.0005)
+                        kinds[d.kind] = kinds.get(d.kind, 0) + 1
+                        s = sent[side]
+                        if d.malformed:
+                            s["malformed"] += 1
+                        elif d.kind == "hostile_values":
+                            s["hostile"] += 1
+                        else:
+                            s["valid"] += 1
+                    if i % 64 == 63:
+                        time.sleep(0.001)  # let the receivers drain (a full buffer drops)
+                        gcs.recv_match(blocking=False)
+            finally:
+                tx.close()
+            t_fuzz1 = time.time()
+            drops_fc, drops_sim = udp_drops(fc_local), udp_drops(sim_port)
+            # still flying and talking: a fresh SYS_STATUS shows the bad packets
+            time.sleep(0.5)
+            while gcs.recv_match(blocking=False) is not None:
+                pass
+            after = _recv(gcs, "SYS_STATUS", 5.0)
+            assert after is not None, procs.logs()
+            t_end_ms = _recv(gcs, "ATTITUDE", 5.0)
+            assert t_end_ms is not None
+        finally:
+            gcs.close()
+        assert procs.procs["fc"].poll() is None, "the FC died under fuzz\n" + procs.logs()
+        assert procs.procs["sim"].poll() is None, "the simulator died under fuzz\n" + procs.logs()
+        assert procs.stop("fc") == 0, procs.logs()
+        assert procs.stop("sim") == 0, procs.logs()
+        fc_log, sim_log = procs.log("fc"), procs.log("sim")
+    assert "Traceback" not in fc_log and "Traceback" not in sim_log
+    fcs, sims = fc_summary(fc_log), sim_summary(sim_log)
+    assert fcs is not None and sims is not None, fc_log + sim_log
+
+    # every malformed datagram that reached a process was counted as bad at least once
+    assert fcs.gcs_bad >= sent["fc"]["malformed"] - drops_fc
+    assert sims.bad >= sent["sim"]["malformed"] - drops_sim
+    # ... and a ground station sees it (errors_comm is uint16: it saturates at 65535)
+    assert after.errors_comm >= min(65535, sent["fc"]["malformed"] - drops_fc)
+    # the valid foreign frames at the simulator were recognised as foreign, none obeyed
+    assert sims.foreign >= sent["sim"]["valid"] - drops_sim
+    # lockstep: one period per applied command, nothing skipped or repeated
+    assert sims.periods == sims.applied
+
+    # ground truth: within 2 degrees of the target from settling (sim 2 s) to the end
+    truth = read_tlog(tmp_path / "sim.tlog", {"HIL_STATE_QUATERNION"})["HIL_STATE_QUATERNION"]
+    t_s = truth["time_usec"] * 1e-6
+    q = truth["attitude_quaternion"].astype(float)
+    hold = t_s >= 2.0
+    errs = np.array([angle_deg(tuple(row), target) for row in q[hold]])
+    wall = truth["timestamp_us"][hold] * 1e-6
+    during = (wall >= t_fuzz0) & (wall <= t_fuzz1)
+    assert during.sum() > 100, "the flight did not go on while the fuzz ran (a stall)"
+    assert errs.max() < 2.0, f"max error {errs.max():.3f} deg"
+    # armed throughout: every actuator message after arming says so (no failsafe disarm)
+    fc_t = read_tlog(tmp_path / "fc.tlog", {"HIL_ACTUATOR_CONTROLS"})["HIL_ACTUATOR_CONTROLS"]
+    ours = (fc_t["sysid"] == 1) & (fc_t["compid"] == 1)  # not the fuzz's own frames
+    armed = (fc_t["mode"][ours] & 128) != 0
+    first = int(np.argmax(armed))
+    assert armed[first:].all(), "disarmed during the fuzz"
+    gaps = np.diff(wall[during]) if during.sum() > 1 else np.array([0.0])
+    _record("fuzz_mavlink", {
+        "datagrams_to_fc": N_FRAMES, "datagrams_to_sim": N_FRAMES, "sent": sent, "kinds": kinds,
+        "fuzz_wall_s": t_fuzz1 - t_fuzz0, "kernel_drops_fc": drops_fc,
+        "kernel_drops_sim": drops_sim, "fc_bad_counted": fcs.gcs_bad, "fc_ok": fcs.gcs_ok,
+        "sim_bad_counted": sims.bad, "sim_foreign": sims.foreign,
+        "errors_comm_before": before.errors_comm, "errors_comm_after": after.errors_comm,
+        "drop_rate_comm_after": after.drop_rate_comm,
+        "errors_count1_after (refused)": after.errors_count1,
+        "sim_time_during_fuzz_s": float(t_s[hold][during][-1] - t_s[hold][during][0]),
+        "max_error_deg": float(errs.max()), "max_truth_gap_wall_s": float(gaps.max()),
+        "periods": sims.periods, "applied": sims.applied,
+    })
