@@ -180,9 +180,6 @@ class MavCodec:
 
 _V2_HEADER = struct.Struct("<BBBBBBBHB")
 _HIL_ACTUATOR_CONTROLS = mavlink.MAVLink_hil_actuator_controls_message
-_HAC_LEN = _HIL_ACTUATOR_CONTROLS.unpacker.size
-_HAC_CRC_EXTRA = bytes([_HIL_ACTUATOR_CONTROLS.crc_extra])
-_HAC_ID = _HIL_ACTUATOR_CONTROLS.id
 
 
 def _crc16(data: bytes) -> int:
@@ -239,31 +236,47 @@ class FastPacker:
         return body + bytes((crc & 0xFF, crc >> 8))
 
 
-def decode_hil_actuator_controls(
-    codec: MavCodec, data: bytes
-) -> tuple[int, int, int, tuple[float, ...], int, int] | None:
-    """Fast path for a datagram holding exactly one unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS.
+class FastUnpacker:
+    """Fast path for a datagram holding exactly one unsigned MAVLink 2 packet of one type.
 
-    Returns ``(src_system, src_component, time_usec, controls[16], mode, flags)`` and counts
-    the packet in ``codec.stats``; returns None (counting nothing) for anything else, including
-    a bad CRC, signed packets or a signing codec: the caller then uses `MavCodec.decode`, which
-    counts and explains it.
+    `unpack(data)` returns ``(src_system, src_component, fields)`` with ``fields`` the payload
+    values in wire order (``msg_cls.ordered_fieldnames``, arrays flattened) and counts the
+    packet in ``codec.stats``; it returns None, counting nothing, for anything else (another
+    type, several packets, a bad CRC, a signed packet or a signing codec): the caller then uses
+    `MavCodec.decode`, which counts and explains it.
     """
-    n = len(data)
-    if n < 13 or data[0] != 253 or data[2] != 0 or data[7] != _HAC_ID or data[8] or data[9]:
-        return None
-    plen = data[1]
-    if n != 12 + plen or plen > _HAC_LEN or codec.mav.signing.secret_key is not None:
-        return None
-    end = 10 + plen
-    if crc16(data[1:end] + _HAC_CRC_EXTRA) != data[end] | (data[end + 1] << 8):
-        return None
-    payload = data[10:end]
-    if plen < _HAC_LEN:
-        payload = payload + bytes(_HAC_LEN - plen)
-    f = _HIL_ACTUATOR_CONTROLS.unpacker.unpack(payload)
-    codec.stats.packets_ok += 1
-    return data[5], data[6], f[0], f[2:18], f[18], f[1]
+
+    def __init__(self, codec: MavCodec, msg_cls: type[mavlink.MAVLink_message]) -> None:
+        self._codec = codec
+        self._unpack = msg_cls.unpacker.unpack
+        self._size = msg_cls.unpacker.size
+        self._crc_extra = bytes([msg_cls.crc_extra])
+        self._id = msg_cls.id
+
+    def unpack(self, data: bytes) -> tuple[int, int, tuple[Any, ...]] | None:
+        n = len(data)
+        msg_id = self._id
+        if (
+            n < 13
+            or data[0] != 253
+            or data[2] != 0
+            or data[7] != msg_id & 0xFF
+            or data[8] != (msg_id >> 8) & 0xFF
+            or data[9] != msg_id >> 16
+        ):
+            return None
+        plen = data[1]
+        codec = self._codec
+        if n != 12 + plen or plen > self._size or codec.mav.signing.secret_key is not None:
+            return None
+        end = 10 + plen
+        if crc16(data[1:end] + self._crc_extra) != data[end] | (data[end + 1] << 8):
+            return None
+        payload = data[10:end]
+        if plen < self._size:
+            payload = payload + bytes(self._size - plen)
+        codec.stats.packets_ok += 1
+        return data[5], data[6], self._unpack(payload)
 
 
 class UdpLink:

@@ -31,9 +31,9 @@ from protocol.mavlink import (
     Address,
     Endpoint,
     FastPacker,
+    FastUnpacker,
     MavCodec,
     UdpLink,
-    decode_hil_actuator_controls,
     mavlink,
 )
 from sitl import dynamics
@@ -584,6 +584,7 @@ class SimulatorProcess:
         self.tlog = tlog
         self.fc_identity = fc_identity
         self.codec = MavCodec(SIM_SYSTEM_ID, SIM_COMPONENT_ID)
+        self._actuators = FastUnpacker(self.codec, mavlink.MAVLink_hil_actuator_controls_message)
         self.encoder = TelemetryEncoder(self.codec)
         self.stats = ProcessStats()
         self.link: UdpLink | None = None
@@ -670,8 +671,11 @@ class SimulatorProcess:
         """Decode one datagram; returns the best `on_actuator` result seen, or -1."""
         self.stats.datagrams_in += 1
         fsys, fcomp = self.fc_identity
-        fast = decode_hil_actuator_controls(self.codec, data)
-        if fast is not None:  # the hot path: one actuator message per datagram
+        got = self._actuators.unpack(data)
+        if got is not None:  # the hot path: one actuator message per datagram
+            # wire order: time_usec, flags, controls[16], mode
+            src_sys, src_comp, f = got
+            fast = (src_sys, src_comp, f[0], f[2:18], f[18], f[1])
             if fast[0] != fsys or fast[1] != fcomp:
                 self.stats.foreign += 1
                 return -1

@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from protocol.mavlink import FastPacker, MavCodec, decode_hil_actuator_controls
+from protocol.mavlink import FastPacker, FastUnpacker, MavCodec
 from sitl import dynamics
 from sitl.process import (
     ACCEPTED,
@@ -56,8 +56,9 @@ def lockstep_core(**kw: Any) -> SimulatorCore:
 
 def hover_state(altitude: float, stand: bool = False) -> dynamics.State:
     omega = VEHICLE.rotor_speed_for(HOVER)
-    return dynamics.initial_state(VEHICLE, position=(0, 0, -altitude), rotor_speed=omega,
-                                  on_ground=False if stand else None)
+    return dynamics.initial_state(
+        VEHICLE, position=(0, 0, -altitude), rotor_speed=omega, on_ground=False if stand else None
+    )
 
 
 def test_core_clock_advances_one_period_per_advance_and_never_on_input() -> None:
@@ -120,8 +121,11 @@ def test_core_disarmed_rotors_stay_stopped_and_vehicle_stays_on_ground() -> None
 
 @pytest.mark.parametrize("stand", [False, True])
 def test_core_hover_command_holds_still(stand: bool) -> None:
-    core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, stand=stand, altitude_m=10.0),
-                         initial=hover_state(10.0, stand))
+    core = SimulatorCore(
+        VEHICLE,
+        SimConfig(lockstep=True, stand=stand, altitude_m=10.0),
+        initial=hover_state(10.0, stand),
+    )
     for _ in range(1000):  # 2 s
         core.on_actuator(core.time_us, controls([HOVER] * 4), 128)
         core.advance_period()
@@ -133,8 +137,9 @@ def test_core_hover_command_holds_still(stand: bool) -> None:
 
 
 def _rates_after(cmd: list[float], periods: int = 50) -> tuple[float, float, float]:
-    core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, stand=True),
-                         initial=hover_state(0.0, stand=True))
+    core = SimulatorCore(
+        VEHICLE, SimConfig(lockstep=True, stand=True), initial=hover_state(0.0, stand=True)
+    )
     for _ in range(periods):
         core.on_actuator(core.time_us, controls(cmd), 128)
         core.advance_period()
@@ -154,8 +159,9 @@ def test_core_left_motors_up_rolls_right_wing_down() -> None:
 
 
 def test_core_nan_and_out_of_range_commands_are_sanitized_and_counted() -> None:
-    core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, stand=True),
-                         initial=hover_state(0.0, stand=True))
+    core = SimulatorCore(
+        VEHICLE, SimConfig(lockstep=True, stand=True), initial=hover_state(0.0, stand=True)
+    )
     bad = [math.nan, math.inf, -math.inf, 2.0]
     core.on_actuator(0, controls(bad), 128)
     assert core.command == (0.0, 0.0, 0.0, 1.0)
@@ -169,8 +175,11 @@ def test_core_nan_and_out_of_range_commands_are_sanitized_and_counted() -> None:
 
 
 def test_core_realtime_holds_command_then_esc_timeout_stops_rotors() -> None:
-    core = SimulatorCore(VEHICLE, SimConfig(lockstep=False, esc_timeout_s=0.1, stand=True),
-                         initial=hover_state(0.0, stand=True))
+    core = SimulatorCore(
+        VEHICLE,
+        SimConfig(lockstep=False, esc_timeout_s=0.1, stand=True),
+        initial=hover_state(0.0, stand=True),
+    )
     assert core.on_actuator(0, controls([HOVER] * 4), 128) == ACCEPTED
     timeout_periods = int(0.1 * 500)
     for _ in range(timeout_periods):
@@ -221,14 +230,20 @@ def _write(tmp_path: Path, text: str) -> str:
 
 def test_core_scenario_torque_step_gives_j_alpha(tmp_path: Path) -> None:
     tau = 0.02  # N*m about body x, from t = 0.1 s
-    env = load_environment(_write(tmp_path, f"""
+    env = load_environment(
+        _write(
+            tmp_path,
+            f"""
 [disturbance]
 torque_step_body = [{tau}, 0.0, 0.0]
 torque_step_time = 0.1
-"""))
+""",
+        )
+    )
     assert env is not None
-    core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, stand=True), env,
-                         initial=hover_state(0.0, stand=True))
+    core = SimulatorCore(
+        VEHICLE, SimConfig(lockstep=True, stand=True), env, initial=hover_state(0.0, stand=True)
+    )
     for _ in range(50):  # 0.1 s: nothing yet
         core.on_actuator(core.time_us, controls([HOVER] * 4), 128)
         core.advance_period()
@@ -245,8 +260,9 @@ def test_core_sensor_noise_is_reproducible_by_seed_and_truth_stays_clean(tmp_pat
     path = _write(tmp_path, "[disturbance]\ngyro_noise_std = 0.01\nattitude_noise_std = 0.002\n")
 
     def run(seed: int) -> list[tuple[float, ...]]:
-        core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, truth_divider=1),
-                             load_environment(path, seed=seed))
+        core = SimulatorCore(
+            VEHICLE, SimConfig(lockstep=True, truth_divider=1), load_environment(path, seed=seed)
+        )
         out: list[tuple[float, ...]] = []
         for _ in range(20):
             tel = core.telemetry()
@@ -289,7 +305,9 @@ def test_telemetry_encoder_round_trips_through_pymavlink() -> None:
     rx = MavCodec(1, 1)
     msgs = [m for p in enc.encode(core.telemetry()) for m in rx.decode(p)]
     assert [m.get_type() for m in msgs] == [
-        "ATTITUDE_QUATERNION", "HIL_STATE_QUATERNION", "HEARTBEAT"
+        "ATTITUDE_QUATERNION",
+        "HIL_STATE_QUATERNION",
+        "HEARTBEAT",
     ]
     assert rx.stats.packets_bad == 0
     aq, hs, hb = msgs
@@ -303,22 +321,32 @@ def test_telemetry_encoder_round_trips_through_pymavlink() -> None:
 def test_fast_actuator_decoder_agrees_with_pymavlink_and_rejects_the_rest() -> None:
     tx = MavCodec(1, 1)
     rx = MavCodec(1, 51)
+    unpacker = FastUnpacker(rx, mavlink.MAVLink_hil_actuator_controls_message)
     rng = random.Random(2)
     for mode in (0, 128):
         for _ in range(50):
             c = [rng.random() for _ in range(4)] + [0.0] * 12
             m = mavlink.MAVLink_hil_actuator_controls_message(rng.randrange(2**40), c, mode, 1)
             buf = tx.encode(m)
-            got = decode_hil_actuator_controls(rx, buf)
+            got = unpacker.unpack(buf)
             (ref,) = MavCodec(1, 51).decode(buf)
-            assert got == (1, 1, ref.time_usec, tuple(ref.controls), ref.mode, ref.flags)
+            assert got is not None
+            f = got[2]
+            assert (got[0], got[1], f[0], f[2:18], f[18], f[1]) == (
+                1,
+                1,
+                ref.time_usec,
+                tuple(ref.controls),
+                ref.mode,
+                ref.flags,
+            )
     ok = rx.stats.packets_ok
     buf = tx.encode(mavlink.MAVLink_hil_actuator_controls_message(5, [0.5] * 16, 128, 0))
     corrupt = bytearray(buf)
     corrupt[20] ^= 0xFF
     hb = tx.encode(mavlink.MAVLink_heartbeat_message(2, 0, 0, 0, 4, 3))
     for bad in (bytes(corrupt), buf[:-1], buf + b"\0", hb, b"", buf + buf):
-        assert decode_hil_actuator_controls(rx, bad) is None
+        assert unpacker.unpack(bad) is None
     assert rx.stats.packets_ok == ok  # nothing counted: the slow path explains it
 
 
@@ -341,7 +369,10 @@ class Sim:
         self.port = free_port()
         self.proc = subprocess.Popen(
             [PYTHON, "-m", "sitl", "--link", f"udpin:127.0.0.1:{self.port}", *args],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         assert self.proc.stderr is not None
         line = self.proc.stderr.readline()  # the "listening on" line: the socket is bound
@@ -383,8 +414,13 @@ class Sim:
     def attitude(self, timeout: float = 5.0) -> Any:
         return self.recv_until(lambda m: m.get_type() == "ATTITUDE_QUATERNION", timeout)
 
-    def fly(self, periods: int, cmd: Callable[[int], list[float]], mode: int = 128,
-            on_msg: Callable[[Any], None] | None = None) -> Any:
+    def fly(
+        self,
+        periods: int,
+        cmd: Callable[[int], list[float]],
+        mode: int = 128,
+        on_msg: Callable[[Any], None] | None = None,
+    ) -> Any:
         """Lockstep: answer each new ATTITUDE_QUATERNION ``periods`` times; returns the last."""
         last = None
         for _ in range(periods):
@@ -433,8 +469,9 @@ def sim_factory() -> Iterator[Callable[..., Sim]]:
 def summary_counts(err: str) -> dict[str, int]:
     line = [ln for ln in err.splitlines() if "periods" in ln and "packets in" in ln]
     assert len(line) == 1, err
-    m = re.search(r"(\d+) periods .*packets in (\d+) \(bad (\d+), foreign (\d+)\), out (\d+)",
-                  line[0])
+    m = re.search(
+        r"(\d+) periods .*packets in (\d+) \(bad (\d+), foreign (\d+)\), out (\d+)", line[0]
+    )
     assert m, line[0]
     keys = ("periods", "in", "bad", "foreign", "out")
     return dict(zip(keys, (int(g) for g in m.groups()), strict=True))
@@ -466,9 +503,12 @@ def test_process_silent_until_it_hears_the_fc_then_lockstep_advances_one_period_
     sim.actuator((t + 2) * 1000, controls([0.0] * 4), 0)
     assert sim.attitude(1.0).time_boot_ms == t
     sim.actuator(t * 1000, controls([0.0] * 4), 0)
-    assert sim.recv_until(
-        lambda m: m.get_type() == "ATTITUDE_QUATERNION" and m.time_boot_ms != t
-    ).time_boot_ms == t + 2
+    assert (
+        sim.recv_until(
+            lambda m: m.get_type() == "ATTITUDE_QUATERNION" and m.time_boot_ms != t
+        ).time_boot_ms
+        == t + 2
+    )
     rc, err = sim.stop()
     assert rc == 0
     assert summary_counts(err)["foreign"] == 1
@@ -486,9 +526,7 @@ def test_process_disarmed_stays_on_ground_and_hover_holds_in_free_flight(
             truth.append(m)
 
     sim.fly(250, lambda _t: [1.0] * 4, mode=0, on_msg=keep)  # full command, disarmed
-    assert truth and all(
-        m.alt == truth[0].alt and (m.vx, m.vy, m.vz) == (0, 0, 0) for m in truth
-    )
+    assert truth and all(m.alt == truth[0].alt and (m.vx, m.vy, m.vz) == (0, 0, 0) for m in truth)
     assert all(m.zacc == pytest.approx(-1000, abs=2) for m in truth)  # resting: -1 g
     sim.stop()
 
@@ -603,9 +641,12 @@ def test_process_udpout_announces_until_the_fc_answers() -> None:
     fc.bind(("127.0.0.1", 0))
     fc.settimeout(5.0)
     port = fc.getsockname()[1]
-    proc = subprocess.Popen([PYTHON, "-m", "sitl", "--lockstep", "--quiet",
-                             "--link", f"udpout:127.0.0.1:{port}"], cwd=ROOT,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [PYTHON, "-m", "sitl", "--lockstep", "--quiet", "--link", f"udpout:127.0.0.1:{port}"],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         codec = MavCodec(1, 1)
         data, addr = fc.recvfrom(65535)
@@ -666,8 +707,9 @@ def test_process_writes_a_tlog_of_both_directions(
     ],
 )
 def test_process_bad_flags_exit_nonzero_with_one_clear_line(args: list[str], needle: str) -> None:
-    r = subprocess.run([PYTHON, "-m", "sitl", *args], cwd=ROOT, capture_output=True, text=True,
-                       timeout=30)
+    r = subprocess.run(
+        [PYTHON, "-m", "sitl", *args], cwd=ROOT, capture_output=True, text=True, timeout=30
+    )
     assert r.returncode != 0
     assert "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
@@ -676,20 +718,43 @@ def test_process_bad_flags_exit_nonzero_with_one_clear_line(args: list[str], nee
 
 def test_process_bad_scenario_field_is_named(tmp_path: Path) -> None:
     bad = _write(tmp_path, "[disturbance]\ngyro_noise_std = -1.0\n")
-    r = subprocess.run([PYTHON, "-m", "sitl", "--scenario", bad], cwd=ROOT, capture_output=True,
-                       text=True, timeout=30)
+    r = subprocess.run(
+        [PYTHON, "-m", "sitl", "--scenario", bad],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "gyro_noise_std" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_process_help_documents_every_flag_with_units() -> None:
-    r = subprocess.run([PYTHON, "-m", "sitl", "--help"], cwd=ROOT, capture_output=True,
-                       text=True, timeout=30)
+    r = subprocess.run(
+        [PYTHON, "-m", "sitl", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=30
+    )
     assert r.returncode == 0
-    for flag in ("--link", "--lockstep", "--lockstep-resend-ms", "--speed", "--esc-timeout-ms",
-                 "--physics-rate", "--rate", "--truth-divider", "--vehicle", "--stand",
-                 "--altitude", "--attitude", "--rates", "--scenario", "--seed", "--duration",
-                 "--tlog", "--quiet", "--verbose"):
+    for flag in (
+        "--link",
+        "--lockstep",
+        "--lockstep-resend-ms",
+        "--speed",
+        "--esc-timeout-ms",
+        "--physics-rate",
+        "--rate",
+        "--truth-divider",
+        "--vehicle",
+        "--stand",
+        "--altitude",
+        "--attitude",
+        "--rates",
+        "--scenario",
+        "--seed",
+        "--duration",
+        "--tlog",
+        "--quiet",
+        "--verbose",
+    ):
         assert flag in r.stdout
     for unit in ("Hz", "deg", "deg/s", " ms", " m"):
         assert unit in r.stdout
