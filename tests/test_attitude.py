@@ -111,9 +111,9 @@ def test_accel_capacity_matches_the_mixer_limit():
     inertia = (P.ixx, P.iyy, P.izz)
     for axis in [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0.6, 0.0, 0.8), (0.48, -0.6, 0.64)]:
         a = accel_capacity(P, axis)
-        tau = tuple(j * a * c for j, c in zip(inertia, axis, strict=True))
-        assert not mixer.mix(hover, tuple(0.999 * t for t in tau)).saturated
-        assert mixer.mix(hover, tuple(1.01 * t for t in tau)).saturated
+        tx, ty, tz = (j * a * c for j, c in zip(inertia, axis, strict=True))
+        assert not mixer.mix(hover, (0.999 * tx, 0.999 * ty, 0.999 * tz)).saturated
+        assert mixer.mix(hover, (1.01 * tx, 1.01 * ty, 1.01 * tz)).saturated
     # the Iris: ~2.85 N*m of roll torque at hover collective, yaw much weaker
     assert P.ixx * accel_capacity(P, (1, 0, 0)) == pytest.approx(2.85, rel=0.02)
     assert accel_capacity(P, (0, 0, 1)) < 0.25 * accel_capacity(P, (1, 0, 0))
@@ -240,3 +240,18 @@ def test_hot_path_output_is_a_normal_frozen_dataclass():
     assert out == rebuilt and repr(out) == repr(rebuilt) and hash(out) == hash(rebuilt)
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.torque = (0.0, 0.0, 0.0)  # type: ignore[misc]
+
+
+@settings(max_examples=100, deadline=None)
+@given(quats, rates, rates)
+def test_torque_is_j_alpha_plus_gyroscopic_term(q, w, w_ff):
+    """At the target, with the lag model and the integral off, the law is a pure rate loop:
+    alpha = k_rate * (w_ff - w) and torque = J alpha + w x (J w)."""
+    p = with_param(with_param(P, "ATT_LAG_COMP", 0.0), "ATT_RATE_I", 0.0)
+    out = SlerpAttitudeController(p).update(q, w, q, 0.002, w_ff)
+    j = np.diag([p.ixx, p.iyy, p.izz])
+    wv = np.array(w)
+    alpha = p.rate_gain * (np.array(w_ff) - wv)
+    expect = j @ alpha + np.cross(wv, j @ wv)
+    assert out.torque == pytest.approx(tuple(expect), abs=1e-9)
+    assert out.rate_setpoint == pytest.approx(w_ff, abs=1e-12)
