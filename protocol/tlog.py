@@ -44,7 +44,6 @@ from types import ModuleType
 from typing import Any, BinaryIO
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
 __all__ = [
@@ -465,18 +464,10 @@ def x25_crc(data: bytes | bytearray, crc_extra: int | None = None) -> int:
     return crc
 
 
-def _crc_rows(buf: NDArray[np.uint8], starts: NDArray[np.int64], k: int) -> NDArray[np.uint16]:
-    """CRC over ``buf[s : s + k]`` for every start ``s`` (no CRC_EXTRA yet), vectorised."""
-    width = (k + 1) & ~1
-    rows = sliding_window_view(buf, width)[starts]  # (n, width) copy
-    words = rows.view("<u2")
-    crc = np.full(starts.shape[0], 0xFFFF, dtype=np.uint16)
-    t16 = _T16
-    for j in range(k // 2):
-        crc = t16[crc ^ words[:, j]]
-    if k & 1:
-        crc = (crc >> 8) ^ _T8[(crc ^ rows[:, k - 1]) & 0xFF]
-    return crc
+def _row_view(buf: NDArray[np.uint8], width: int) -> NDArray[Any]:
+    """Element ``i`` is the ``width`` bytes from ``buf[i]`` (as one void item): gathering rows
+    through it is a 1-D take, faster than fancy indexing a 2-D sliding window."""
+    return np.ndarray((buf.shape[0] - width + 1,), dtype=f"V{width}", buffer=buf, strides=(1,))
 
 
 _CRC_CHUNK = 16384  # rows per CRC chunk: the gathered rows stay in cache while the columns run
@@ -493,13 +484,13 @@ def _crc_check(
     n = starts.shape[0]
     ok = np.empty(n, dtype=bool)
     width = (k + 3) & ~1  # the k bytes and the stored CRC, rounded up to whole 16-bit words
-    windows = sliding_window_view(buf, width)
+    windows = _row_view(buf, width)
     n_words = k // 2
     crc_all = np.empty(n, dtype=np.uint16)
     tmp_all = np.empty(min(n, _CRC_CHUNK), dtype=np.uint16)
     t16, t8 = _T16, _T8
     for a in range(0, n, _CRC_CHUNK):
-        rows = windows[starts[a : a + _CRC_CHUNK]]  # (m, width) copy
+        rows = windows[starts[a : a + _CRC_CHUNK]].view(np.uint8).reshape(-1, width)
         m = rows.shape[0]
         # Word columns contiguous: one pass per 16-bit column, all rows at once.
         words = np.ascontiguousarray(rows.view("<u2")[:, :n_words].T)
@@ -530,7 +521,7 @@ class _Candidates:
     end: NDArray[np.int64]
     ts: NDArray[np.uint64]
     msgid: NDArray[np.int64]
-    plen: NDArray[np.int64]
+    plen: NDArray[np.uint8]
     v2: NDArray[np.bool_]
     signed: NDArray[np.bool_]
     chain_ok: NDArray[np.bool_]
@@ -617,8 +608,8 @@ def _scan_block(buf: NDArray[np.uint8], lo: int, hi: int, n: int) -> _Candidates
     if top <= lo:
         return _empty_candidates()
     pos = _magic_positions(buf, lo, top)
-    # Bytes 8..15 of each candidate: magic, len, incompat flags (MAVLink 2), ...
-    h = _byte_view(buf, 8, "<u8")[pos]
+    # Bytes 8..11 of each candidate: magic, len, incompat flags (MAVLink 2), ...
+    h = _byte_view(buf, 8, "<u4")[pos]
     length = _LENGTH[((h & 3) << 16) | ((h >> 8) & 0xFFFF)]
     end = pos + length
     valid = length > 0
@@ -665,16 +656,18 @@ def _scan_block(buf: NDArray[np.uint8], lo: int, hi: int, n: int) -> _Candidates
     if keep.shape[0] != pos.shape[0]:
         pos, end, h, ts, chain_ok = pos[keep], end[keep], h[keep], ts[keep], chain_ok[keep]
     v2 = (h & 0xFF) == _MAGIC_V2
-    # MAVLink 2: the 24-bit ID is bytes 15..17; MAVLink 1: the ID is byte 13.
-    msgid = np.where(v2, _byte_view(buf, 15, "<u4")[pos] & 0xFFFFFF, (h >> 40) & 0xFF).astype(
-        np.int64
-    )
+    # MAVLink 2: the 24-bit ID is bytes 15..17; MAVLink 1 (rare): the ID is byte 13.
+    msgid = _byte_view(buf, 15, "<u4")[pos].astype(np.int64)
+    msgid &= 0xFFFFFF
+    v1 = np.flatnonzero(~v2)
+    if v1.shape[0]:
+        msgid[v1] = buf[pos[v1] + 13]
     return _Candidates(
         pos=pos,
         end=end,
         ts=ts,
         msgid=msgid,
-        plen=((h >> 8) & 0xFF).astype(np.int64),
+        plen=((h >> 8) & 0xFF).astype(np.uint8),
         v2=v2,
         signed=v2 & (((h >> 16) & 1) == 1),
         chain_ok=chain_ok,
@@ -685,8 +678,8 @@ def _empty_candidates() -> _Candidates:
     i64 = np.zeros(0, dtype=np.int64)
     b = np.zeros(0, dtype=bool)
     return _Candidates(
-        pos=i64, end=i64, ts=np.zeros(0, dtype=np.uint64), msgid=i64, plen=i64, v2=b,
-        signed=b, chain_ok=b,
+        pos=i64, end=i64, ts=np.zeros(0, dtype=np.uint64), msgid=i64,
+        plen=np.zeros(0, dtype=np.uint8), v2=b, signed=b, chain_ok=b,
     )  # fmt: skip
 
 
@@ -795,7 +788,9 @@ def _scan(
     k_idx = np.flatnonzero(known)
     crc_ok = np.zeros(len(cand), dtype=bool)
     if k_idx.shape[0]:
-        crc_len = (cand.plen[k_idx] + np.where(cand.v2[k_idx], 9, 5)).astype(np.uint16)
+        crc_len = cand.plen[k_idx].astype(np.uint16) + np.where(cand.v2[k_idx], 9, 5).astype(
+            np.uint16
+        )
         order = np.argsort(crc_len, kind="stable")  # radix sort for 16-bit keys
         sorted_len = crc_len[order]
         cuts = np.flatnonzero(np.diff(sorted_len)) + 1
@@ -892,14 +887,14 @@ def _decode_type(
     if spec.size == 0:
         return {}
     starts = rec.pos + np.where(rec.v2, 18, 14)
-    rows = sliding_window_view(buf, spec.size)[starts]  # (n, size) copy
+    rows = _row_view(buf, spec.size)[starts].view(np.uint8).reshape(n, spec.size)
     shortest = int(rec.plen.min())
     if shortest < spec.size:
         # MAVLink 2 drops trailing zero bytes (and MAVLink 1 lacks extensions): zero-pad.
         # Only columns past the shortest payload can need it (uint8: payloads are <= 255 B).
         tail = rows[:, shortest:]
         cols = np.arange(shortest, spec.size, dtype=np.uint8)
-        np.multiply(tail, cols[None, :] < rec.plen.astype(np.uint8)[:, None], out=tail)
+        np.multiply(tail, cols[None, :] < rec.plen[:, None], out=tail)
     table = rows.view(spec.dtype).reshape(n)
     out: dict[str, NDArray[Any]] = {}
     for name in spec.fieldnames:
