@@ -29,6 +29,8 @@ from protocol.mavlink import (
     HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP,
     MAV_MODE_FLAG_SAFETY_ARMED,
     Endpoint,
+    FastPacker,
+    FastUnpacker,
     MavCodec,
     UdpLink,
 )
@@ -87,6 +89,12 @@ class FlightController:
         self.store = ParamStore(options.params_path)
         self.core = FlightCore(self.store.attitude, self.store.config)
         self.codec_sim = MavCodec(options.system_id, 1)
+        aq_cls = mavlink.MAVLink_attitude_quaternion_message
+        self._aq_unpacker = FastUnpacker(self.codec_sim, aq_cls)
+        self._pack_actuators = FastPacker(
+            self.codec_sim, mavlink.MAVLink_hil_actuator_controls_message
+        ).pack
+        self._actuator_flags = HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if options.lockstep else 0
         self.codec_gcs = MavCodec(
             options.system_id,
             1,
@@ -191,13 +199,26 @@ class FlightController:
 
     # -- the hot path --------------------------------------------------------------------------
     def _on_sim_datagram(self, data: bytes, t_wall: float) -> None:
+        fast = self._aq_unpacker.unpack(data)
+        if fast is not None:  # the hot path: one ATTITUDE_QUATERNION per datagram
+            self._log(data)
+            f = fast[2]
+            self._on_attitude(f[0], (f[1], f[2], f[3], f[4]), (f[5], f[6], f[7]), t_wall)
+            return
         for msg in self.codec_sim.decode(data):
             self._log(msg.get_msgbuf())
             if msg.get_type() == "ATTITUDE_QUATERNION":
-                self._on_attitude(msg, t_wall)
+                self._on_attitude(
+                    msg.time_boot_ms,
+                    (msg.q1, msg.q2, msg.q3, msg.q4),
+                    (msg.rollspeed, msg.pitchspeed, msg.yawspeed),
+                    t_wall,
+                )
 
-    def _on_attitude(self, msg: Any, t_wall: float) -> None:
-        t_ms = msg.time_boot_ms
+    def _on_attitude(
+        self, t_ms: int, q_raw: tuple[float, ...], w: tuple[float, float, float], t_wall: float
+    ) -> None:
+        """One telemetry sample: attitude (unit quaternion) and body rates (rad/s)."""
         if self.core.telemetry_lost:
             # a (re)started simulator: its clock starts again, forget the old period
             self.last_answer = None
@@ -211,11 +232,10 @@ class FlightController:
         if last is not None and t_ms < last[0] and last[0] - t_ms < 1000:
             return  # a late duplicate of older telemetry
         try:
-            q = qm.validate_unit((msg.q1, msg.q2, msg.q3, msg.q4), tolerance=0.05)
+            q = qm.validate_unit(q_raw, tolerance=0.05)
         except ValueError:
             self.codec_sim.stats.count_bad("bad attitude quaternion")
             return
-        w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         if not (math.isfinite(w[0]) and math.isfinite(w[1]) and math.isfinite(w[2])):
             self.codec_sim.stats.count_bad("bad body rates")
             return
@@ -226,13 +246,16 @@ class FlightController:
         step = self.core.on_attitude(t_sim, q, w, t_wall)
         m = step.motors
         armed = self.core.armed
-        out = mavlink.MAVLink_hil_actuator_controls_message(
+        # wire order: time_usec, flags, controls[16], mode
+        buf = self._pack_actuators(
             t_ms * 1000,
-            [m[0], m[1], m[2], m[3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            self._actuator_flags,
+            m[0], m[1], m[2], m[3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
             MAV_MODE_FLAG_SAFETY_ARMED if armed else 0,
-            HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if self.opt.lockstep else 0,
-        )
-        buf = self._send_sim(out)
+        )  # fmt: skip
+        assert self.sim_link is not None
+        self.sim_link.send(buf)
+        self._log(buf)
         self.last_answer = (t_ms, buf)
         for sink in self.opt.extra_outputs:
             sink(m, armed, t_sim)
