@@ -13,7 +13,7 @@ It reads the whole file, then works on all records at once with numpy:
 1. candidates: every position ``p`` whose byte ``p + 8`` is a MAVLink magic (0xFD, 0xFE), with
    the length implied by the header. A candidate whose timestamp is not within
    :data:`PLAUSIBLE_WINDOW_US` of a nearby "anchor" (a candidate whose successor in the layout
-   is also a candidate and whose timestamp agrees with the neighbouring anchors) is dropped.
+   is also a candidate and whose stamp agrees with the next or previous such one) is dropped.
    Every candidate is judged on its own, so reading resumes right after corrupt, truncated or
    foreign bytes, and nothing valid is lost however the bytes before it were damaged.
 2. CRC: CRC-16/MCRF4XX (x25) with the message's CRC_EXTRA, vectorised over all candidates of
@@ -56,6 +56,7 @@ __all__ = [
     "iter_tlog_packets",
     "new_log_path",
     "read_tlog",
+    "x25_crc",
 ]
 
 _TS = struct.Struct(">Q")

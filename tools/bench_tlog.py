@@ -7,9 +7,10 @@ Generates a synthetic tlog (tools/make_test_tlog.py: the project's lockstep mess
 MAVLink 1, 3% signed) in a temporary directory. pymavlink reads the first ``--pymavlink-messages``
 records (a prefix of the same log, written as its own file) with
 ``mavutil.mavlink_connection(path, dialect="common")`` and ``recv_match()`` until None; its rate
-is scaled to the full log. read_tlog reads the full log (best of ``--repeat`` runs). Both run in
-this one process, one after the other, so they see the same machine load. Also checks that both
-readers agree on every field of the prefix.
+is scaled to the full log. read_tlog reads the full log. Both run in this one process, taking
+turns for ``--rounds`` rounds (each round: pymavlink once, read_tlog ``--repeat`` times), so they
+see the same machine load; the best time of each counts. Also checks that both readers agree on
+every field of the first 200 messages of each type, and that read_tlog finds every record.
 """
 
 from __future__ import annotations
@@ -84,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--pymavlink-messages", type=int, default=None, help="prefix pymavlink reads"
     )
-    parser.add_argument("--repeat", type=int, default=3, help="read_tlog runs (best counts)")
+    parser.add_argument("--repeat", type=int, default=3, help="read_tlog runs per round")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of both readers")
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args(argv)
     n = args.messages or (100_000 if args.quick else 1_000_000)
@@ -102,24 +104,27 @@ def main(argv: list[str] | None = None) -> int:
         size = full.stat().st_size
         print(f"generated {n:,} messages ({size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s")
 
-        count_pm, t_pm, first = _pymavlink_read(prefix)
+        t_pm = best = float("inf")
+        data = None
+        first: dict[str, list[Any]] = {}
+        count_pm = 0
+        for _ in range(args.rounds):
+            count_pm, t, first = _pymavlink_read(prefix)
+            t_pm = min(t_pm, t)
+            for _ in range(args.repeat):
+                t0 = time.perf_counter()
+                data = read_tlog(full)
+                best = min(best, time.perf_counter() - t0)
+        assert data is not None
         rate_pm = count_pm / t_pm
         print(
             f"pymavlink recv_match: {count_pm:,} messages in {t_pm:.2f} s = {rate_pm:,.0f} msg/s"
-            f" (full log scaled: {n / rate_pm:.1f} s)"
+            f" (best of {args.rounds}; full log scaled: {n / rate_pm:.1f} s)"
         )
-
-        best = float("inf")
-        data = None
-        for _ in range(args.repeat):
-            t0 = time.perf_counter()
-            data = read_tlog(full)
-            best = min(best, time.perf_counter() - t0)
-        assert data is not None
         rate = data.stats.records_ok / best
         print(
             f"read_tlog: {data.stats.records_ok:,} messages in {best:.3f} s = {rate:,.0f} msg/s"
-            f" (best of {args.repeat}; {size / best / 1e6:.0f} MB/s)"
+            f" (best of {args.rounds * args.repeat}; {size / best / 1e6:.0f} MB/s)"
         )
         print(f"speed-up: {rate / rate_pm:.1f}x")
         ok = data.stats.records_ok == n and data.stats.clean and _agree(prefix, first)
