@@ -66,6 +66,17 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _window(text: str) -> tuple[float, float]:
+    start, sep, end = text.partition(":")
+    try:
+        a, b = float(start), float(end)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:END in s, got {text!r}") from None
+    if not sep or not (0 <= a < b and math.isfinite(b)):
+        raise argparse.ArgumentTypeError(f"expected 0 <= START < END, got {text!r}")
+    return a, b
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=PROG,
@@ -125,6 +136,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="initial attitude, ZYX Euler angles in deg (default 0,0,0)")
     v.add_argument("--rates", type=_triple, default=(0.0, 0.0, 0.0), metavar="P,Q,R",
                    help="initial body rates (FRD), deg/s (default 0,0,0)")
+    c = p.add_argument_group("CAN (DroneCAN ESC nodes 21..24, sitl/can_escs.py)")
+    c.add_argument("--can", default="none", metavar="INTERFACE:CHANNEL|none",
+                   help="CAN bus for the simulated ESC nodes, e.g. socketcan:vcan0 or "
+                        "remote:ws://127.0.0.1:PORT/ (default %(default)s)")
+    c.add_argument("--actuators", choices=("mavlink", "can", "auto"), default="mavlink",
+                   help="motor command source: HIL_ACTUATOR_CONTROLS, DroneCAN RawCommand, or "
+                        "CAN while its commands are fresh and MAVLink otherwise (default "
+                        "%(default)s); in lockstep HIL_ACTUATOR_CONTROLS paces time in every mode")
+    c.add_argument("--cut-mavlink-actuators-at", type=_nonneg_float, default=None, metavar="S",
+                   help="test hook: ignore the MAVLink motor values from this simulation time "
+                        "on (the messages still pace lockstep)")
+    c.add_argument("--cut-can-actuators", type=_window, default=None, metavar="START:END",
+                   help="test hook: ignore DroneCAN RawCommands between these simulation "
+                        "times, s (auto fails over to MAVLink and back)")
+    c.add_argument("--can-log", default=None, metavar="FILE",
+                   help="log the simulator's CAN frames to this .asc or .blf file")
     d = p.add_argument_group("disturbances and logging")
     d.add_argument("--scenario", default=None, metavar="FILE",
                    help="disturbance scenario TOML (external force/torque, wind, sensor noise "
@@ -211,10 +238,37 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except (ConfigError, ValueError) as exc:
         return _fail(str(exc))
+    if args.actuators != "mavlink" and args.can.strip().lower() == "none":
+        return _fail(f"--actuators {args.actuators} needs a CAN bus (--can INTERFACE:CHANNEL)")
+    if (args.actuators != "mavlink" or args.cut_mavlink_actuators_at is not None
+            or args.cut_can_actuators is not None):
+        from sitl.can_escs import ActuatorSelector
+
+        core.select_command = ActuatorSelector(
+            args.actuators, config.esc_timeout_s, args.cut_mavlink_actuators_at,
+            args.cut_can_actuators,
+        ).select
+    can_escs = None
+    if args.can.strip().lower() != "none":
+        from protocol.canbus import parse_can_spec
+        from sitl.can_escs import CanEscs
+
+        try:
+            parse_can_spec(args.can)
+            can_escs = CanEscs(args.can, vehicle, log_path=args.can_log)
+        except ValueError as exc:
+            return _fail(f"--can: {exc}")
     try:
         proc.open()
     except LinkError as exc:
         return _fail(f"--link: {exc}", 1)
+    if can_escs is not None:
+        try:
+            can_escs.open()
+        except (ValueError, OSError) as exc:
+            proc.close()
+            return _fail(f"--can: {exc}", 1)
+        proc.attach_can(can_escs)
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         proc.request_stop(signal.Signals(signum).name)
@@ -234,6 +288,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         proc.run()
     finally:
         proc.close()
+        if can_escs is not None:
+            can_escs.close()
     log.info("%s", proc.summary())
     return 0
 

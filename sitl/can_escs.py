@@ -90,14 +90,18 @@ class ActuatorSelector:
             (and, with no fresh source left, the rotors spin down).
         cut_mavlink_at_s: from this simulation time on, MAVLink motor values are ignored (a
             test hook; None = never).
+        cut_can_s: ``(start, end)`` simulation seconds during which RawCommands are ignored
+            (a test hook for failover to MAVLink and back; None = never).
 
     ``source`` is the source in use (``mavlink``, ``can`` or ``none``), ``switches`` counts
-    changes of it, ``switch_log`` lists ``(t_us, from, to)``. Raises ValueError for a bad mode
+    changes of it, ``switch_log`` lists ``(t_us, from, to)``, ``applied`` is what the last
+    :meth:`select` returned. Raises ValueError for a bad mode
     or timeout.
     """
 
     def __init__(self, mode: str = "mavlink", esc_timeout_s: float = 0.1,
-                 cut_mavlink_at_s: float | None = None) -> None:
+                 cut_mavlink_at_s: float | None = None,
+                 cut_can_s: tuple[float, float] | None = None) -> None:
         if mode not in ACTUATOR_MODES:
             raise ValueError(f"--actuators must be one of {', '.join(ACTUATOR_MODES)}, "
                              f"got {mode!r}")
@@ -107,6 +111,12 @@ class ActuatorSelector:
                                                  and math.isfinite(cut_mavlink_at_s)):
             raise ValueError(f"--cut-mavlink-actuators-at must be >= 0 s, got "
                              f"{cut_mavlink_at_s!r}")
+        if cut_can_s is not None and not (0 <= cut_can_s[0] < cut_can_s[1]
+                                          and math.isfinite(cut_can_s[1])):
+            raise ValueError(f"--cut-can-actuators needs 0 <= START < END, got {cut_can_s!r}")
+        self._cut_can_us = None if cut_can_s is None else (int(round(cut_can_s[0] * 1e6)),
+                                                           int(round(cut_can_s[1] * 1e6)))
+        self.can_cut_commands = 0  # RawCommands ignored (the CAN cut)
         self.mode = mode
         self._timeout_us = int(round(esc_timeout_s * 1e6))
         self._cut_us = None if cut_mavlink_at_s is None else int(round(cut_mavlink_at_s * 1e6))
@@ -118,9 +128,14 @@ class ActuatorSelector:
         self._mav_last_us: int | None = None
         self.can_command: Command4 = ZERO4
         self.can_last_us: int | None = None
+        self.applied: tuple[Command4, bool] = (ZERO4, False)  # what the last select returned
 
     def on_can_command(self, command: Sequence[float], t_us: int) -> None:
         """A RawCommand (already in 0..1, ESC order) taken at simulation time ``t_us``."""
+        cut = self._cut_can_us
+        if cut is not None and cut[0] <= t_us < cut[1]:
+            self.can_cut_commands += 1
+            return
         self.can_command = (float(command[0]), float(command[1]), float(command[2]),
                             float(command[3]))
         self.can_last_us = t_us
@@ -157,11 +172,14 @@ class ActuatorSelector:
                      self.source, source, t_us * 1e-6, self.switches)
             self.source = source
         if source == "mavlink":
-            return self._mav_held
-        if source == "can":
+            applied = self._mav_held
+        elif source == "can":
             c = self.can_command
-            return c, (c[0] > 0.0 or c[1] > 0.0 or c[2] > 0.0 or c[3] > 0.0)
-        return ZERO4, False
+            applied = (c, c[0] > 0.0 or c[1] > 0.0 or c[2] > 0.0 or c[3] > 0.0)
+        else:
+            applied = (ZERO4, False)
+        self.applied = applied
+        return applied
 
 
 # ---------------------------------------------------------------------------------------------

@@ -286,6 +286,11 @@ class SimulatorCore:
         self._esc_stopped = True
         self._v_prev: Vec3 = self.state.velocity
         self._tel: Telemetry | None = None
+        #: Optional source selection (sitl/can_escs.py ActuatorSelector.select): called with
+        #: (t_us, MAVLink command, MAVLink armed, sim time of the last MAVLink command or None)
+        #: and returns the (commands, armed) the rotors get; it applies its own ESC timeout.
+        self.select_command: Callable[[int, Command4, bool, int | None],
+                                      tuple[Command4, bool]] | None = None
         make = getattr(dynamics, "make_stepper", None)
         if make is not None:
             self._stepper: Callable[..., State] = make(vehicle, self._dt)
@@ -362,6 +367,9 @@ class SimulatorCore:
     def effective_command(self) -> tuple[Command4, bool]:
         """The (commands, armed) the rotors get now, after the ESC timeout."""
         last = self._last_rx_us
+        select = self.select_command
+        if select is not None:
+            return select(self.time_us, self.command, self.armed, last)
         if last is None or self.time_us - last > self._esc_timeout_us:
             return ZERO4, False
         return self.command, self.armed
@@ -568,6 +576,8 @@ class SimulatorProcess:
         lockstep_resend_s: float = 0.05,
         duration_s: float | None = None,
         tlog: Any = None,
+        can: Any = None,
+        can_wait_s: float = 0.02,
         fc_identity: tuple[int, int] = (FC_SYSTEM_ID, FC_COMPONENT_ID),
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
@@ -582,6 +592,12 @@ class SimulatorProcess:
         self.resend_s = float(lockstep_resend_s)
         self.duration_us = None if duration_s is None else int(round(duration_s * 1e6))
         self.tlog = tlog
+        # CAN (sitl/can_escs.py): `can` is an opened CanEscs (see attach_can and _advance).
+        self.can: Any = None
+        self.can_wait_s = float(can_wait_s)
+        self.advance: Callable[[], None] = core.advance_period
+        if can is not None:
+            self.attach_can(can)
         self.fc_identity = fc_identity
         self.codec = MavCodec(SIM_SYSTEM_ID, SIM_COMPONENT_ID)
         self._actuators = FastUnpacker(self.codec, mavlink.MAVLink_hil_actuator_controls_message)
@@ -809,7 +825,7 @@ class SimulatorProcess:
 
         # The FC's first packet may already have been the command for t_0.
         if current:
-            core.advance_period()
+            self.advance()
         flush()
         while self.stop_reason is None:
             if self._done():
@@ -837,7 +853,7 @@ class SimulatorProcess:
                         log.debug("recv failed: %s", exc)
                         break
                     if handle(data, addr) == CURRENT:
-                        core.advance_period()
+                        self.advance()
                         flush()
                         if self._done():
                             break
@@ -873,13 +889,40 @@ class SimulatorProcess:
                             handle(data, addr)
                     continue
             # Due: run one period. If far behind (e.g. the machine stalled), re-anchor.
-            core.advance_period()
+            self.advance()
             send_tel()
             now = monotonic()
             if now - next_t > max(0.1, 10 * period_wall):
                 self.stats.slips += 1
                 t0 = now
                 k0 = core.period_index
+
+    def attach_can(self, can: Any) -> None:
+        """Use the opened CAN ESC nodes ``can`` (sitl/can_escs.py CanEscs) from now on."""
+        self.can = can
+        self.advance = self._advance
+
+    @property
+    def selector(self) -> Any:
+        """The ActuatorSelector behind ``core.select_command`` (None when not set)."""
+        return getattr(self.core.select_command, "__self__", None)
+
+    def _advance(self) -> None:
+        """One period with the CAN ESC nodes: take the period's RawCommand (lockstep: wait for
+        it, bounded by ``can_wait_s`` of wall clock, while CAN commands are fresh; otherwise
+        whatever the bus holds), run the physics, then let the ESC nodes publish."""
+        core, can, sel = self.core, self.can, self.selector
+        t_us = core.time_us
+        if sel is not None and sel.mode != "mavlink" and core.config.lockstep \
+                and sel.can_fresh(t_us):
+            got = can.wait_command(core.period_index, self.can_wait_s)
+        else:
+            got = can.poll()
+        if got and sel is not None:
+            sel.on_can_command(can.command, t_us)
+        core.advance_period()
+        applied = sel.applied[0] if sel is not None else core.command
+        can.publish(core.time_us, core.state.rotor_speed, applied)
 
     # -- reporting ---------------------------------------------------------------------------
     def summary(self) -> str:
@@ -892,7 +935,16 @@ class SimulatorProcess:
             f"out {self.stats.packets_out}; commands applied {c.commands_applied}, "
             f"stale {c.commands_stale}, future {c.commands_future}, invalid "
             f"{c.commands_invalid}, clamped {c.commands_clamped}; resends {self.stats.resends}"
-        )
+        ) + self._can_summary()
+
+    def _can_summary(self) -> str:
+        sel = self.selector
+        text = "" if self.can is None else f"; {self.can.summary()}"
+        if sel is not None:
+            text += (f"; actuators {sel.mode}: source {sel.source}, switches {sel.switches}, "
+                     f"MAVLink cut periods {sel.mavlink_cut_periods}, CAN commands cut "
+                     f"{sel.can_cut_commands}")
+        return text
 
 # ---------------------------------------------------------------------------------------------
 # Scenarios (sitl/disturbance.py)

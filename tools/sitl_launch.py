@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from analysis.flightlog import FlightLogError, load_flight  # noqa: E402
 from analysis.steps import format_table, step_metrics  # noqa: E402
-from fc.scenario import ScenarioError, load_scenario  # noqa: E402
+from fc.scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
 from protocol.tlog import TlogError, new_log_path  # noqa: E402
 
 EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTED = (
@@ -157,7 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--gcs-port",
         action="append",
         metavar="PORT[:LOCAL]",
-        help="ground-station endpoint for the FC (default 14550:18570, 14540:14580)",
+        help="ground-station endpoint for the FC (default 14550 and 14540, sent from "
+        "127.0.0.1:18570 and :14580 with --gcs, from any free port otherwise)",
     )
     p.add_argument(
         "--param",
@@ -173,15 +174,31 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--can",
-        default="none",
-        help="CAN bus: 'auto' (vcan0 if present, else a loopback hub), "
-        "INTERFACE:CHANNEL, or 'none' (default %(default)s)",
+        default="auto",
+        help="CAN bus for DroneCAN ESC commands: 'auto' (socketcan:vcan0 if present, else a "
+        "loopback hub that is stopped on exit), INTERFACE:CHANNEL, or 'none' (default "
+        "%(default)s); the CAN log goes next to the tlog (.asc)",
     )
     p.add_argument(
         "--actuators",
         choices=("mavlink", "can", "auto"),
         default="mavlink",
-        help="the simulator's motor command source (default %(default)s)",
+        help="the simulator's motor command source (default %(default)s): MAVLink "
+        "HIL_ACTUATOR_CONTROLS, DroneCAN RawCommand, or CAN while fresh and MAVLink otherwise",
+    )
+    p.add_argument(
+        "--cut-mavlink-actuators-at",
+        type=float,
+        default=None,
+        metavar="S",
+        help="test hook: the simulator ignores MAVLink motor values from this simulated time "
+        "on (HIL_ACTUATOR_CONTROLS still paces lockstep)",
+    )
+    p.add_argument(
+        "--cut-can-actuators",
+        metavar="START:END",
+        help="test hook: the simulator ignores DroneCAN RawCommands between these simulated "
+        "times, s",
     )
     p.add_argument("--json", action="store_true", help="print the step table as JSON on stdout")
     p.add_argument(
@@ -196,7 +213,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    py = sys.executable
     scenario = None
     if not args.gcs:
         try:
@@ -211,29 +227,57 @@ def main(argv: list[str] | None = None) -> int:
         print("sitl_launch: --speed must be > 0", file=sys.stderr)
         return EXIT_USAGE
     sim_port = args.sim_port or (4560 if args.gcs else free_udp_port())
-    gcs_ports = args.gcs_port or ["14550:18570", "14540:14580"]
+    # PX4 SITL's fixed local ports only when people connect; a scenario run must not collide
+    # with another run (or a test) on the same machine.
+    default_gcs = ["14550:18570", "14540:14580"] if args.gcs else ["14550:0", "14540:0"]
+    gcs_ports = args.gcs_port or default_gcs
     try:
         tlog = new_log_path(args.log_dir, "fc")
     except OSError as exc:
         print(f"sitl_launch: cannot create the log directory: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
+    if args.can == "none" and args.actuators != "mavlink":
+        print(f"sitl_launch: --actuators {args.actuators} needs CAN (--can auto or a spec)",
+              file=sys.stderr)
+        return EXIT_USAGE
     hub = None
     can_spec = "none"
-    if args.can != "none" or args.actuators != "mavlink":
-        from protocol.canbus import CanBusError, default_can_spec, start_hub
+    if args.can != "none":
+        from protocol.canbus import CanBusError, default_can_spec, parse_can_spec, start_hub
 
         try:
-            if args.can in ("auto", "none"):
+            if args.can == "auto":
                 can_spec = default_can_spec() or ""
                 if not can_spec:
                     hub = start_hub()
                     can_spec = hub.spec
             else:
+                parse_can_spec(args.can)
                 can_spec = args.can
+        except ValueError as exc:
+            print(f"sitl_launch: --can: {exc}", file=sys.stderr)
+            return EXIT_USAGE
         except CanBusError as exc:
             print(f"sitl_launch: {exc}", file=sys.stderr)
             return EXIT_CHILD
+    try:
+        return _run(args, scenario, lockstep, sim_port, gcs_ports, tlog, can_spec)
+    finally:
+        if hub is not None:
+            hub.stop()  # on every exit path, exceptions and Ctrl-C included
+
+
+def _run(
+    args: argparse.Namespace,
+    scenario: Scenario | None,
+    lockstep: bool,
+    sim_port: int,
+    gcs_ports: list[str],
+    tlog: Path,
+    can_spec: str,
+) -> int:
+    py = sys.executable
 
     sim_argv = [py, "-m", "sitl", "--link", f"udpin:127.0.0.1:{sim_port}", "--seed", str(args.seed)]
     if lockstep:
@@ -250,6 +294,10 @@ def main(argv: list[str] | None = None) -> int:
         sim_argv += ["--scenario", str(args.disturbance)]
     if can_spec != "none":
         sim_argv += ["--can", can_spec, "--actuators", args.actuators]
+    if args.cut_mavlink_actuators_at is not None:
+        sim_argv += ["--cut-mavlink-actuators-at", str(args.cut_mavlink_actuators_at)]
+    if args.cut_can_actuators is not None:
+        sim_argv += ["--cut-can-actuators", args.cut_can_actuators]
 
     fc_argv = [
         py,
@@ -330,8 +378,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         fc.stop()
         sim.stop()
-        if hub is not None:
-            hub.stop()
     wall = time.monotonic() - started
     if code != EXIT_OK or scenario is None:
         return code
