@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import statistics
 import sys
@@ -48,16 +49,25 @@ def _states(n: int, big: bool) -> list[tuple[qm.Quat, qm.Vec3, qm.Quat]]:
     return out
 
 
-def _time_per_step(fns: list[Callable[[int], None]], steps: int, rounds: int) -> list[float]:
-    """Median microseconds per step of each ``fn(steps)``; rounds are interleaved across the
-    functions so a change in machine load hits all of them alike."""
+def _time_per_step(
+    fns: list[Callable[[int], None]], steps: int, rounds: int
+) -> list[tuple[float, float]]:
+    """``(median, best)`` microseconds per step of each ``fn(steps)`` over the rounds; rounds
+    are interleaved across the functions so a change in machine load hits all alike."""
     per: list[list[float]] = [[] for _ in fns]
     for _ in range(rounds):
         for k, fn in enumerate(fns):
             t0 = time.perf_counter_ns()
             fn(steps)
             per[k].append((time.perf_counter_ns() - t0) / steps / 1000.0)
-    return [statistics.median(p) for p in per]
+    return [(statistics.median(p), min(p)) for p in per]
+
+
+def _load() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:  # pragma: no cover - not on every platform
+        return "n/a"
 
 
 def main() -> int:
@@ -138,7 +148,7 @@ def main() -> int:
         ("baseline: one fc.quaternion.mul", mul_loop),
     ]
     costs = _time_per_step([fn for _, fn in named], steps, rounds)
-    rows = [(name, us) for (name, _), us in zip(named, costs, strict=True)]
+    rows = [(name, us, best) for (name, _), (us, best) in zip(named, costs, strict=True)]
     step_us = rows[0][1]
     mul_us = rows[5][1]
     call_us = rows[4][1]
@@ -146,15 +156,16 @@ def main() -> int:
           f"{steps} steps x {rounds} rounds (median); mixer saturates on {n_sat_typ}/64 "
           f"tracking states and {n_sat_big}/64 large-step states")
     print()
-    print("| what | us per step | x quaternion.mul | x call loop |")
-    print("| --- | ---: | ---: | ---: |")
-    for name, us in rows:
-        print(f"| {name} | {us:.2f} | {us / mul_us:.1f} | {us / call_us:.1f} |")
+    print("| what | median us per step | best round | x quaternion.mul | x call loop |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for name, us, best in rows:
+        print(f"| {name} | {us:.2f} | {best:.2f} | {us / mul_us:.1f} | {us / call_us:.1f} |")
     print()
     budget = 10.0
     verdict = "within" if step_us <= budget else "OVER"
-    print(f"step = {step_us:.2f} us: {verdict} the {budget:g} us target "
-          f"({100 * step_us / 1000:.2f}% of a 1 kHz loop)")
+    print(f"step = {step_us:.2f} us median: {verdict} the {budget:g} us target "
+          f"({100 * step_us / 1000:.2f}% of a 1 kHz loop); "
+          f"load average {_load():s} while measuring")
     if args.settling:
         print()
         _settling_table()
