@@ -12,6 +12,7 @@ Connection strings follow pymavlink's UDP forms:
 from __future__ import annotations
 
 import errno
+import hashlib
 import logging
 import socket
 import struct
@@ -90,6 +91,35 @@ class DecodeStats:
         self.by_reason[k] = self.by_reason.get(k, 0) + 1
 
 
+class _SigningMAVLink(mavlink.MAVLink):  # type: ignore[misc]
+    """pymavlink's codec with the signature checked before the replay timestamp is recorded.
+
+    pymavlink 2.4.50 stores a stream's timestamp before it verifies the signature, so one
+    forged packet (any key) carrying a sender's identity and a far-future timestamp makes every
+    later genuine packet of that sender look replayed: a lock-out without the key. Here a
+    packet must be authentic before its timestamp counts; the rules are otherwise the same
+    (per (link, system, component) stream strictly increasing; a new stream at most one minute
+    behind our clock).
+    """
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        signing = self.signing
+        digest = hashlib.sha256(bytes(signing.secret_key) + bytes(msgbuf[:-6])).digest()
+        if digest[:6] != bytes(msgbuf[-6:]):
+            return False
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        key = (msgbuf[-13], srcSystem, srcComponent)
+        last = signing.stream_timestamps.get(key)
+        if last is not None and timestamp <= last:
+            return False  # replayed (or reordered) packet
+        if last is None and timestamp + 6000 * 1000 < signing.timestamp:
+            return False  # a new stream from more than a minute ago
+        signing.stream_timestamps[key] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
+
+
 class MavCodec:
     """pymavlink's generated codec for one local identity, used over raw byte buffers.
 
@@ -109,7 +139,7 @@ class MavCodec:
         allow_unsigned: Callable[[int], bool] | None = None,
         link_id: int = 0,
     ) -> None:
-        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav = _SigningMAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
         self.stats = DecodeStats()
         if signing_key is not None:
