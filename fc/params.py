@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -88,15 +89,11 @@ def validate_value(spec: ParamSpec, value: Any) -> float | int:
         ParamError: if the value is not a real number (bools are refused too), is NaN or
             infinite, lies outside ``[min, max]``, or is not integral for an integer parameter.
     """
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        try:
-            if isinstance(value, bool):
-                raise TypeError
-            value = float(value)  # numpy scalars and the like
-        except (TypeError, ValueError):
-            raise ParamError(
-                f"{spec.name}: {value!r} is not a number; must be {spec.describe_range()}"
-            ) from None
+    # real numbers only (numpy scalars register as numbers.Real); no bools, no strings
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ParamError(
+            f"{spec.name}: {value!r} is not a number; must be {spec.describe_range()}"
+        )
     x = float(value)
     if not math.isfinite(x):
         raise ParamError(f"{spec.name}: {x} is not finite; must be {spec.describe_range()}")

@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fc import params as fp
@@ -72,6 +73,7 @@ def test_values_round_trip_through_a_mapping():
         ("ATT_CONTROLLER", 2, "out of range"),
         ("ATT_ANG_K", "fast", "not a number"),
         ("ATT_ANG_K", True, "not a number"),
+        ("ATT_ANG_K", "3.5", "not a number"),
     ],
 )
 def test_bad_values_are_refused_naming_the_parameter_and_range(name, value, fragment):
@@ -95,6 +97,7 @@ def test_unknown_name_and_cross_checks():
     with pytest.raises(ParamError, match="VEH_MASS"):
         AttitudeParams(mass_kg=-1.0)
     assert with_param(default_params(), "MIX_SAT_MODE", 2.0).mixer_sat_mode == 2
+    assert with_param(default_params(), "ATT_ANG_K", np.float32(7.5)).angle_gain == 7.5
     assert isinstance(with_param(default_params(), "MIX_SAT_MODE", 2.0).mixer_sat_mode, int)
 
 
