@@ -97,7 +97,7 @@ def test_unknown_name_and_cross_checks():
     with pytest.raises(ParamError, match="VEH_MASS"):
         AttitudeParams(mass_kg=-1.0)
     assert with_param(default_params(), "MIX_SAT_MODE", 2.0).mixer_sat_mode == 2
-    assert with_param(default_params(), "ATT_ANG_K", np.float32(7.5)).angle_gain == 7.5
+    assert with_param(default_params(), "ATT_ANG_K", np.float32(7.5)).angle_gain == 7.5  # type: ignore[arg-type]
     assert isinstance(with_param(default_params(), "MIX_SAT_MODE", 2.0).mixer_sat_mode, int)
 
 
