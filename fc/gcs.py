@@ -171,6 +171,9 @@ class GcsProtocol:
         self.counters = LinkCounters()
         self.intervals_us = dict(DEFAULT_INTERVALS_US)
         self._next_due: dict[int, float] = {}
+        # earliest due time of any stream per clock: `streams()` returns at once before them
+        self._gate_sim = -math.inf
+        self._gate_wall = -math.inf
         self._last_state: tuple[bool, int, int] | None = None  # HEARTBEAT at once on change
         # the last setpoint received outside OFFBOARD: flown once OFFBOARD is entered
         self._pending: tuple[qm.Quat, float | None, qm.Vec3] | None = None
@@ -263,6 +266,7 @@ class GcsProtocol:
             else:
                 self.intervals_us[msg_id] = int(interval)
                 self._next_due.pop(msg_id, None)
+            self._gate_sim = self._gate_wall = -math.inf
         elif cmd in (
             mavlink.MAV_CMD_REQUEST_MESSAGE,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
@@ -507,10 +511,13 @@ class GcsProtocol:
         state or mode makes the HEARTBEAT due at once (a ground station waiting for the new
         mode, as MAVSDK's offboard start does, need not wait for the next second)."""
         core = self.core
-        state = (core.armed, int(core.main_mode), int(core.sub_mode))
+        state = (core.armed, core.main_mode, core.sub_mode)
         if state != self._last_state:
             self._last_state = state
             self._next_due.pop(mavlink.MAVLINK_MSG_ID_HEARTBEAT, None)
+            self._gate_wall = -math.inf
+        elif t_sim < self._gate_sim and t_wall < self._gate_wall:
+            return []  # the common case on the control path: nothing is due yet
         out = []
         for msg_id, interval in self.intervals_us.items():
             if interval <= 0:
@@ -527,6 +534,10 @@ class GcsProtocol:
             m = self.make_message(msg_id, t_sim)
             if m is not None:
                 out.append(m)
+        due_sim = [d for k, d in self._next_due.items() if k not in WALL_CLOCK_STREAMS]
+        due_wall = [d for k, d in self._next_due.items() if k in WALL_CLOCK_STREAMS]
+        self._gate_sim = min(due_sim, default=math.inf)
+        self._gate_wall = min(due_wall, default=math.inf)
         return out
 
 

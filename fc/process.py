@@ -339,7 +339,8 @@ class FlightController:
             t_wall = time.monotonic()
             for key, _mask in events:
                 if key.data == "sim":
-                    for data, _addr in sim_link.recv_all():
+                    data = sim_link.recv_one()
+                    if data is not None:
                         self._on_sim_datagram(data, t_wall)
                 else:
                     link = key.data

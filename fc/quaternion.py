@@ -74,11 +74,14 @@ def validate_unit(q: Sequence[float], tolerance: float = 0.01) -> Quat:
         ValueError: naming what is wrong (non-finite, zero, or off unit norm by more than
             ``tolerance``).
     """
-    unit = normalize(q)
-    n = norm(q)
-    if abs(n - 1.0) > tolerance:
-        raise ValueError(f"quaternion norm {n:.6g} is not within {tolerance} of 1")
-    return unit
+    if len(q) == 4:
+        w, x, y, z = q
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        # NaN fails this comparison, inf lands far outside it
+        if abs(n - 1.0) <= tolerance:
+            return (w / n, x / n, y / n, z / n)
+    normalize(q)  # raises the precise error for non-finite or zero input
+    raise ValueError(f"quaternion norm {norm(q):.6g} is not within {tolerance} of 1")
 
 
 def canonical(q: Sequence[float]) -> Quat:

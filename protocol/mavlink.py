@@ -392,6 +392,22 @@ class UdpLink:
             out.append((data, addr))
         return out
 
+    def recv_one(self) -> bytes | None:
+        """One datagram without blocking, or None. For a socket a poller reported readable:
+        unlike `recv_all` it does not pay for the final would-block call, and the poller
+        (level-triggered) reports the socket again if more datagrams are queued."""
+        sock = self.sock
+        assert sock is not None
+        try:
+            data, addr = sock.recvfrom(65535)
+        except (BlockingIOError, ConnectionRefusedError):
+            return None
+        if addr not in self.peers and len(self.peers) < self.max_peers:
+            self.peers[addr] = None
+            self._dests = list(dict.fromkeys([*self.targets, *self.peers]))
+        data_bytes: bytes = data
+        return data_bytes
+
     def send(self, data: bytes, addr: Address | None = None) -> None:
         """Send to ``addr``, or to every target and known peer. Errors are counted, not raised."""
         sock = self.sock
