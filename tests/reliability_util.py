@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import re
 import socket
 import subprocess
@@ -12,6 +14,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tests.sitl_pair import free_udp_port, spawn, stop
+
+
+@dataclass
+def record(name: str, data: dict[str, object]) -> None:
+    """Write figures for docs/RELIABILITY.md when RELIABILITY_RESULTS names a directory."""
+    out = os.environ.get("RELIABILITY_RESULTS")
+    if out:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / f"{name}.json").write_text(json.dumps(data, indent=1, default=str))
 
 
 @dataclass
@@ -169,3 +180,108 @@ class Sender:
 
 
 __all__ = ["free_udp_port", "Procs", "processes", "Sender"]
+
+
+class Gcs:
+    """A minimal ground station on its own 127.0.0.1 socket, optionally signing (pymavlink).
+
+    ``port``: bind here (0 = any). It sends to ``peer`` (the FC's ground-station socket); with
+    ``key`` it signs what it sends and verifies what it receives (bad signatures are dropped by
+    pymavlink as BAD_DATA and counted in ``bad``).
+    """
+
+    def __init__(self, port: int = 0, peer: tuple[str, int] | None = None, sysid: int = 255,
+                 compid: int = 190, key: bytes | None = None, link_id: int = 0) -> None:
+        import time as _time
+
+        from pymavlink.dialects.v20 import common as mavlink
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.02)
+        self.peer = peer
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        if key is not None:
+            self.mav.signing.secret_key = key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = link_id
+            self.mav.signing.timestamp = int((_time.time() - 1420070400) * 100000)
+        self.bad = 0
+        self.inbox: list[object] = []
+
+    @property
+    def port(self) -> int:
+        return int(self.sock.getsockname()[1])
+
+    def send(self, msg: object, peer: tuple[str, int] | None = None) -> bytes:
+        """Pack and send; returns the exact bytes (for replays)."""
+        data: bytes = msg.pack(self.mav)  # type: ignore[attr-defined]
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.send_raw(data, peer)
+        return data
+
+    def send_raw(self, data: bytes, peer: tuple[str, int] | None = None) -> None:
+        dest = peer or self.peer
+        assert dest is not None, "no peer yet"
+        self.sock.sendto(data, dest)
+
+    def poll(self) -> list[object]:
+        """Everything received now (non-blocking after a 20 ms wait)."""
+        out: list[object] = []
+        self.sock.settimeout(0.02)
+        for i in range(512):
+            if i == 1:
+                self.sock.setblocking(False)  # the first waits up to 20 ms, the rest drain
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (TimeoutError, BlockingIOError):
+                break
+            except OSError:
+                break
+            if self.peer is None:
+                self.peer = addr
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception:
+                self.bad += 1
+                continue
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    self.bad += 1
+                else:
+                    out.append(m)
+        return out
+
+    def recv(self, kind: str | tuple[str, ...], timeout: float, cond=None,  # type: ignore[no-untyped-def]
+             tick=None):
+        """The first message of ``kind`` meeting ``cond`` within ``timeout`` s (or None);
+        ``tick()`` runs about every 20 ms meanwhile (e.g. to stream a setpoint)."""
+        import time as _time
+
+        kinds = (kind,) if isinstance(kind, str) else kind
+        end = _time.monotonic() + timeout
+        while True:
+            while self.inbox:
+                m = self.inbox.pop(0)  # messages before the match are dropped, later kept
+                if m.get_type() in kinds and (cond is None or cond(m)):  # type: ignore[attr-defined]
+                    return m
+            if _time.monotonic() >= end:
+                return None
+            if tick is not None:
+                tick()
+            self.inbox = self.poll()
+
+    def collect(self, seconds: float, tick=None) -> list[object]:  # type: ignore[no-untyped-def]
+        import time as _time
+
+        end = _time.monotonic() + seconds
+        out, self.inbox = self.inbox, []
+        while _time.monotonic() < end:
+            if tick is not None:
+                tick()
+            out += self.poll()
+        return out
+
+    def close(self) -> None:
+        self.sock.close()

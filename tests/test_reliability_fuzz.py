@@ -16,7 +16,6 @@ identities or are invalid.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
@@ -37,6 +36,7 @@ from tests.reliability_util import (  # noqa: E402
     fc_summary,
     free_ports,
     processes,
+    record,
     sim_argv,
     sim_summary,
     udp_drops,
@@ -46,15 +46,6 @@ from tests.reliability_util import (  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 N_FRAMES = 100_000
 TARGET_ROLL_DEG = 20.0
-RESULTS = Path(os.environ.get("RELIABILITY_RESULTS", "")) if os.environ.get(
-    "RELIABILITY_RESULTS") else None
-
-
-def _record(name: str, data: dict[str, object]) -> None:
-    """Figures for docs/RELIABILITY.md when RELIABILITY_RESULTS names a directory."""
-    if RESULTS is not None:
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        (RESULTS / f"{name}.json").write_text(json.dumps(data, indent=1))
 
 
 def _recv(gcs, kind: str, timeout: float, cond=None):  # type: ignore[no-untyped-def]
@@ -160,7 +151,7 @@ def test_mavlink_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
     first = int(np.argmax(armed))
     assert armed[first:].all(), "disarmed during the fuzz"
     gaps = np.diff(wall[during]) if during.sum() > 1 else np.array([0.0])
-    _record("fuzz_mavlink", {
+    record("fuzz_mavlink", {
         "datagrams_to_fc": N_FRAMES, "datagrams_to_sim": N_FRAMES, "sent": sent, "kinds": kinds,
         "fuzz_wall_s": t_fuzz1 - t_fuzz0, "kernel_drops_fc": drops_fc,
         "kernel_drops_sim": drops_sim, "fc_bad_counted": fcs.gcs_bad, "fc_ok": fcs.gcs_ok,
