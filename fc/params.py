@@ -277,6 +277,27 @@ class AttitudeParams:
     # mixer
     mixer_sat_mode: int = 0
     controller: int = 0
+    # PX4-style cascade (ATT_CONTROLLER = 1, fc/px4_attitude.py): PX4's published defaults
+    px4_roll_p: float = 6.5
+    px4_pitch_p: float = 6.5
+    px4_yaw_p: float = 2.8
+    px4_yaw_weight: float = 0.4
+    px4_rollrate_max_dps: float = 220.0
+    px4_pitchrate_max_dps: float = 220.0
+    px4_yawrate_max_dps: float = 200.0
+    px4_rollrate_p: float = 0.15
+    px4_rollrate_i: float = 0.2
+    px4_rollrate_d: float = 0.003
+    px4_pitchrate_p: float = 0.15
+    px4_pitchrate_i: float = 0.2
+    px4_pitchrate_d: float = 0.003
+    px4_yawrate_p: float = 0.2
+    px4_yawrate_i: float = 0.1
+    px4_yawrate_d: float = 0.0
+    px4_rr_int_lim: float = 0.3
+    px4_pr_int_lim: float = 0.3
+    px4_yr_int_lim: float = 0.3
+    px4_dgyro_cutoff_hz: float = 30.0
 
     def __post_init__(self) -> None:
         validate_table(self, ATTITUDE_PARAMS)
@@ -384,8 +405,38 @@ ATTITUDE_PARAMS: tuple[ParamSpec, ...] = (
     ),
     _spec(
         "ATT_CONTROLLER", "controller", 0, 1, "",
-        "Attitude law: 0 = SLERP law, 1 = PX4-style cascade (reserved)", True,
+        "Attitude law: 0 = SLERP law, 1 = PX4-style cascade (MC_* parameters)", True,
     ),
+    # PX4 mc_att_control / mc_rate_control, same names and units as PX4 (rate PID outputs are
+    # normalized torque: 1 = the mixer's full torque about that axis at hover collective)
+    _spec("MC_ROLL_P", "px4_roll_p", 0.0, 12.0, "1/s", "PX4 cascade: roll angle P"),
+    _spec("MC_PITCH_P", "px4_pitch_p", 0.0, 12.0, "1/s", "PX4 cascade: pitch angle P"),
+    _spec("MC_YAW_P", "px4_yaw_p", 0.0, 5.0, "1/s", "PX4 cascade: yaw angle P"),
+    _spec("MC_YAW_WEIGHT", "px4_yaw_weight", 0.0, 1.0, "", "PX4 cascade: yaw weight"),
+    _spec("MC_ROLLRATE_MAX", "px4_rollrate_max_dps", 0.0, 1800.0, "deg/s",
+          "PX4 cascade: roll rate limit"),
+    _spec("MC_PITCHRATE_MAX", "px4_pitchrate_max_dps", 0.0, 1800.0, "deg/s",
+          "PX4 cascade: pitch rate limit"),
+    _spec("MC_YAWRATE_MAX", "px4_yawrate_max_dps", 0.0, 1800.0, "deg/s",
+          "PX4 cascade: yaw rate limit"),
+    _spec("MC_ROLLRATE_P", "px4_rollrate_p", 0.0, 1.0, "1/(rad/s)", "PX4 cascade: roll rate P"),
+    _spec("MC_ROLLRATE_I", "px4_rollrate_i", 0.0, 10.0, "1/rad", "PX4 cascade: roll rate I"),
+    _spec("MC_ROLLRATE_D", "px4_rollrate_d", 0.0, 0.1, "s/rad", "PX4 cascade: roll rate D"),
+    _spec("MC_PITCHRATE_P", "px4_pitchrate_p", 0.0, 1.0, "1/(rad/s)",
+          "PX4 cascade: pitch rate P"),
+    _spec("MC_PITCHRATE_I", "px4_pitchrate_i", 0.0, 10.0, "1/rad", "PX4 cascade: pitch rate I"),
+    _spec("MC_PITCHRATE_D", "px4_pitchrate_d", 0.0, 0.1, "s/rad", "PX4 cascade: pitch rate D"),
+    _spec("MC_YAWRATE_P", "px4_yawrate_p", 0.0, 1.0, "1/(rad/s)", "PX4 cascade: yaw rate P"),
+    _spec("MC_YAWRATE_I", "px4_yawrate_i", 0.0, 10.0, "1/rad", "PX4 cascade: yaw rate I"),
+    _spec("MC_YAWRATE_D", "px4_yawrate_d", 0.0, 0.1, "s/rad", "PX4 cascade: yaw rate D"),
+    _spec("MC_RR_INT_LIM", "px4_rr_int_lim", 0.0, 1.0, "",
+          "PX4 cascade: roll rate integrator limit (normalized torque)"),
+    _spec("MC_PR_INT_LIM", "px4_pr_int_lim", 0.0, 1.0, "",
+          "PX4 cascade: pitch rate integrator limit (normalized torque)"),
+    _spec("MC_YR_INT_LIM", "px4_yr_int_lim", 0.0, 1.0, "",
+          "PX4 cascade: yaw rate integrator limit (normalized torque)"),
+    _spec("IMU_DGYRO_CUTOFF", "px4_dgyro_cutoff_hz", 0.0, 1000.0, "Hz",
+          "PX4 cascade: low-pass cutoff of the differentiated gyro (D term); 0 = none"),
 )
 
 check_table_specs(AttitudeParams, ATTITUDE_PARAMS)
