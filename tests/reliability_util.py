@@ -16,7 +16,6 @@ from pathlib import Path
 from tests.sitl_pair import free_udp_port, spawn, stop
 
 
-@dataclass
 def record(name: str, data: dict[str, object]) -> None:
     """Write figures for docs/RELIABILITY.md when RELIABILITY_RESULTS names a directory."""
     out = os.environ.get("RELIABILITY_RESULTS")
