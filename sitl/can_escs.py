@@ -35,8 +35,9 @@ from __future__ import annotations
 import logging
 import math
 import time
+from array import array
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from protocol import dronecan as dc
@@ -224,6 +225,16 @@ class CanEscStats:
     lockstep_resyncs: int = 0  # transfer-ID offset re-learnt
     status_sent: int = 0
     node_status_sent: int = 0
+    #: lockstep: wall-clock s from the period's HIL_ACTUATOR_CONTROLS being handled to its
+    #: RawCommand being read (0 when it was already there); the first 200,000 periods
+    lags_s: array[float] = field(default_factory=lambda: array("d"))
+
+    def lag_percentiles(self) -> tuple[float, float] | None:
+        """(median, p90) of ``lags_s``, s; None without samples."""
+        if not self.lags_s:
+            return None
+        xs = sorted(self.lags_s)
+        return xs[len(xs) // 2], xs[min(len(xs) - 1, (9 * len(xs)) // 10)]
 
 
 class CanEscs:
@@ -352,6 +363,7 @@ class CanEscs:
         if not self.ports:
             return False
         port = self.ports[0]
+        t0 = time.monotonic()
         self.stats.lockstep_waits += 1
         expect = None if self._offset is None else (period_index + self._offset) & 0x1F
         found, newest = self._take(port.poll(0.0), expect)
@@ -375,6 +387,8 @@ class CanEscs:
             return False
         if not found:
             self.stats.lockstep_timeouts += 1
+        elif len(self.stats.lags_s) < 200_000:
+            self.stats.lags_s.append(time.monotonic() - t0)
         if not found or self._offset is None:
             if self._offset is not None:
                 self.stats.lockstep_resyncs += 1
@@ -410,7 +424,10 @@ class CanEscs:
 
     def summary(self) -> str:
         s = self.stats
+        lag = s.lag_percentiles()
+        lag_text = "" if lag is None else (f", RawCommand after HIL_ACTUATOR_CONTROLS: median "
+                                           f"{lag[0] * 1e6:.0f} us, p90 {lag[1] * 1e6:.0f} us")
         return (f"CAN ESC nodes {self.node_ids[0]}..{self.node_ids[-1]}: RawCommands "
                 f"{s.raw_commands}, lockstep waits {s.lockstep_waits} (timeouts "
-                f"{s.lockstep_timeouts}, resyncs {s.lockstep_resyncs}), esc.Status sent "
-                f"{s.status_sent}")
+                f"{s.lockstep_timeouts}, resyncs {s.lockstep_resyncs}){lag_text}, esc.Status "
+                f"sent {s.status_sent}")
