@@ -2,22 +2,49 @@
 
 Times are the messages' own clocks (``time_boot_ms`` / ``time_usec``: simulation time for our
 logs, the vehicle's boot time for any other MAVLink vehicle), never the tlog's wall stamps.
+
+Sources, best first:
+
+- attitude: ATTITUDE_QUATERNION (the simulator's stream, component 51, when the log is our
+  flight controller's own; otherwise the (system, component) that sent the most), else
+  ATTITUDE (Euler angles, converted);
+- target: ATTITUDE_TARGET (the vehicle's report of the commanded setpoint);
+- motors: HIL_ACTUATOR_CONTROLS (controls 0..3, 0..1), else SERVO_OUTPUT_RAW (PWM 1000..2000
+  mapped to 0..1); optional;
+- armed state: HIL_ACTUATOR_CONTROLS ``mode``, else the vehicle's HEARTBEAT ``base_mode``
+  (placed in time by the attitude record nearest in the file); optional;
+- ground truth: HIL_STATE_QUATERNION (our simulator only); optional.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.tlog import TlogData, read_tlog
+from protocol.tlog import MessageArrays, TlogData, read_tlog
 
 Array = NDArray[np.float64]
 
 SIM_COMPONENT_ID = 51
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_TYPE_GCS = 6
+
+MESSAGE_TYPES = (
+    "ATTITUDE_QUATERNION",
+    "ATTITUDE",
+    "ATTITUDE_TARGET",
+    "HIL_ACTUATOR_CONTROLS",
+    "SERVO_OUTPUT_RAW",
+    "HIL_STATE_QUATERNION",
+    "HEARTBEAT",
+)
+"""What :func:`load_flight` decodes (every record is still checked and counted)."""
 
 
 class FlightLogError(ValueError):
@@ -26,6 +53,8 @@ class FlightLogError(ValueError):
 
 @dataclass(frozen=True)
 class FlightLog:
+    """The series of one log; times in s on the vehicle's clock, SI units, q body->world."""
+
     path: Path
     t: Array  # s
     q: Array  # (N, 4) attitude, body->world
@@ -40,6 +69,13 @@ class FlightLog:
     w_truth: Array | None
     attitude_source: str
     data: TlogData
+    t_disarm: Array | None = None  # s, armed -> disarmed transitions
+    motor_source: str = ""
+    target_source: str = ""
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1] - self.t[0]) if len(self.t) else 0.0
 
 
 def _euler_to_q(roll: Array, pitch: Array, yaw: Array) -> Array:
@@ -57,76 +93,123 @@ def _euler_to_q(roll: Array, pitch: Array, yaw: Array) -> Array:
     )
 
 
-def _best_source(compid: NDArray[np.uint8], sysid: NDArray[np.uint8]) -> NDArray[np.bool_]:
-    """Rows of the single (sysid, compid) stream to use: the simulator's, else the largest."""
-    if np.any(compid == SIM_COMPONENT_ID):
-        return np.asarray(compid == SIM_COMPONENT_ID)
+def _best_source(
+    compid: NDArray[np.uint8], sysid: NDArray[np.uint8], prefer: int | None = SIM_COMPONENT_ID
+) -> NDArray[np.bool_]:
+    """Rows of the single (sysid, compid) stream to use: component ``prefer`` if present,
+    else the stream with the most rows."""
+    if prefer is not None and np.any(compid == prefer):
+        return np.asarray(compid == prefer)
     keys = sysid.astype(np.int64) * 256 + compid
     values, counts = np.unique(keys, return_counts=True)
     return np.asarray(keys == values[np.argmax(counts)])
 
 
-def _sorted_unique(t: Array, *cols: Array) -> tuple[Array, ...]:
-    """Sort by time and drop repeated stamps (lockstep resends), keeping the first."""
+def _describe(m: MessageArrays, sel: NDArray[np.bool_]) -> str:
+    return f"{m.name} from system {int(m.sysid[sel][0])} component {int(m.compid[sel][0])}"
+
+
+def _sorted_unique(t: Array, *cols: NDArray[Any]) -> tuple[NDArray[Any], ...]:
+    """Sort by time and drop repeated stamps (lockstep resends), keeping the last in the file
+    (a new target sent at the same stamp as the old one wins)."""
     order = np.argsort(t, kind="stable")
     t = t[order]
-    keep = np.concatenate([[True], np.diff(t) > 0]) if len(t) else np.zeros(0, bool)
+    if len(t):
+        keep = np.concatenate([np.diff(t) > 0, [True]])
+    else:
+        keep = np.zeros(0, bool)
     return (t[keep], *(c[order][keep] for c in cols))
 
 
-def load_flight(path: str | Path) -> FlightLog:
+def _unit_rows(t: Array, q: Array, *cols: NDArray[Any]) -> tuple[NDArray[Any], ...]:
+    """Keep finite, (nearly) unit quaternion rows with finite stamps; normalise them."""
+    norms = np.linalg.norm(q, axis=1)
+    good = np.isfinite(norms) & (np.abs(norms - 1.0) < 0.05) & np.isfinite(t)
+    return (t[good], q[good] / norms[good, None], *(c[good] for c in cols))
+
+
+def _missing(p: Path, data: TlogData, what: str) -> FlightLogError:
+    present = ", ".join(data.available_types) or "none"
+    return FlightLogError(f"{p}: {what} (message types in the log: {present})")
+
+
+def load_flight(
+    path: str | Path,
+    progress: Callable[[int, int], None] | None = None,
+    *,
+    prefer_component: int | None = SIM_COMPONENT_ID,
+) -> FlightLog:
     """Read a tlog and pick the attitude, target and motor series.
+
+    ``progress(bytes_done, bytes_total)`` is passed to the reader. ``prefer_component``: the
+    component whose ATTITUDE_QUATERNION stream is used when present (default: our
+    simulator's, 51); None takes the largest stream.
 
     Raises:
         TlogError: the file is missing, empty or holds no valid MAVLink.
         FlightLogError: a message the analysis needs is absent (named in the message).
     """
     p = Path(path)
-    data = read_tlog(p)
+    data = read_tlog(p, MESSAGE_TYPES, progress)
     aq = data.get("ATTITUDE_QUATERNION")
-    source = ""
-    w: Array | None
+    att = data.get("ATTITUDE")
+    at = data.get("ATTITUDE_TARGET")
+    if (aq is None or not len(aq)) and (att is None or not len(att)):
+        if at is None or not len(at):
+            raise _missing(
+                p, data, "no ATTITUDE_QUATERNION or ATTITUDE and no ATTITUDE_TARGET messages: "
+                "neither the attitude nor the target is in this log"
+            )
+        raise _missing(
+            p, data, "no ATTITUDE_QUATERNION or ATTITUDE messages: the attitude is not in this log"
+        )
+    if at is None or not len(at):
+        raise _missing(p, data, "no ATTITUDE_TARGET messages: cannot find the steps")
+
+    w: Array
+    src: MessageArrays
     if aq is not None and len(aq):
-        sel = _best_source(aq.compid, aq.sysid)
+        src = aq
+        sel = _best_source(aq.compid, aq.sysid, prefer_component)
         t = aq["time_boot_ms"][sel].astype(float) * 1e-3
         q = np.stack([aq[k][sel] for k in ("q1", "q2", "q3", "q4")], axis=1).astype(float)
-        w = np.stack([aq[k][sel] for k in ("rollspeed", "pitchspeed", "yawspeed")], axis=1)
-        w = w.astype(float)
-        source = f"ATTITUDE_QUATERNION from component {int(aq.compid[sel][0])}"
+        source = _describe(aq, sel)
     else:
-        att = data.get("ATTITUDE")
-        if att is None or not len(att):
-            raise FlightLogError(
-                f"{p}: no ATTITUDE_QUATERNION or ATTITUDE messages: the attitude is not in this log"
-            )
-        sel = _best_source(att.compid, att.sysid)
+        assert att is not None
+        src = att
+        sel = _best_source(att.compid, att.sysid, None)
         t = att["time_boot_ms"][sel].astype(float) * 1e-3
         r, pch, y = (att[k][sel].astype(float) for k in ("roll", "pitch", "yaw"))
         q = _euler_to_q(r, pch, y)
-        w = np.stack([att[k][sel] for k in ("rollspeed", "pitchspeed", "yawspeed")], axis=1)
-        w = w.astype(float)
-        source = "ATTITUDE (Euler angles)"
-    t, q, w = _sorted_unique(t, q, w)
-    norms = np.linalg.norm(q, axis=1)
-    good = np.isfinite(norms) & (np.abs(norms - 1.0) < 0.05)
-    t, q, w = t[good], q[good] / norms[good, None], w[good]
+        source = _describe(att, sel) + " (Euler angles)"
+    w = np.stack([src[k][sel] for k in ("rollspeed", "pitchspeed", "yawspeed")], axis=1)
+    rec = src.record_index[sel]
+    t, q, w, rec = _unit_rows(t, q, w.astype(float), rec)
+    t, q, w, rec = _sorted_unique(t, q, w, rec)
+    if not len(t):
+        raise FlightLogError(f"{p}: no valid attitude samples in the {source} messages")
 
-    at = data.get("ATTITUDE_TARGET")
-    if at is None or not len(at):
-        raise FlightLogError(f"{p}: no ATTITUDE_TARGET messages: cannot find the steps")
-    sel = _best_source(at.compid, at.sysid)
-    t_target = at["time_boot_ms"][sel].astype(float) * 1e-3
-    q_target = np.asarray(at["q"][sel], dtype=float)
-    thrust = np.asarray(at["thrust"][sel], dtype=float)
+    tsel = _best_source(at.compid, at.sysid, None)
+    t_target = at["time_boot_ms"][tsel].astype(float) * 1e-3
+    q_target = np.asarray(at["q"][tsel], dtype=float)
+    thrust = np.asarray(at["thrust"][tsel], dtype=float)
+    t_target, q_target, thrust = _unit_rows(t_target, q_target, thrust)
     t_target, q_target, thrust = _sorted_unique(t_target, q_target, thrust)
+    if not len(t_target):
+        raise FlightLogError(f"{p}: no valid target quaternion in the ATTITUDE_TARGET messages")
 
     t_m: Array | None = None
     motors: Array | None = None
+    motor_source = ""
+    t_disarm: Array | None = None
     hil = data.get("HIL_ACTUATOR_CONTROLS")
     if hil is not None and len(hil):
         t_m = hil["time_usec"].astype(float) * 1e-6
+        armed = (hil["mode"].astype(np.int64) & MAV_MODE_FLAG_SAFETY_ARMED) != 0
         motors = np.asarray(hil["controls"][:, :4], dtype=float)
-        t_m, motors = _sorted_unique(t_m, motors)
+        t_m, motors, armed = _sorted_unique(t_m, motors, armed)
+        t_disarm = t_m[1:][armed[:-1] & ~armed[1:]]
+        motor_source = "HIL_ACTUATOR_CONTROLS"
     else:
         so = data.get("SERVO_OUTPUT_RAW")
         if so is not None and len(so):
@@ -134,6 +217,8 @@ def load_flight(path: str | Path) -> FlightLog:
             pwm = np.stack([so[f"servo{i}_raw"] for i in range(1, 5)], axis=1).astype(float)
             motors = np.clip((pwm - 1000.0) / 1000.0, 0.0, 1.0)
             t_m, motors = _sorted_unique(t_m, motors)
+            motor_source = "SERVO_OUTPUT_RAW"
+        t_disarm = _heartbeat_disarms(data, rec, t)
 
     t_tr = q_tr = w_tr = None
     hs = data.get("HIL_STATE_QUATERNION")
@@ -141,10 +226,9 @@ def load_flight(path: str | Path) -> FlightLog:
         t_tr = hs["time_usec"].astype(float) * 1e-6
         q_tr = np.asarray(hs["attitude_quaternion"], dtype=float)
         w_tr = np.stack([hs[k] for k in ("rollspeed", "pitchspeed", "yawspeed")], axis=1)
-        t_tr, q_tr, w_tr = _sorted_unique(t_tr, q_tr, w_tr.astype(float))
+        t_tr, q_tr, w_tr = _unit_rows(t_tr, q_tr, w_tr.astype(float))
+        t_tr, q_tr, w_tr = _sorted_unique(t_tr, q_tr, w_tr)
 
-    if not len(t):
-        raise FlightLogError(f"{p}: no valid attitude samples")
     if not math.isfinite(float(t[-1])):
         raise FlightLogError(f"{p}: attitude timestamps are not finite")
     return FlightLog(
@@ -162,4 +246,30 @@ def load_flight(path: str | Path) -> FlightLog:
         w_truth=w_tr,
         attitude_source=source,
         data=data,
+        t_disarm=t_disarm,
+        motor_source=motor_source,
+        target_source=_describe(at, tsel),
     )
+
+
+def _heartbeat_disarms(data: TlogData, att_rec: NDArray[np.int64], t_att: Array) -> Array | None:
+    """Disarm times from the vehicle's HEARTBEAT (component 1 or the first non-GCS sender),
+    placed on the vehicle clock by the attitude record nearest in the file."""
+    hb = data.get("HEARTBEAT")
+    if hb is None or not len(hb) or not len(att_rec):
+        return None
+    vehicle = (hb["type"] != MAV_TYPE_GCS) & (hb.compid != SIM_COMPONENT_ID)
+    if not vehicle.any():
+        return None
+    sel = _best_source(hb.compid[vehicle], hb.sysid[vehicle], 1)
+    rec = hb.record_index[vehicle][sel]
+    armed = (hb["base_mode"][vehicle][sel].astype(np.int64) & MAV_MODE_FLAG_SAFETY_ARMED) != 0
+    order = np.argsort(rec, kind="stable")
+    rec, armed = rec[order], armed[order]
+    drops = np.flatnonzero(armed[:-1] & ~armed[1:]) + 1
+    if not len(drops):
+        return np.zeros(0)
+    by_rec = np.argsort(att_rec, kind="stable")
+    pos = np.searchsorted(att_rec[by_rec], rec[drops])
+    pos = np.clip(pos, 0, len(att_rec) - 1)
+    return np.sort(t_att[by_rec][pos])
