@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from fc import quaternion as qm
 from fc.core import MAV_SEVERITY_WARNING, FlightCore, MainMode
 from fc.gcs import GcsProtocol
+from fc.params import ParamError
 from fc.paramstore import ParamStore
 from fc.scenario import Scenario, ScenarioPlayer
 from protocol.mavlink import (
@@ -130,10 +131,15 @@ class FlightController:
 
         Raises:
             LinkError: a socket could not be bound.
+            ParamError: the parameter file is unreadable or has a bad line or value (one
+                message naming the file and the first problems; nothing is half applied).
         """
-        for problem in self.store.load():
-            log.warning("%s", problem)
-            self.errors.append(problem)
+        problems = self.store.load()
+        if problems:
+            more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+            raise ParamError(
+                f"invalid parameter file, fix or remove it: {'; '.join(problems[:3])}{more}"
+            )
         self.core.set_params(self.store.attitude)
         self.core.set_config(self.store.config)
         self.selector = selectors.DefaultSelector()
