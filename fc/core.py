@@ -23,6 +23,7 @@ from fc import quaternion as qm
 from fc.attitude import SlerpAttitudeController
 from fc.mixer import Mixer, MixerOutput
 from fc.params import AttitudeParams, hover_thrust_fraction
+from fc.px4_attitude import Px4AttitudeController
 
 ZERO3: qm.Vec3 = (0.0, 0.0, 0.0)
 
@@ -112,7 +113,12 @@ class FlightCore:
 
     # -- configuration -----------------------------------------------------------------------
     def _build(self) -> None:
-        self.controller = SlerpAttitudeController(self.params)
+        # ATT_CONTROLLER: 0 = SLERP law, 1 = PX4-style cascade (same interface)
+        self.controller: SlerpAttitudeController | Px4AttitudeController = (
+            Px4AttitudeController(self.params)
+            if self.params.controller == 1
+            else SlerpAttitudeController(self.params)
+        )
         self.mixer = Mixer(self.params)
         self.hover = hover_thrust_fraction(self.params)
         self._cos_tilt_cap = math.cos(math.radians(self.config.thrust_tilt_max_deg))
