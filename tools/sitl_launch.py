@@ -220,6 +220,19 @@ def main(argv: list[str] | None = None) -> int:
         except ScenarioError as exc:
             print(f"sitl_launch: {exc}", file=sys.stderr)
             return EXIT_USAGE
+    # the simulator's files too, so that a bad one is one message now, not a failed link later
+    from sitl.disturbance import ScenarioError as DisturbanceError
+    from sitl.disturbance import load_scenario as load_disturbance
+    from sitl.vehicle import VehicleError, load_vehicle
+
+    try:
+        if args.vehicle:
+            load_vehicle(args.vehicle)
+        if args.disturbance:
+            load_disturbance(str(args.disturbance))
+    except (VehicleError, DisturbanceError, OSError) as exc:
+        print(f"sitl_launch: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     lockstep = (
         (not args.gcs) if args.lockstep is None and not args.realtime else bool(args.lockstep)
     )
