@@ -275,6 +275,8 @@ class FlightCore:
             c = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])  # cos(tilt) = R[2][2]
             thrust = min(1.0, self.hover / max(c, self._cos_tilt_cap))
         mix = self.mixer.mix(thrust, out.torque)
+        # the integrator freezes while the mixer saturates (anti-windup)
+        self.controller.set_saturated(mix.saturated, mix.torque)
         step = ControlStep(mix.motors, out.torque, thrust, mix, out.angle_remaining)
         self.last_step = step
         return step
