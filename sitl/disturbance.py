@@ -119,7 +119,7 @@ def load_scenario(path: str | Path, table: str = "disturbance") -> Scenario:
             data = tomllib.load(f)
     except OSError as e:
         raise ScenarioError(f"{path}: cannot read scenario: {e}") from None
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:  # binary: not UTF-8
         raise ScenarioError(f"{path}: not valid TOML: {e}") from None
     sub = data.get(table, data)
     if not isinstance(sub, dict):

@@ -162,7 +162,7 @@ def load_vehicle(path: str | Path) -> Vehicle:
         raise VehicleError(f"{src}: vehicle file not found") from None
     except OSError as e:
         raise VehicleError(f"{src}: cannot read vehicle file: {e}") from None
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:  # binary: not UTF-8
         raise VehicleError(f"{src}: not valid TOML: {e}") from None
     return vehicle_from_dict(data, source=src, default_name=p.stem)
 
