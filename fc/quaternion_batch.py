@@ -28,6 +28,8 @@ FloatArray = npt.NDArray[np.float64]
 _MIN_NORM = 1e-12
 # below this vector norm the difference is the identity (as fc.quaternion.axis_half_angle)
 _ZERO_AXIS = 1e-15
+# rows per block in long batches: a block's temporaries stay in cache (and out of fresh mmaps)
+_BLOCK = 16384
 
 
 def _as_quat(q: npt.ArrayLike, name: str = "q") -> FloatArray:
@@ -135,10 +137,26 @@ def slerp(q_a: npt.ArrayLike, q_b: npt.ArrayLike, h: npt.ArrayLike) -> FloatArra
 
     ``h`` (dimensionless, usually in [0, 1]) is a scalar or one value per row. ``slerp(a, b, 0)
     = a``, ``slerp(a, b, 1) = +-b``; unit norm for unit inputs; constant angular speed in ``h``.
+    Long ``(N, 4)`` batches are worked through in blocks of rows that stay in cache (the
+    result is the same, row by row).
     """
-    qa = _as_quat(q_a, "q_a")
-    v, theta = axis_half_angle(difference(qa, q_b))
-    ht = np.asarray(h, dtype=np.float64) * theta
+    qa, qb_ = _as_quat(q_a, "q_a"), _as_quat(q_b, "q_b")
+    hh = np.asarray(h, dtype=np.float64)
+    shape = np.broadcast_shapes(qa.shape, qb_.shape, (*hh.shape, 4))
+    if len(shape) != 2 or shape[0] <= _BLOCK:
+        return _slerp(qa, qb_, hh)
+    qa, qb_ = np.broadcast_to(qa, shape), np.broadcast_to(qb_, shape)
+    hh = np.broadcast_to(hh, shape[:1])
+    out = np.empty(shape)
+    for i in range(0, shape[0], _BLOCK):
+        j = i + _BLOCK
+        out[i:j] = _slerp(qa[i:j], qb_[i:j], hh[i:j])
+    return out
+
+
+def _slerp(qa: FloatArray, qb_: FloatArray, h: FloatArray) -> FloatArray:
+    v, theta = axis_half_angle(difference(qa, qb_))
+    ht = h * theta
     s = np.sin(ht)
     step = np.concatenate((np.cos(ht)[..., None], s[..., None] * v), axis=-1)
     return mul(step, qa)

@@ -103,9 +103,24 @@ def test_slerp_matches_scipy_as_rotations() -> None:
     # all pairs at once: keyframes a0, b0, a1, b1, ... at times 0, 1, 2, 3, ...
     keys = np.empty((2 * n, 4))
     keys[0::2], keys[1::2] = a, b
+    # scipy sees h_i as (2 i + h_i) - 2 i, rounded near 2 i: give our slerp exactly that h
+    t_eval = 2.0 * np.arange(n) + h
+    h_seen = t_eval - 2.0 * np.arange(n)
     sl = Slerp(np.arange(2 * n, dtype=float), Rotation.from_quat(qb.to_scipy_xyzw(keys)))
-    theirs = qb.from_scipy_xyzw(sl(2.0 * np.arange(n) + h).as_quat())
-    assert rotation_distance(ours, theirs).max() < 1e-12
+    theirs = qb.from_scipy_xyzw(sl(t_eval).as_quat())
+    assert rotation_distance(qb.slerp(a, b, h_seen), theirs).max() < 1e-12
+
+
+def test_long_batches_equal_short_ones() -> None:
+    """slerp works through long batches in blocks: the same values as row-wise calls."""
+    rng = np.random.default_rng(13)
+    n = 40_000
+    a, b = random_unit(rng, n), random_unit(rng, n)
+    h = rng.uniform(0.0, 1.0, n)
+    whole = qb.slerp(a, b, h)
+    for i in (0, 16383, 16384, 39999):
+        np.testing.assert_array_equal(whole[i], qb.slerp(a[i], b[i], h[i]))
+    np.testing.assert_array_equal(qb.slerp(a, b[0], 0.5)[20000], qb.slerp(a[20000], b[0], 0.5))
 
 
 def test_slerp_endpoints_unit_norm_and_constant_speed() -> None:
