@@ -66,7 +66,7 @@ def test_bad_vehicle_and_disturbance_files_for_the_simulator(tmp_path: Path) -> 
     invalid = tmp_path / "invalid.toml"
     invalid.write_text(IRIS.replace("mass", "mass = -1.0\nold_mass", 1))
     files["invalid value"] = invalid
-    seen = {}
+    seen: dict[str, object] = {}
     for name, path in files.items():
         res = run(["-m", "sitl", "--vehicle", str(path), "--link", "udpin:127.0.0.1:0"])
         seen[f"sitl --vehicle {name}"] = assert_clear_failure(res, name, "sitl --vehicle")
@@ -79,12 +79,12 @@ def test_bad_vehicle_and_disturbance_files_for_the_simulator(tmp_path: Path) -> 
 
 
 def test_bad_scenario_and_parameter_files_for_the_fc(tmp_path: Path) -> None:
-    seen = {}
+    seen: dict[str, object] = {}
     common = ["--sim", "udpout:127.0.0.1:9", "--gcs", "9:0", "--no-tlog"]
     for name, path in bad_files(tmp_path, DEMO).items():
         res = run(["-m", "fc", "--scenario", str(path), "--params", "none", *common])
         seen[f"fc --scenario {name}"] = assert_clear_failure(res, name, "fc --scenario")
-    parm_cases = {
+    parm_cases: dict[str, str | bytes] = {
         "garbage line": "COM_OF_LOSS_T 0.7\nGARBAGE\n",
         "bad number": "COM_OF_LOSS_T zero\n",
         "out of range": "COM_OF_LOSS_T 1e6\n",
@@ -107,7 +107,7 @@ def test_bad_scenario_and_parameter_files_for_the_fc(tmp_path: Path) -> None:
 
 
 def test_bad_files_for_the_launcher(tmp_path: Path) -> None:
-    seen = {}
+    seen: dict[str, object] = {}
     launcher = str(ROOT / "tools" / "sitl_launch.py")
     logs = ["--log-dir", str(tmp_path / "logs")]
     for name, path in bad_files(tmp_path, DEMO).items():
