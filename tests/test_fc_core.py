@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -208,8 +206,12 @@ def test_custom_mode_layout_and_refused_modes() -> None:
 def test_store_set_validates_and_changes_nothing_on_refusal() -> None:
     store = ParamStore(None)
     before = store.values()
-    for name, value in (("COM_OF_LOSS_T", math.nan), ("COM_OF_LOSS_T", 1e9), ("NOPE", 1.0),
-                        ("ATT_CONTROLLER", 0.5)):
+    for name, value in (
+        ("COM_OF_LOSS_T", math.nan),
+        ("COM_OF_LOSS_T", 1e9),
+        ("NOPE", 1.0),
+        ("ATT_CONTROLLER", 0.5),
+    ):
         with pytest.raises(ParamError):
             store.set(name, value)
     assert store.values() == before
@@ -287,15 +289,18 @@ def test_mavproxy_parm_format_both_ways(tmp_path: Path) -> None:
 
 
 WRITER = r"""
-import sys
+import os, sys, time
 from pathlib import Path
 from fc.paramstore import write_parm
 path = Path(sys.argv[1])
-k = 0
-while True:
-    k += 1
-    write_parm(path, {f"P{i:07d}": float(k) for i in range(200_000)})
-    print(k, flush=True)
+write_parm(path, {f"P{i:07d}": 1.0 for i in range(200_000)})
+print("saved", flush=True)
+def stall(fd):
+    # the second save stops here: its temporary file is written, not yet renamed
+    print("mid-save", flush=True)
+    time.sleep(60)
+os.fsync = stall
+write_parm(path, {f"P{i:07d}": 2.0 for i in range(200_000)})
 """
 
 
@@ -305,23 +310,19 @@ def test_kill_mid_save_leaves_the_old_file_whole(tmp_path: Path) -> None:
     write_parm(path, {f"P{i:07d}": 0.0 for i in range(n)})
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen(
-        [sys.executable, "-c", WRITER, str(path)], env=env, cwd=str(ROOT),
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+        [sys.executable, "-c", WRITER, str(path)],
+        env=env,
+        cwd=str(ROOT),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
     )
     try:
         assert proc.stdout is not None
-        assert proc.stdout.readline(), "the writer did not start"  # one full save done
-        # freeze it until it is caught with a partly written temporary file, then kill it
-        caught = False
-        for _ in range(200):
-            proc.send_signal(signal.SIGSTOP)
-            temps = [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
-            if temps and temps[0].stat().st_size > 0:
-                caught = True
-                break
-            proc.send_signal(signal.SIGCONT)
-            time.sleep(0.003)
-        proc.kill()
+        assert proc.stdout.readline().strip() == b"saved", "the writer did not start"
+        assert proc.stdout.readline().strip() == b"mid-save"
+        temps = [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+        assert temps and temps[0].stat().st_size > 0, "the new values are in a temporary file"
+        proc.kill()  # SIGKILL in the middle of the save
         proc.wait(5)
     finally:
         if proc.poll() is None:
@@ -329,11 +330,10 @@ def test_kill_mid_save_leaves_the_old_file_whole(tmp_path: Path) -> None:
             proc.wait(5)
         if proc.stdout is not None:
             proc.stdout.close()
-    assert caught, "never caught the writer mid-save"
     values, problems = read_parm(path)
     assert problems == []
     assert len(values) == n, "the file is whole"
-    assert len(set(values.values())) == 1, "one save, not a mix of two"
+    assert set(values.values()) == {1.0}, "the last complete save, not a mix of two"
 
 
 # -- scenarios ---------------------------------------------------------------------------------
