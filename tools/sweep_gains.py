@@ -1,0 +1,118 @@
+"""Sweep the SLERP law's gains against the control-quality targets (docs/CONTROL.md).
+
+For every gain set in the grid, flies a representative step set on the Iris (body-rate limit
+set not to bind) plus the robustness cases, all in one batch (:func:`analysis.stepsim.fly_batch`:
+one controller per slot, the physics of all slots in one vectorised step), and scores it by
+the worst target: ``score = max(value / limit)`` over
+
+- settling time / bang-bang band time: <= 1.2 roll/pitch 30..180 deg, <= 1.5 at 10 deg,
+  <= 1.3 yaw, random-axis and combined steps;
+- nominal overshoot <= 2 % of the step, great-circle deviation <= 1 deg;
+- every robustness case: settled (else score inf), overshoot <= 10 %.
+
+A score <= 1 meets every target on the set. Ties are broken by the mean settling ratio.
+
+    .venv/bin/python tools/sweep_gains.py --jobs 2 --out docs/sweep.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import math
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from analysis.stepsim import CASES, Case, StepJob, fly_batch, params_for_vehicle  # noqa: E402
+from fc import quaternion as qm  # noqa: E402
+from sitl.vehicle import load_vehicle  # noqa: E402
+
+DEG = math.pi / 180.0
+FREE_RATE_DPS = 2000.0
+
+# (name, axis or None for the combined step, angle deg, ratio limit)
+COMBINED = qm.mul(qm.from_axis_angle((0, 0, 1), 60 * DEG), qm.from_axis_angle((1, 0, 0), 45 * DEG))
+NOMINAL_STEPS: list[tuple[str, qm.Quat, float]] = [
+    ("roll 10", qm.from_axis_angle((1, 0, 0), 10 * DEG), 1.5),
+    ("roll 30", qm.from_axis_angle((1, 0, 0), 30 * DEG), 1.2),
+    ("roll 90", qm.from_axis_angle((1, 0, 0), 90 * DEG), 1.2),
+    ("roll 180", qm.from_axis_angle((1, 0, 0), 180 * DEG), 1.2),
+    ("pitch 10", qm.from_axis_angle((0, 1, 0), 10 * DEG), 1.5),
+    ("pitch 60", qm.from_axis_angle((0, 1, 0), 60 * DEG), 1.2),
+    ("pitch 180", qm.from_axis_angle((0, 1, 0), 180 * DEG), 1.2),
+    ("yaw 30", qm.from_axis_angle((0, 0, 1), 30 * DEG), 1.3),
+    ("yaw 180", qm.from_axis_angle((0, 0, 1), 180 * DEG), 1.3),
+    ("random 90", qm.from_axis_angle((0.3, -0.5, 0.8), 90 * DEG), 1.3),
+    ("random 10", qm.from_axis_angle((-0.6, 0.2, 0.7), 10 * DEG), 1.3),
+    ("combined", COMBINED, 1.3),
+]
+ROBUST_STEPS: list[tuple[str, qm.Quat]] = [
+    ("roll 10", qm.from_axis_angle((1, 0, 0), 10 * DEG)),
+    ("roll 90", qm.from_axis_angle((1, 0, 0), 90 * DEG)),
+    ("pitch 30", qm.from_axis_angle((0, 1, 0), 30 * DEG)),
+    ("yaw 90", qm.from_axis_angle((0, 0, 1), 90 * DEG)),
+]
+
+GRID = {
+    "ATT_ACC_MARGIN": [0.65, 0.7, 0.75],
+    "ATT_LAG_COMP": [0.75, 1.0, 1.25],
+    "ATT_ANG_K": [20.0, 25.0, 30.0],
+    "ATT_RATE_K": [100.0, 150.0],
+}
+
+
+def evaluate(overrides: dict[str, float], duration: float = 1.6) -> dict[str, float]:
+    """Fly the sweep set with ``overrides`` (MAVLink names) on the Iris; return the score and
+    the worst value of each target family."""
+    v = load_vehicle("iris")
+    ov = {"ATT_RATE_MAX": FREE_RATE_DPS, **overrides}
+    jobs = [StepJob(v, params_for_vehicle(v, overrides=ov), qm.IDENTITY, g)
+            for _, g, _ in NOMINAL_STEPS]
+    robust: list[Case] = list(CASES)
+    for c in robust:
+        p = params_for_vehicle(v, case=c, overrides=ov)
+        jobs += [StepJob(v, p, qm.IDENTITY, g, c, seed=1) for _, g in ROBUST_STEPS]
+    res = fly_batch(jobs, duration)
+    nominal = res[: len(NOMINAL_STEPS)]
+    worst_ratio = max(r.ratio / lim for r, (_, _, lim) in zip(nominal, NOMINAL_STEPS,
+                                                                strict=True))
+    worst_os = max(r.overshoot_frac for r in nominal) / 0.02
+    worst_gc = max(r.metrics.max_great_circle_deviation_deg for r in nominal) / 1.0
+    rob = res[len(NOMINAL_STEPS):]
+    settled = all(r.metrics.settling_time_s is not None for r in rob)
+    worst_rob = max(r.overshoot_frac for r in rob) / 0.10 if settled else math.inf
+    score = max(worst_ratio, worst_os, worst_gc, worst_rob)
+    mean_ratio = sum(r.ratio for r in nominal) / len(nominal)
+    return {**ov, "score": score, "ratio": worst_ratio, "overshoot": worst_os,
+            "gc": worst_gc, "robust": worst_rob, "mean_ratio": mean_ratio}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    ap.add_argument("--out", type=Path, default=None, help="CSV of every gain set")
+    args = ap.parse_args(argv)
+    keys = list(GRID)
+    combos = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*GRID.values())]
+    with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+        rows = list(ex.map(evaluate, combos))
+    rows.sort(key=lambda r: (r["score"], r["mean_ratio"]))
+    cols = list(rows[0])
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        with open(args.out, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=cols)
+            w.writeheader()
+            w.writerows(rows)
+    print(" ".join(f"{c:>14}" for c in cols))
+    for r in rows[:15]:
+        print(" ".join(f"{r[c]:>14.3f}" for c in cols))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
