@@ -240,7 +240,18 @@ class GcsProtocol:
                 main = int(p[1]) if math.isfinite(p[1]) else -1
                 sub = int(p[2]) if math.isfinite(p[2]) else -1
                 was = self.core.main_mode
-                ok, reason = self.core.set_mode(main, sub)
+                core = self.core
+                timeout = core.config.setpoint_timeout_s
+                stale = (
+                    self._pending is None
+                    or t_sim - core.last_setpoint_sim > timeout
+                    and t_wall - core.last_setpoint_wall > timeout
+                )
+                if main == MainMode.OFFBOARD and was != MainMode.OFFBOARD and stale:
+                    # as PX4: OFFBOARD only with a live setpoint stream
+                    ok, reason = False, "OFFBOARD refused: no setpoint stream"
+                else:
+                    ok, reason = core.set_mode(main, sub)
                 if not ok:
                     result = mavlink.MAV_RESULT_DENIED
                     out.append((self.statustext(MAV_SEVERITY_WARNING, reason), True))

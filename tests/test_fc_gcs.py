@@ -339,6 +339,7 @@ def test_heartbeat_in_px4_layout(b: Bench) -> None:
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert hb.custom_mode == custom(MainMode.STABILIZED)
     b.telemetry()
+    b.setpoint(LEVEL)  # OFFBOARD needs a live setpoint stream
     for main, sub in ((6, 0), (4, AUTO_LOITER), (7, 0)):
         (ack,) = acks(b.command(mavlink.MAV_CMD_DO_SET_MODE, 1, main, sub))
         assert ack.result == mavlink.MAV_RESULT_ACCEPTED
@@ -365,12 +366,29 @@ def test_set_mode_without_custom_flag_is_denied(b: Bench) -> None:
     assert b.core.main_mode == MainMode.STABILIZED
 
 
+def test_offboard_needs_a_live_setpoint_stream(b: Bench) -> None:
+    b.telemetry()
+    (ack,) = acks(b.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0))
+    assert ack.result == mavlink.MAV_RESULT_DENIED
+    assert b.core.main_mode == MainMode.STABILIZED
+    b.setpoint(LEVEL)
+    b.t_sim += 1.0
+    b.t_wall += 1.0  # the stream stopped on both clocks: still refused
+    (ack,) = acks(b.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0))
+    assert ack.result == mavlink.MAV_RESULT_DENIED
+    b.setpoint(LEVEL)
+    (ack,) = acks(b.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0))
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert b.core.main_mode == MainMode.OFFBOARD
+
+
 def test_heartbeat_is_due_at_once_after_a_mode_change(b: Bench) -> None:
     b.telemetry()
     kinds = [m.get_type() for m in b.gcs.streams(b.t_sim, b.t_wall)]
     assert "HEARTBEAT" in kinds
     b.t_wall += 0.01
     assert "HEARTBEAT" not in [m.get_type() for m in b.gcs.streams(b.t_sim, b.t_wall)]
+    b.setpoint(LEVEL)
     b.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0)
     hbs = [m for m in b.gcs.streams(b.t_sim, b.t_wall) if m.get_type() == "HEARTBEAT"]
     assert hbs and hbs[0].custom_mode == custom(6)
