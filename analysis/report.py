@@ -316,7 +316,7 @@ def format_report(analyses: Sequence[LogAnalysis]) -> str:
 
 
 def euler_deg(q: Array) -> Array:
-    """ZYX Euler angles (roll, pitch, yaw) in degrees of (N, 4) quaternions; yaw unwrapped."""
+    """ZYX Euler angles (roll, pitch, yaw) in degrees of (N, 4) quaternions, each in [-180, 180]."""
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))

@@ -313,8 +313,15 @@ def _one_step(ts: Array, qs: Array, goal: Array, band_deg: float) -> dict[str, A
         if t10 is not None and t90 is not None:
             rise = t90 - t10
         overshoot = float(max(0.0, float(progress.max()) - path_deg))
+    # RMS over time (trapezoid), from the step start on: independent of the sample rate
     inside = ts >= 0.0
-    err_w = err[inside] if inside.any() else err
+    t_in, e_in = (ts[inside], err[inside]) if inside.sum() >= 2 else (ts, err)
+    span = float(t_in[-1] - t_in[0])
+    if span > 0:
+        e2 = e_in**2
+        ms = float(np.sum(0.5 * (e2[1:] + e2[:-1]) * np.diff(t_in))) / span
+    else:
+        ms = float(np.mean(e_in**2))
     return dict(
         step_deg=step_deg,
         path_deg=path_deg,
@@ -323,7 +330,7 @@ def _one_step(ts: Array, qs: Array, goal: Array, band_deg: float) -> dict[str, A
         settling_time_5pct_s=_settling(ts, err, max(SETTLE_BAND_PCT / 100.0 * step_deg, 1e-9)),
         overshoot_deg=overshoot,
         final_error_deg=float(err[-1]),
-        rms_error_deg=float(np.sqrt(np.mean(err_w**2))),
+        rms_error_deg=math.sqrt(ms),
         max_great_circle_deviation_deg=gc_dev,
         axis_world=(float(axis[0]), float(axis[1]), float(axis[2])),
         q_start=tuple(float(x) for x in start),
