@@ -23,6 +23,7 @@ def _suite_module() -> Any:
     spec = importlib.util.spec_from_file_location("tools_bench", ROOT / "tools" / "bench.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("tools_bench", module)  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
