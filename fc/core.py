@@ -23,7 +23,7 @@ from fc import quaternion as qm
 from fc.attitude import SlerpAttitudeController
 from fc.mixer import Mixer, MixerOutput
 from fc.params import AttitudeParams, hover_thrust_fraction
-from fc.px4_attitude import Px4AttitudeController
+from fc.px4_attitude import Px4AttitudeController, max_axis_torques
 
 ZERO3: qm.Vec3 = (0.0, 0.0, 0.0)
 
@@ -121,6 +121,8 @@ class FlightCore:
         )
         self.mixer = Mixer(self.params)
         self.hover = hover_thrust_fraction(self.params)
+        # N*m per unit of normalized torque (ACTUATOR_CONTROL_TARGET), per body axis
+        self.torque_norm = max_axis_torques(self.params)
         self._cos_tilt_cap = math.cos(math.radians(self.config.thrust_tilt_max_deg))
 
     def set_params(self, params: AttitudeParams) -> None:

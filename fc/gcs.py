@@ -58,7 +58,8 @@ DEFAULT_INTERVALS_US = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 20_000,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 20_000,
     mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 100_000,
-    mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET: 0,  # sent to the simulator link each step
+    # what the law asked for (normalized torques and thrust); 2000 us = every control step
+    mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET: 20_000,
 }
 WALL_CLOCK_STREAMS = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT,
@@ -506,6 +507,16 @@ class GcsProtocol:
             thrust = tgt.thrust if tgt.thrust is not None else core.hover
             return mavlink.MAVLink_attitude_target_message(
                 t_ms, 0, list(tgt.q), tgt.w_ff[0], tgt.w_ff[1], tgt.w_ff[2], thrust
+            )
+        if msg_id == mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET:
+            step = core.last_step
+            if step is None:
+                return None
+            tau, norm = step.torque_demand, core.torque_norm
+            controls = [max(-1.0, min(1.0, tau[i] / norm[i])) for i in range(3)]
+            controls += [step.thrust_demand, 0.0, 0.0, 0.0, 0.0]
+            return mavlink.MAVLink_actuator_control_target_message(
+                int(t_sim * 1e6), 0, controls
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
             step = core.last_step
