@@ -490,3 +490,13 @@ def test_can_log_summary(flight: tuple[Path, Path | None], tmp_path: Path) -> No
     assert {"21", "22", "23", "24"} <= set(can["nodes"])
     assert can["rejected_transfers"] == 0
     assert run_tool("--can", tmp_path / "none.asc").returncode == 2
+
+
+def test_progress_bar_only_when_asked(flight: tuple[Path, Path | None]) -> None:
+    """stderr is not a terminal here: no bar unless --progress; the bar never touches stdout."""
+    tlog, _ = flight
+    quiet = run_tool("--json", tlog)
+    assert quiet.returncode == 0 and quiet.stderr == ""
+    shown = run_tool("--json", "--progress", tlog)
+    assert shown.returncode == 0 and "[###" in shown.stderr and "100.0%" in shown.stderr
+    assert json.loads(shown.stdout)["steps"] == json.loads(quiet.stdout)["steps"]
