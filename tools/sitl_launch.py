@@ -350,12 +350,22 @@ def _run(
         sim.start()
         time.sleep(0.2)
         fc.start()
-        if not sim.seen_marker.wait(20.0):
-            print(
-                "sitl_launch: the simulator and the flight controller did not link", file=sys.stderr
-            )
-            _dump(sim, fc)
-            return EXIT_CHILD
+        link_deadline = time.monotonic() + 20.0
+        while not sim.seen_marker.wait(0.05):
+            dead = [c for c in (sim, fc) if c.poll() is not None]
+            if dead or time.monotonic() > link_deadline or interrupted.is_set():
+                if interrupted.is_set():
+                    return EXIT_INTERRUPTED
+                why = (
+                    ", ".join(f"{c.name} exited with {c.poll()}" for c in dead)
+                    or "timed out after 20 s"
+                )
+                print(
+                    f"sitl_launch: the simulator and the flight controller did not link ({why})",
+                    file=sys.stderr,
+                )
+                _dump(sim, fc)
+                return EXIT_CHILD
         if args.gcs:
             print(
                 f"sitl_launch: linked; simulator on 127.0.0.1:{sim_port}, flight controller "
