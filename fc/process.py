@@ -1,6 +1,6 @@
 """The flight-controller process: sockets, clocks and the tlog around the pure core.
 
-One thread, one `selectors` loop. On every ATTITUDE_QUATERNION from the simulator it runs one
+One thread, one epoll loop. On every ATTITUDE_QUATERNION from the simulator it runs one
 control step and answers at once with HIL_ACTUATOR_CONTROLS (the hot path: nothing else is
 done before that answer), then serves the ground stations and the periodic streams.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-import selectors
+import select
 import signal
 import time
 from collections.abc import Callable
@@ -114,7 +114,7 @@ class FlightController:
         self.sim_link: UdpLink | None = None
         self.gcs_links: list[UdpLink] = []
         self.tlog: Any = None
-        self.selector: selectors.BaseSelector | None = None
+        self.poller: select.epoll | None = None
         self.running = False
         self.player = ScenarioPlayer(options.scenario) if options.scenario else None
         self.scenario_done = False
@@ -142,13 +142,13 @@ class FlightController:
             )
         self.core.set_params(self.store.attitude)
         self.core.set_config(self.store.config)
-        self.selector = selectors.DefaultSelector()
+        self.poller = select.epoll()
         self.sim_link = UdpLink(self.opt.sim).open()
-        self.selector.register(self.sim_link.sock, selectors.EVENT_READ, "sim")  # type: ignore[arg-type]
+        self.poller.register(self.sim_link.fileno(), select.EPOLLIN)
         for ep, targets in self.opt.gcs:
             link = UdpLink(ep, targets).open()
             self.gcs_links.append(link)
-            self.selector.register(link.sock, selectors.EVENT_READ, link)  # type: ignore[arg-type]
+            self.poller.register(link.fileno(), select.EPOLLIN)
         if self.opt.tlog_path is not None:
             from protocol.tlog import TlogWriter
 
@@ -166,9 +166,9 @@ class FlightController:
                 link.close()
         self.gcs_links = []
         self.sim_link = None
-        if self.selector is not None:
-            self.selector.close()
-            self.selector = None
+        if self.poller is not None:
+            self.poller.close()
+            self.poller = None
 
     def stop(self, *_args: object) -> None:
         self.running = False
@@ -331,37 +331,40 @@ class FlightController:
     # -- the loop ------------------------------------------------------------------------------
     def run(self) -> int:
         """Run until stopped (signal, scenario end). Returns the process exit code."""
-        assert self.selector is not None and self.sim_link is not None
-        sel = self.selector
+        assert self.poller is not None and self.sim_link is not None
+        poll = self.poller.poll
         sim_link = self.sim_link
-        heartbeat_period = 1.0
+        sim_fd = sim_link.fileno()
+        gcs_by_fd = {link.fileno(): link for link in self.gcs_links}
+        monotonic = time.monotonic
+        core = self.core
+        t_wall = monotonic()
         while self.running:
-            t_wall = time.monotonic()
             if t_wall >= self._next_sim_heartbeat:
                 # tells the simulator we are here (it sends nothing before it hears from us)
                 self._send_sim(self.gcs.heartbeat())
-                self._next_sim_heartbeat = t_wall + heartbeat_period
-            events = sel.select(0.01)
-            t_wall = time.monotonic()
-            for key, _mask in events:
-                if key.data == "sim":
+                self._next_sim_heartbeat = t_wall + 1.0
+            events = poll(0.01)
+            t_wall = monotonic()
+            for fd, _mask in events:
+                if fd == sim_fd:
                     data = sim_link.recv_one()
                     if data is not None:
                         self._on_sim_datagram(data, t_wall)
                 else:
-                    link = key.data
+                    link = gcs_by_fd[fd]
                     for data, addr in link.recv_all():
                         self._on_gcs_datagram(link, data, addr, t_wall)
-            if not events or not self.core.last_telemetry_wall or self.core.telemetry_lost:
+            if not events or core.telemetry_lost:
                 # idle: wall-clock streams and failsafes still run without the simulator
-                self.core.check_failsafes(t_wall)
+                core.check_failsafes(t_wall)
                 if self.can is not None:
                     self._service_can(self.t_sim, t_wall)
                 for s in self.gcs.streams(self.t_sim, t_wall):
                     if (
                         s.get_msgId()
                         in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_SYS_STATUS)
-                        or not self.core.telemetry_lost
+                        or not core.telemetry_lost
                     ):
                         self._gcs_broadcast(s)
                 self._flush_events()
