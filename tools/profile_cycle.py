@@ -275,6 +275,14 @@ def main(argv: list[str] | None = None) -> int:
           "cProfile), and scaled so each process adds up to its CPU per cycle in an unprofiled "
           "run of the same flight.")
     print()
+    if ref is None:
+        print("| part | fc profiled | sim profiled | both |")
+        print("| --- | ---: | ---: | ---: |")
+        for p, f, s in rows:
+            print(f"| {p} | {f:.1f} | {s:.1f} | {f + s:.1f} |")
+        print(f"| cycle total (without wait, startup) | {total_fc:.1f} | {total_sim:.1f} | "
+              f"{total_fc + total_sim:.1f} |")
+        return 0
     print("| part | fc profiled | sim profiled | fc scaled | sim scaled | both scaled |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for p, f, s in rows:
