@@ -189,7 +189,8 @@ def format_can_summary(log: CanLog) -> str:
         nodes = ", ".join(str(n) for n in log.command_nodes)
         lines.append(
             f"  esc.RawCommand: {len(log.t_command)} over {span:.2f} s "
-            f"({log.command_rate_hz:.1f} Hz) from node {nodes}, {log.commands.shape[1]} ESCs"
+            f"of the log's clock ({log.command_rate_hz:.1f} Hz) from node {nodes}, "
+            f"{log.commands.shape[1]} ESCs"
         )
         lo = np.nanmin(log.commands, axis=0)
         hi = np.nanmax(log.commands, axis=0)

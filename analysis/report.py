@@ -11,6 +11,7 @@ import base64
 import csv
 import html
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -380,7 +381,9 @@ def make_plots(
 
     def save(fig: Any, name: str) -> None:
         p = out / name
-        fig.tight_layout()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # crowded legends: layout as is
+            fig.tight_layout()
         fig.savefig(p, dpi=90)
         plt.close(fig)
         written.append(p)
@@ -458,10 +461,13 @@ def make_plots(
             c = colors[k % len(colors)]
             for n, s in enumerate(a.steps):
                 tt, pp = normalized_step(s, a.flight)
-                ax.plot(tt, pp, color=c, lw=0.9, alpha=0.8,
-                        label=a.label if n == 0 and multi else (None if multi else
-                                                                 f"{s.step_deg:.0f} deg @ "
-                                                                 f"{s.t_start_s:.1f} s"))
+                if multi:
+                    label = a.label if n == 0 else None
+                elif len(a.steps) <= 12:
+                    label = f"{s.step_deg:.0f} deg @ {s.t_start_s:.1f} s"
+                else:
+                    label = f"{len(a.steps)} steps" if n == 0 else None
+                ax.plot(tt, pp, color=c, lw=0.9, alpha=0.8, label=label)
         ax.axhline(1.0, color="gray", lw=0.8)
         ax.axhspan(0.9, 1.1, color="gray", alpha=0.1)
         ax.set_xlabel("time since the step s")
