@@ -94,7 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="none",
         help="CAN bus INTERFACE:CHANNEL for DroneCAN ESC commands, or 'none'",
     )
-    p.add_argument("--can-node-id", type=int, default=10, help="our DroneCAN node ID (1..125)")
+    p.add_argument(
+        "--can-node-id",
+        type=int,
+        default=10,
+        help="our DroneCAN node ID (1..127; default %(default)s)",
+    )
     p.add_argument("--can-log", type=Path, help="log CAN traffic to this .asc or .blf file")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings only")
@@ -107,9 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="fc: %(message)s", stream=sys.stderr)
 
-    from protocol.tlog import new_log_path
-
     from fc.process import FcOptions, FlightController, install_signal_handlers, load_signing_key
+    from protocol.tlog import new_log_path
 
     try:
         sim = parse_endpoint(args.sim)
