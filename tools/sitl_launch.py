@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import socket
@@ -27,7 +28,6 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from analysis.flightlog import FlightLogError, load_flight  # noqa: E402
-from analysis.steps import format_table, step_metrics  # noqa: E402
 from fc.scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
 from protocol.tlog import TlogError, new_log_path  # noqa: E402
 
@@ -404,7 +404,7 @@ def _run(
     wall = time.monotonic() - started
     if code != EXIT_OK or scenario is None:
         return code
-    return report(tlog, scenario.name, wall, args.json, fc)
+    return report(tlog, scenario.name, wall, args.json, args.vehicle, args.param)
 
 
 def _dump(*children: Child) -> None:
@@ -413,45 +413,41 @@ def _dump(*children: Child) -> None:
             print(f"[{c.name}] {line}", file=sys.stderr)
 
 
-def report(tlog: Path, name: str, wall_s: float, as_json: bool, fc: Child) -> int:
+def report(
+    tlog: Path, name: str, wall_s: float, as_json: bool, vehicle: str | None, params: list[str]
+) -> int:
+    """Analyse the run's tlog (steps, metrics, time-optimal bounds) and print the table."""
+    from analysis.report import analyze, format_report, to_json_obj
+    from fc.params import default_params
+    from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
+
+    rate_max_dps = default_params().rate_max_dps
+    for item in params:
+        key, _, value = item.partition("=")
+        if key.strip().upper() == "ATT_RATE_MAX":
+            rate_max_dps = float(value)
     try:
         flight = load_flight(tlog)
-    except (TlogError, FlightLogError) as exc:
+        veh = load_vehicle(vehicle) if vehicle else default_vehicle()
+    except (TlogError, FlightLogError, VehicleError) as exc:
         print(f"sitl_launch: cannot analyse {tlog}: {exc}", file=sys.stderr)
         return EXIT_NOT_SETTLED
-    steps = step_metrics(
-        flight.t,
-        flight.q,
-        flight.t_target,
-        flight.q_target,
-        flight.w,
-        flight.t_motors,
-        flight.motors,
-    )
+    result = analyze(flight, name, vehicle=veh, rate_max_rad_s=math.radians(rate_max_dps))
+    steps = result.steps
     sim_s = float(flight.t[-1] - flight.t[0]) if len(flight.t) else 0.0
     settled = all(s.settling_time_s is not None for s in steps) and len(steps) > 0
     if as_json:
-        print(
-            json.dumps(
-                {
-                    "scenario": name,
-                    "tlog": str(tlog),
-                    "sim_time_s": sim_s,
-                    "wall_time_s": wall_s,
-                    "settled": settled,
-                    "steps": [s.as_dict() for s in steps],
-                },
-                indent=1,
-            )
+        obj = to_json_obj(
+            [result], scenario=name, tlog=str(tlog), sim_time_s=sim_s, wall_time_s=wall_s,
+            settled=settled,
         )
+        print(json.dumps(obj, indent=1))
     else:
         print(
-            format_table(
-                steps,
-                f"{name}: {len(steps)} steps, {sim_s:.1f} s simulated in "
-                f"{wall_s:.1f} s wall ({sim_s / max(wall_s, 1e-9):.1f}x real time)",
-            )
+            f"{name}: {len(steps)} steps, {sim_s:.1f} s simulated in {wall_s:.1f} s wall "
+            f"({sim_s / max(wall_s, 1e-9):.1f}x real time, including start-up)\n"
         )
+        print(format_report([result]))
         print(f"\ntlog: {tlog}")
         print("every step settled within 2 degrees" if settled else "NOT every step settled")
     return EXIT_OK if settled else EXIT_NOT_SETTLED
