@@ -99,13 +99,15 @@ class GroundStation(threading.Thread):
         self.received: dict[int, int] = {}
         self.sent = 0
         self.sim_time_ms = 0
+        # stop talking shortly before the FC's scenario ends, so that all it sent is received
+        self.stop_at_ms = 2**63
         self.running = True
 
     def run(self) -> None:
         next_hb = 0.0
         while self.running:
             now = time.monotonic()
-            if self.peer is not None and now >= next_hb:
+            if self.peer is not None and now >= next_hb and self.sim_time_ms < self.stop_at_ms:
                 self.sock.sendto(self.hb.pack(self.mav), self.peer)
                 self.mav.seq = (self.mav.seq + 1) % 256
                 self.sent += 1
@@ -248,6 +250,7 @@ def run_soak(duration_s: float, seed: int, out: Path, warmup_s: float | None = N
     sim_port, gcs_port = free_udp_port(), free_udp_port()
     fc_tlog, sim_tlog = out / "fc.tlog", out / "sim.tlog"
     gcs = GroundStation(gcs_port)
+    gcs.stop_at_ms = int((duration_s - 2.0) * 1000)
     gcs.start()
     sim = fc = None
     samples: list[Sample] = []
@@ -356,7 +359,8 @@ def run_soak(duration_s: float, seed: int, out: Path, warmup_s: float | None = N
     res.checks["fc heartbeats (tlog) == sim got + gcs got"] = fc_tx_hb == sim_rx_hb + gcs_rx_hb
     res.checks["sim decoded == sim tlog from fc"] = sim_in == sim_rx_fc
     # what the simulator sent while the FC still listened (a few may be in flight at its exit)
-    res.checks["sim sent (before fc end) in fc tlog"] = 0 <= sim_sent_before_fc_end - fc_rx_sim <= 3
+    # (records stamped around the FC's exit by two processes' clocks: a few either way)
+    res.checks["sim sent (before fc end) in fc tlog"] = abs(sim_sent_before_fc_end - fc_rx_sim) <= 3
     res.checks["no bad packets"] = fc_sim_bad + fc_gcs_bad + sim_bad == 0
     res.checks["lockstep: periods == commands applied"] = periods == applied
     res.checks["flew the whole duration"] = periods * 0.002 >= duration_s - 0.01
