@@ -163,3 +163,109 @@ def test_mavlink_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
         "max_error_deg": float(errs.max()), "max_truth_gap_wall_s": float(gaps.max()),
         "periods": sims.periods, "applied": sims.applied,
     })
+
+
+RAW_COMMAND_ID = 1030  # uavcan.equipment.esc.RawCommand: obeyed from any node (no auth on CAN)
+
+
+def can_frames(rng: np.random.Generator, n: int):  # type: ignore[no-untyped-def]
+    """``n`` hostile CAN frames: random 29- and 11-bit IDs and data, remote frames, broken
+    multi-frame transfers (start without end, end without start, wrong toggle), spoofed ESC
+    Status / NodeStatus with random payloads. A RawCommand is only sent with broken framing
+    (a well-formed one from any node is a valid motor command, as on a real bus)."""
+    import can
+
+    for _ in range(n):
+        kind = int(rng.integers(0, 5))
+        data = rng.bytes(int(rng.integers(0, 9)))
+        if kind == 0:  # random extended ID, never a well-formed RawCommand
+            ident = int(rng.integers(0, 1 << 29))
+            if (ident >> 8) & 0xFFFF == RAW_COMMAND_ID and not ident & 0x80:
+                ident ^= 1 << 8
+            yield "random_29bit", can.Message(arbitration_id=ident, data=data,
+                                              is_extended_id=True)
+        elif kind == 1:
+            yield "random_11bit", can.Message(arbitration_id=int(rng.integers(0, 1 << 11)),
+                                              data=data, is_extended_id=False)
+        elif kind == 2:
+            yield "remote_frame", can.Message(arbitration_id=int(rng.integers(0, 1 << 29)),
+                                              is_remote_frame=True, dlc=int(rng.integers(0, 9)),
+                                              is_extended_id=True)
+        elif kind == 3:  # RawCommand with broken transfer framing
+            node = int(rng.integers(1, 128))
+            ident = (16 << 24) | (RAW_COMMAND_ID << 8) | node
+            body = rng.bytes(int(rng.integers(1, 8)))
+            tail = [0x80 | 0x20, 0x40, 0x00, 0x20][int(rng.integers(0, 4))]  # start / end / mid
+            tail |= int(rng.integers(0, 32))
+            yield "raw_command_bad_framing", can.Message(arbitration_id=ident,
+                                                         data=body + bytes([tail]),
+                                                         is_extended_id=True)
+        else:  # spoofed ESC Status (1034) or NodeStatus (341) from the ESC nodes, random bytes
+            dtid = [1034, 341][int(rng.integers(0, 2))]
+            node = int(rng.integers(21, 25))
+            ident = (16 << 24) | (dtid << 8) | node
+            yield "spoofed_status", can.Message(arbitration_id=ident, data=data or b"\xc0",
+                                                is_extended_id=True)
+
+
+@pytest.mark.slow
+def test_can_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
+    import can
+
+    from protocol.canbus import start_hub
+
+    if not (ROOT / "fc" / "can_output.py").exists():
+        pytest.skip("fc/can_output.py (the CAN integration) is missing")
+    sim_port, gcs_port = free_ports(2)
+    scen = write_scenario(tmp_path / "hold.toml",
+                          ["t = 0.2\narm = true",
+                           f"t = 0.5\neuler_deg = [{TARGET_ROLL_DEG}, 0, 0]"],
+                          duration_s=3600.0)
+    target = qm.from_euler(np.radians(TARGET_ROLL_DEG), 0.0, 0.0)
+    hub = start_hub()
+    kinds: dict[str, int] = {}
+    try:
+        with processes(tmp_path) as procs:
+            procs.start("sim", sim_argv(sim_port, "--tlog", str(tmp_path / "sim.tlog"),
+                                        "--can", hub.spec, "--actuators", "can"))
+            time.sleep(0.3)
+            procs.start("fc", fc_argv(sim_port, f"{gcs_port}:0", tmp_path, "--scenario",
+                                      str(scen), "--can", hub.spec))
+            time.sleep(3.0)  # linked, armed, settled on the target
+            assert procs.procs["fc"].poll() is None, procs.logs()
+            bus = can.Bus(hub.spec.split(":", 1)[1], interface="remote")
+            t0 = time.time()
+            try:
+                for i, (kind, frame) in enumerate(can_frames(np.random.default_rng(9),
+                                                             N_FRAMES)):
+                    bus.send(frame)
+                    kinds[kind] = kinds.get(kind, 0) + 1
+                    if i % 200 == 199:
+                        time.sleep(0.002)
+            finally:
+                bus.shutdown()
+            t1 = time.time()
+            time.sleep(0.5)
+            assert procs.procs["fc"].poll() is None, "the FC died\n" + procs.logs()
+            assert procs.procs["sim"].poll() is None, "the simulator died\n" + procs.logs()
+            assert procs.stop("fc") == 0, procs.logs()
+            assert procs.stop("sim") == 0, procs.logs()
+            fc_log, sim_log = procs.log("fc"), procs.log("sim")
+    finally:
+        hub.stop()
+    assert "Traceback" not in fc_log + sim_log
+    sims = sim_summary(sim_log)
+    assert sims is not None and sims.periods == sims.applied
+    truth = read_tlog(tmp_path / "sim.tlog", {"HIL_STATE_QUATERNION"})["HIL_STATE_QUATERNION"]
+    t_s = truth["time_usec"] * 1e-6
+    hold = t_s >= 2.0
+    errs = np.array([angle_deg(tuple(r), target)
+                     for r in truth["attitude_quaternion"].astype(float)[hold]])
+    wall = truth["timestamp_us"][hold] * 1e-6
+    during = (wall >= t0) & (wall <= t1)
+    assert during.sum() > 100, "the flight stalled during the CAN fuzz"
+    assert errs.max() < 2.0, f"max error {errs.max():.3f} deg"
+    record("fuzz_can", {"frames": N_FRAMES, "kinds": kinds, "fuzz_wall_s": t1 - t0,
+                        "max_error_deg": float(errs.max()),
+                        "sim_time_during_fuzz_s": float(np.ptp(t_s[hold][during])),
+                        "periods": sims.periods, "applied": sims.applied})
