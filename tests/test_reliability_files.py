@@ -138,6 +138,8 @@ def test_parameter_file_survives_sigkill_during_a_param_set_storm(tmp_path: Path
     parm = tmp_path / "fc.parm"
     rng = np.random.default_rng(8)
     spec = next(s for s in FC_PARAMS if s.name == "COM_OF_LOSS_T")
+    # the FC's own table size (PARAM_VALUE param_count): the table may differ from this
+    # process's import while colleagues edit fc/params.py
     n_params = len(ParamStore(None))
     kills = 0
     sets_sent = 0
@@ -157,7 +159,9 @@ def test_parameter_file_survives_sigkill_during_a_param_set_storm(tmp_path: Path
                     1, 1, b"COM_OF_LOSS_T", v, mavlink.MAV_PARAM_TYPE_REAL32))
                 i += 1
                 if i % 20 == 0:
-                    gcs.poll()
+                    counts = [m.param_count for m in gcs.poll()  # type: ignore[attr-defined]
+                              if m.get_type() == "PARAM_VALUE"]  # type: ignore[attr-defined]
+                    n_params = counts[-1] if counts else n_params
             sets_sent += i
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
@@ -170,8 +174,11 @@ def test_parameter_file_survives_sigkill_during_a_param_set_storm(tmp_path: Path
         values, problems = read_parm(parm)
         assert problems == [], f"round {round_}: {problems}"
         assert len(values) == n_params, f"round {round_}: {len(values)} of {n_params} parameters"
-        store = ParamStore(parm)
-        assert store.load() == [], f"round {round_}: the file does not load cleanly"
+        res = subprocess.run([sys.executable, "-c", "import sys; from pathlib import Path; "
+                              "from fc.paramstore import ParamStore; "
+                              "sys.exit(len(ParamStore(Path(sys.argv[1])).load()))", str(parm)],
+                             cwd=str(ROOT), timeout=30)
+        assert res.returncode == 0, f"round {round_}: the file does not load cleanly"
         assert spec.min <= values["COM_OF_LOSS_T"] <= spec.max
         if before is not None:
             # everything but the stormed parameter is exactly as before
