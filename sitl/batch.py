@@ -73,8 +73,8 @@ class _DtConstants:
     beta_sum: Param
     delta_sum: Param
     coef: F64 | None  # (2, 4) = -[beta; delta] when the drag is shared (for one matmul)
-    lag: F64 | None  # (2, 2) [[eh_up, eh_dn], [ef_up, ef_dn]] when the time constants are shared
-    rk4: F64  # (7, 28): (q, w) increment from the four stage derivatives (each w_dot, q_dot)
+    lag: F64 | None  # (2, 3) [[eh_up, eh_dn, 1], [ef_up, ef_dn, 1]] when tau is shared
+    rk4: F64  # (1, 4): RK4 weights h/6, h/3, h/3, h/6
 
 
 def _linear_rk4(c: Param, h: float) -> tuple[F64, F64]:
@@ -151,31 +151,23 @@ _THRUST_DIR = np.array(
 )
 
 
-def _rk4_matrix(h: float) -> F64:
-    """``(7, 28)``: the ``(q, w)`` increment ``h/6 (k1 + 2 k2 + 2 k3 + k4)`` from the stacked ks."""
-    m = np.zeros((7, 28))
-    for s, wt in enumerate((h / 6.0, h / 3.0, h / 3.0, h / 6.0)):
-        m[0:4, 7 * s + 3 : 7 * s + 7] = wt * np.eye(4)
-        m[4:7, 7 * s : 7 * s + 3] = wt * np.eye(3)
-    return m
-
-
 class _Work:
     """Work buffers for one batch size (reused across steps; one set per thread)."""
 
     def __init__(self, n: int) -> None:
         e = np.empty
-        self.tg = e((4, n))  # rotor speed targets
-        self.en = e((2, 4, n))  # speed minus target split into its <= 0 and > 0 parts
+        # speed minus target split into its <= 0 and > 0 parts, then the target itself
+        self.en = e((3, 4, n))
         self.om = e((2, 4, n))  # rotor speeds at t0 + h/2 and t0 + h
         self.sq = e((3, 4, n))  # omega^2 at the three stage times
         self.wr = e((3, 4, n))  # (thrust per kg, torque x, y, z) at the three stage times
         self.itau = e((3, 3, n))  # J^-1 torque at the three stage times (shared inertia)
         # Stage products and state: q_i w_j (12), wx^2 wy^2 wz^2 wx.wy wx.wz wy.wz (6), then
         # the stage state itself, w (3) and q (4): the derivative is a matmul of these rows.
-        self.pr = e((25, n))
+        self.pr1 = e((25, n))  # stage 1; its state rows are (w, q) at t0
+        self.pr = e((25, n))  # stages 2..4
         self.qq = e((8, n))  # ww xx yy zz xz yz wy wx of the stage quaternion
-        self.base = e((7, n))  # (w, q) at t0
+        self.inc = e((7, n))  # RK4 increment of (w, q)
         self.kk = e((28, n))  # the four stage derivatives, each (w_dot, q_dot)
         self.td = e((4, 3, n))  # thrust acceleration T R(q) e_z at the four stages (sign +)
         self.vp = e((2, 3 * n))
@@ -341,10 +333,10 @@ class BatchVehicles:
             delta_sum=one(delta.sum(axis=0)),
             coef=-np.stack((beta, delta)) if shared else None,
             lag=None,
-            rk4=_rk4_matrix(dt),
+            rk4=np.array([[dt / 6.0, dt / 3.0, dt / 3.0, dt / 6.0]]),
         )
         if isinstance(c.eh_up, float) and isinstance(c.eh_dn, float):
-            lag_m = np.array([[c.eh_up, c.eh_dn], [c.ef_up, c.ef_dn]], dtype=np.float64)
+            lag_m = np.array([[c.eh_up, c.eh_dn, 1.0], [c.ef_up, c.ef_dn, 1.0]])
             c = dataclasses.replace(c, lag=lag_m)
         self._consts[dt] = c
         return c
@@ -506,7 +498,8 @@ def step_batch(
     # ---- motors: exact first-order lag; speeds at t0, t0 + h/2, t0 + h ----
     # The lag factor depends on the sign of (speed - target); splitting that difference into
     # its <= 0 and > 0 parts (one of them exactly 0) applies both factors without a branch.
-    tg, en, om = w.tg, w.en, w.om
+    en, om = w.en, w.om
+    tg = en[2]
     np.clip(u, 0.0, 1.0, out=tg)
     tg *= params._span_s
     tg += params._idle_s
@@ -516,14 +509,14 @@ def step_batch(
     np.subtract(o, tg, out=en[1])
     np.minimum(en[1], 0.0, out=en[0])
     en[1] -= en[0]
-    if c.lag is not None:
-        np.matmul(c.lag, en.reshape(2, 4 * n), out=om.reshape(2, 4 * n))
+    if c.lag is not None:  # om = target + (speed - target) * factor, for both times at once
+        np.matmul(c.lag, en.reshape(3, 4 * n), out=om.reshape(2, 4 * n))
     else:
         for r, (fu, fd) in enumerate(((c.eh_up, c.eh_dn), (c.ef_up, c.ef_dn))):
             np.multiply(en[0], fu, out=om[r])
             np.multiply(en[1], fd, out=t4)
             om[r] += t4
-    om += tg
+        om += tg
     out[_R] = om[1]
 
     # ---- rotor wrench at the three stage times: wr[s] = (thrust/kg, torque x, y, z) ----
@@ -551,14 +544,15 @@ def step_batch(
     # ---- rotation RK4 on (q, w), with the stage thrust vectors for the translation ----
     # Each stage: products q_i w_j and w_i w_j (elementwise), then q_dot and w_dot as small
     # matmuls over those rows; the stage thrust direction likewise from the products q_i q_j.
-    pr, qq, base, kk, td = w.pr, w.qq, w.base, w.kk, w.td
-    xs = pr[18:25]  # stage state (w, q)
-    W, Q = pr[18:21], pr[21:25]
+    qq, kk, td = w.qq, w.kk, w.td
+    base = w.pr1[18:25]  # (w, q) at t0
     base[0:3] = y[_W]
     base[3:7] = y[_Q]
-    xs[...] = base
+    xs = w.pr[18:25]  # stage state (w, q) of stages 2..4
     stage_torque = (0, 1, 1, 2)  # which wrench time each RK4 stage uses
     for s in range(4):
+        pr = w.pr1 if s == 0 else w.pr
+        W, Q = pr[18:21], pr[21:25]
         k = kk[7 * s : 7 * s + 7]
         ts = stage_torque[s]
         for i in range(4):
@@ -581,9 +575,10 @@ def step_batch(
         if s < 3:
             np.multiply(k, h if s == 2 else h2, out=xs)
             xs += base
-    qw_new = out[6:13]
-    np.matmul(c.rk4, kk, out=qw_new)
-    qw_new += y[6:13]
+    inc = w.inc
+    np.matmul(c.rk4, kk.reshape(4, 7 * n), out=inc.reshape(1, 7 * n))
+    np.add(y[_Q], inc[3:7], out=out[_Q])
+    np.add(y[_W], inc[0:3], out=out[_W])
     qn = out[_Q]
     np.multiply(qn, qn, out=t4)
     nrm = np.sum(t4, axis=0, out=t3[0])
