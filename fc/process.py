@@ -107,9 +107,7 @@ class FlightController:
             self.store,
             options.system_id,
             on_params_changed=self._save_params,
-            bad_packet_count=lambda: (
-                self.codec_gcs.stats.packets_bad + self.codec_sim.stats.packets_bad
-            ),
+            bad_packet_count=self._bad_packet_count,
         )
         self.sim_link: UdpLink | None = None
         self.gcs_links: list[UdpLink] = []
@@ -146,7 +144,8 @@ class FlightController:
         self.sim_link = UdpLink(self.opt.sim).open()
         self.poller.register(self.sim_link.fileno(), select.EPOLLIN)
         for ep, targets in self.opt.gcs:
-            link = UdpLink(ep, targets).open()
+            # a sender becomes a peer (gets telemetry) only once it has sent a valid packet
+            link = UdpLink(ep, targets, auto_peers=False).open()
             self.gcs_links.append(link)
             self.poller.register(link.fileno(), select.EPOLLIN)
         if self.opt.tlog_path is not None:
@@ -172,6 +171,14 @@ class FlightController:
 
     def stop(self, *_args: object) -> None:
         self.running = False
+
+    def _bad_packet_count(self) -> int:
+        """Malformed input on every link (SYS_STATUS errors_comm): MAVLink and CAN."""
+        bad = self.codec_gcs.stats.packets_bad + self.codec_sim.stats.packets_bad
+        port = getattr(self.can, "port", None)
+        if port is not None:
+            bad += port.counters.rx.rejected_frames
+        return int(bad)
 
     def _save_params(self) -> None:
         try:
@@ -317,7 +324,10 @@ class FlightController:
     def _on_gcs_datagram(
         self, link: UdpLink, data: bytes, addr: tuple[str, int], t_wall: float
     ) -> None:
-        for msg in self.codec_gcs.decode(data):
+        msgs = self.codec_gcs.decode(data)
+        if msgs:
+            link.add_peer(addr)
+        for msg in msgs:
             self._log(msg.get_msgbuf())
             if msg.get_srcSystem() == self.opt.system_id and msg.get_srcComponent() == 1:
                 continue  # our own packets echoed by a router

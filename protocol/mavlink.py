@@ -317,8 +317,16 @@ class UdpLink:
     answers peers. Opened by `open()`, never by the constructor.
     """
 
-    def __init__(self, endpoint: Endpoint, targets: Iterable[Address] = (), max_peers: int = 16):
+    def __init__(
+        self,
+        endpoint: Endpoint,
+        targets: Iterable[Address] = (),
+        max_peers: int = 16,
+        auto_peers: bool = True,
+    ):
         self.endpoint = endpoint
+        # auto_peers=False: senders become peers only through add_peer() (after a valid packet)
+        self.auto_peers = auto_peers
         self.targets: list[Address] = list(targets)
         if endpoint.mode == "out":
             self.targets.insert(0, endpoint.address)
@@ -339,7 +347,11 @@ class UdpLink:
             if self.endpoint.mode == "in":
                 s.bind(self.endpoint.address)
             else:
-                s.bind(("127.0.0.1" if self.endpoint.host.startswith("127.") else "", 0))
+                loopback = self.endpoint.host.startswith("127.") or self.endpoint.host in (
+                    "localhost",
+                    "::1",
+                )
+                s.bind(("127.0.0.1" if loopback else "", 0))
         except OSError as exc:
             s.close()
             where = f"{self.endpoint.host}:{self.endpoint.port}"
@@ -386,11 +398,24 @@ class UdpLink:
                 if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
                     break
                 raise
-            if addr not in self.peers and len(self.peers) < self.max_peers:
+            if self.auto_peers and addr not in self.peers and len(self.peers) < self.max_peers:
                 self.peers[addr] = None
                 self._dests = list(dict.fromkeys([*self.targets, *self.peers]))
             out.append((data, addr))
         return out
+
+    def add_peer(self, addr: Address) -> None:
+        """Make ``addr`` a peer (it gets every broadcast). The table keeps the ``max_peers``
+        most recently heard peers: a full table drops the one heard from longest ago."""
+        if addr in self.peers:
+            if next(reversed(self.peers)) != addr:
+                del self.peers[addr]
+                self.peers[addr] = None
+            return
+        if len(self.peers) >= self.max_peers:
+            del self.peers[next(iter(self.peers))]
+        self.peers[addr] = None
+        self._dests = list(dict.fromkeys([*self.targets, *self.peers]))
 
     def recv_one(self) -> bytes | None:
         """One datagram without blocking, or None. For a socket a poller reported readable:
