@@ -9,19 +9,22 @@ State layout: one component-major array ``y`` of shape ``(17, N)`` (rows: positi
 velocity x, y, z; q w, x, y, z; body rates x, y, z; rotor speeds 1..4), so every row is a
 contiguous vector of N values; the ``(N, k)`` properties are views of it.
 
-How the step is kept cheap (about 250 numpy calls per step whatever N is; see
-docs/BENCHMARKS.md "Physics step rate"):
+How the step is kept cheap (about 110 numpy calls per step whatever N is, about 300 passes
+over rows of N floats; figures in docs/BENCHMARKS.md "Physics step rate"):
 
 - Every intermediate lives in work buffers allocated once per :class:`BatchVehicles` (and per
   thread) and written with ``out=``; only the returned state is a new array.
-- A parameter that every vehicle shares is held as one float, not a row; when the whole batch
-  shares a rotor layout, the rotor wrench of all three stage times is one ``matmul``, and when it
-  shares the inertia, ``J w`` and ``J^-1 (tau - w x J w - c w)`` are ``matmul`` calls too.
-- Cross products run on cyclically extended row blocks (``x, y, z, x, y``), so one call covers
-  three rows.
-- Translation is linear in the velocity once the four stage thrust vectors are known, so the RK4
-  of ``(p, v)`` is applied in closed form: coefficients of ``v`` and of each stage's force are
-  precomputed per ``dt`` (the same RK4, summed in another order).
+- A parameter that every vehicle shares is held as one float, not a row. When the batch shares
+  a rotor layout, the rotor wrench at all three stage times is one ``matmul``; with shared time
+  constants the motor lag of both times is another.
+- Each RK4 stage forms the products ``q_i w_j``, ``w_i w_j`` and ``q_i q_j`` elementwise; ``q_dot``,
+  ``w_dot`` (the gyroscopic term is a quadratic form in ``w`` when the inertia is shared) and
+  the thrust direction ``R(q) e_z`` are then small matmuls over those rows, which BLAS does far
+  faster than the equivalent chain of elementwise passes.
+- The motor lag factor is picked without a branch (``np.where`` on a random mask is slow).
+- Translation is linear in the velocity once the four stage thrust vectors are known, so the
+  RK4 of ``(p, v)`` is applied in closed form: coefficients of ``v`` and of each stage's force
+  are precomputed per ``dt`` (the same RK4, summed in another order).
 """
 
 from __future__ import annotations
