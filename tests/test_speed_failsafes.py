@@ -1,0 +1,92 @@
+"""Timeouts at any speed factor: a wall-clock ground station against a fast lockstep pair.
+
+In lockstep the simulation runs many times faster than real time. A ground station streaming
+SET_ATTITUDE_TARGET at 20 Hz of its own (wall) clock then looks like a ~1 Hz stream in
+simulation time; a setpoint-loss timeout counted in simulation time alone would trip (the trap
+other SITLs fall into). Ours needs both clocks to pass the timeout (docs/FLIGHT_CONTROLLER.md).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from fc import quaternion as qm
+from protocol.tlog import read_tlog
+from tests.sitl_pair import SitlPair
+
+
+@pytest.fixture
+def fast_pair(tmp_path: Path):  # type: ignore[no-untyped-def]
+    p = SitlPair(tmp_path, lockstep=True).start()
+    yield p
+    p.stop()
+
+
+def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
+    fast_pair: SitlPair,
+) -> None:
+    gcs = mavutil.mavlink_connection(
+        f"udpin:127.0.0.1:{fast_pair.gcs_port}",
+        source_system=255,
+        source_component=190,
+        dialect="common",
+    )
+    try:
+        assert gcs.wait_heartbeat(timeout=10) is not None
+        target = qm.from_euler(math.radians(15), 0.0, math.radians(20))
+
+        def setpoint() -> None:
+            gcs.mav.set_attitude_target_send(0, 1, 1, 7, list(target), 0, 0, 0, 0.52)
+
+        def drain_until(deadline: float, stream: bool) -> list:  # type: ignore[type-arg]
+            seen = []
+            next_sp = 0.0
+            while time.monotonic() < deadline:
+                if stream and time.monotonic() >= next_sp:
+                    setpoint()
+                    next_sp = time.monotonic() + 0.05  # 20 Hz of wall clock, as MAVSDK
+                m = gcs.recv_match(blocking=True, timeout=0.02)
+                if m is not None:
+                    seen.append(m)
+            return seen
+
+        gcs.mav.command_long_send(
+            1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+        )
+        drain_until(time.monotonic() + 0.5, stream=True)
+        gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+        seen = drain_until(time.monotonic() + 4.0, stream=True)
+        att = [m for m in seen if m.get_type() == "ATTITUDE_QUATERNION"]
+        assert len(att) > 10
+        sim_span = (att[-1].time_boot_ms - att[0].time_boot_ms) / 1000.0
+        assert sim_span > 8.0, f"lockstep ran only {sim_span:.1f} sim s in 4 wall s: not fast"
+        texts = [m.text for m in seen if m.get_type() == "STATUSTEXT"]
+        assert not any("lost" in t for t in texts), texts
+        modes = {(m.custom_mode >> 16) & 0xFF for m in seen if m.get_type() == "HEARTBEAT"}
+        assert modes == {6}, f"left OFFBOARD while the stream went on: {modes}"
+        err = math.degrees(
+            qm.angle_between((att[-1].q1, att[-1].q2, att[-1].q3, att[-1].q4), target)
+        )
+        assert err < 2.0
+
+        # the stream stops: the fallback comes within the timeout of the slower clock (wall)
+        t_stop = time.monotonic()
+        seen = drain_until(t_stop + 2.0, stream=False)
+        falls = [
+            m for m in seen if m.get_type() == "HEARTBEAT" and (m.custom_mode >> 16) & 0xFF == 7
+        ]
+        assert falls, "no fallback to STABILIZED after the stream stopped"
+    finally:
+        gcs.close()
+    # the ground station was told (UDP may drop a packet at this rate: check what was sent)
+    fast_pair.stop()
+    assert fast_pair.tlog is not None
+    data = read_tlog(fast_pair.tlog, message_types=["STATUSTEXT"])
+    texts = list(data["STATUSTEXT"]["text"]) if "STATUSTEXT" in data else []
+    assert sum("Offboard setpoints lost" in t for t in texts) == 1, texts
