@@ -32,6 +32,24 @@ the predicted rate ``w_p = w + T * alpha_est`` instead of the measured ``w``; fo
 lag this cancels the lag pole, so braking starts on time and the approach does not overshoot.
 (The integral part is kept out of the model: at rest under a constant disturbance ``w_p = w``.)
 
+Predicted angle (``ATT_PHI_PRED``): the body rate itself trails the lag-free rate ``w_p`` by
+the rotor lag, so steering the curve on the current angle leaves a second-order approach whose
+damping ``1 / (2 sqrt(k_ang T))`` falls as the lag grows (an overshoot of a few percent at the
+nominal lag, more when the rotors are slower than estimated). The curve is therefore evaluated
+at the predicted remaining angle ``phi_p = phi - c T (w . v_b)`` (``c = ATT_PHI_PRED``); near
+the target this gives ``T w'' + (1 + c k_ang T) w' + k_ang w = 0``, well damped even when the
+true lag is twice the estimate, and on large steps it starts braking earlier by the angle the
+lag will still carry the body.
+
+Torque effectiveness (``ATT_ACC_ADAPT``): while the modelled acceleration is large, the law
+compares it (the lag model's torque over the estimated inertia) with the measured one (the gyro
+difference) and keeps a least-squares ratio with a 1 s memory, clamped to ``[ATT_ACC_ADAPT,
+1]``. The braking curve plans with ``ATT_ACC_MARGIN * effectiveness * a_max``: an airframe
+with less authority than estimated (inertia under-estimated, thrust coefficient
+over-estimated, weaker or slower rotors) is braked on a curve it can follow, so the margin can
+stay small for the nominal airframe. Never above 1: more authority than estimated is simply
+not used by the plan. ``ATT_ACC_ADAPT = 1`` switches the learning off.
+
 The integral term removes the steady error under a constant disturbance torque. Its integrand
 is the feedback acceleration over ``k_rate`` (the rate error net of the curve's feed-forward),
 which integrates to about zero along a nominal approach (so the integral does not cause
@@ -154,6 +172,7 @@ class SlerpAttitudeController:
         self._k_rate = params.rate_gain
         # torque lag estimate: mean rotor time constant, scaled by ATT_LAG_COMP
         self._lag = params.lag_comp * 0.5 * (params.motor_tau_up + params.motor_tau_down)
+        self._phi_lead = params.phi_pred * self._lag
         self._tex = self._tey = self._tez = 0.0
         self._tcx = self._tcy = self._tcz = 0.0
         self._k_i = params.rate_int_gain
@@ -165,13 +184,77 @@ class SlerpAttitudeController:
         )
         self._saturated = False
         self._ix = self._iy = self._iz = 0.0
+        # torque-effectiveness learning (ATT_ACC_ADAPT): a first-order model of the delivered
+        # torque at the physical mean rotor lag, compared with the measured acceleration
+        self._adapt_min = params.accel_adapt_min
+        self._tau_phys = 0.5 * (params.motor_tau_up + params.motor_tau_down)
+        caps = (self._cap.about(1.0, 0.0, 0.0), self._cap.about(0.0, 1.0, 0.0),
+                self._cap.about(0.0, 0.0, 1.0))
+        self._inv_cap2 = tuple(1.0 / (c * c) if 0.0 < c < _INF else 0.0 for c in caps)
+        self._adapt_reset()
+
+    def _adapt_reset(self) -> None:
+        self._tax = self._tay = self._taz = 0.0
+        self._wpx = self._wpy = self._wpz = 0.0
+        self._w_seen = False
+        self._smp = self._spp = 0.0
+        self._eff = 1.0
+
+    @property
+    def effectiveness(self) -> float:
+        """Learned torque effectiveness (measured / modelled acceleration while the demand is
+        large), clamped to ``[ATT_ACC_ADAPT, 1]``; the braking curve plans with
+        ``ATT_ACC_MARGIN * effectiveness * a_max``. 1 until learned (or with learning off)."""
+        return self._eff
 
     def reset(self) -> None:
-        """Clear the integrator, the rotor-lag model and the saturation flag."""
+        """Clear the integrator, the rotor-lag model, the learned effectiveness and the
+        saturation flag."""
         self._ix = self._iy = self._iz = 0.0
         self._saturated = False
         self._tex = self._tey = self._tez = 0.0
         self._tcx = self._tcy = self._tcz = 0.0
+        self._adapt_reset()
+
+    def _learn(
+        self, wx: float, wy: float, wz: float, gx: float, gy: float, gz: float, dt: float
+    ) -> None:
+        """Update the torque-effectiveness estimate from the last control interval.
+
+        The model torque over the interval is the mean of a first-order lag (mean rotor time
+        constant) of the demands at its two ends; the modelled acceleration is that net of the
+        gyroscopic term over the estimated inertia; the measured one is the gyro difference.
+        Only intervals whose modelled acceleration is a sizeable fraction of the airframe's
+        authority (normalized per axis > 0.3) count, so noise and small corrections do not;
+        the least-squares ratio has a 1 s memory. Only ever lowers the plan (clamped to 1):
+        an airframe with more authority than estimated is simply flown with the estimate.
+        """
+        ta = self._tau_phys
+        ox, oy, oz = self._tax, self._tay, self._taz
+        if ta > 0.0:
+            fa = dt / (ta + dt)
+            self._tax = ox + fa * (self._tcx - ox)
+            self._tay = oy + fa * (self._tcy - oy)
+            self._taz = oz + fa * (self._tcz - oz)
+        else:
+            self._tax, self._tay, self._taz = self._tcx, self._tcy, self._tcz
+        if self._w_seen:
+            apx = (0.5 * (ox + self._tax) - gx) / self._jx
+            apy = (0.5 * (oy + self._tay) - gy) / self._jy
+            apz = (0.5 * (oz + self._taz) - gz) / self._jz
+            ix, iy, iz = self._inv_cap2
+            if apx * apx * ix + apy * apy * iy + apz * apz * iz > 0.09:
+                amx = (wx - self._wpx) / dt
+                amy = (wy - self._wpy) / dt
+                amz = (wz - self._wpz) / dt
+                lam = math.exp(-dt)  # 1 s memory
+                self._smp = lam * self._smp + amx * apx + amy * apy + amz * apz
+                self._spp = lam * self._spp + apx * apx + apy * apy + apz * apz
+                e = self._smp / self._spp
+                lo = self._adapt_min
+                self._eff = lo if e < lo else (1.0 if e > 1.0 else e)
+        self._wpx, self._wpy, self._wpz = wx, wy, wz
+        self._w_seen = True
 
     def set_saturated(self, saturated: bool, achieved_torque: Vec3 | None = None) -> None:
         """Report the mixer's result for the last demand: ``saturated`` freezes the integrator;
@@ -275,6 +358,9 @@ class SlerpAttitudeController:
             vx = vy = vz = bx = by = bz = 0.0
             a_full = _INF
 
+        if self._adapt_min < 1.0 and dt > 0.0:
+            self._learn(wx, wy, wz, gx, gy, gz, dt)
+
         # kinematics and the seed's split (diagnostics): q_dot = 0.5 q (0, w)
         qd0 = 0.5 * (-qx * wx - qy * wy - qz * wz)
         qd1 = 0.5 * (qw * wx - qz * wy + qy * wz)
@@ -291,10 +377,13 @@ class SlerpAttitudeController:
         # along-track speed profile (braking curve) and its slope d(w_sp)/d(phi)
         w_par = px * bx + py * by + pz * bz
         if phi > 0.0:
-            a = self._margin * a_full
+            a = self._margin * self._eff * a_full
             kang = self._k_ang
             phi_lin = a / (kang * kang)
-            phi_p = phi
+            # predicted remaining angle: where the body is once its rate has caught up with
+            # the lag-free rate w_p (ATT_PHI_PRED * the lag horizon ahead); steering the curve
+            # on it damps the approach for any rotor lag (see the module docstring)
+            phi_p = phi - self._phi_lead * (wx * bx + wy * by + wz * bz)
             if phi_p <= phi_lin:
                 w_sp = kang * phi_p
                 slope = kang

@@ -267,11 +267,13 @@ class AttitudeParams:
     motor_tau_down: float = 0.025
     # law: limits and gains
     rate_max_dps: float = 220.0
-    accel_margin: float = 0.8
-    lag_comp: float = 0.5
-    angle_gain: float = 20.0
-    rate_gain: float = 100.0
-    rate_int_gain: float = 300.0
+    accel_margin: float = 0.85
+    accel_adapt_min: float = 0.5
+    lag_comp: float = 1.2
+    phi_pred: float = 0.5
+    angle_gain: float = 70.0
+    rate_gain: float = 250.0
+    rate_int_gain: float = 2000.0
     int_limit: float = 0.5
     int_zone_deg: float = 15.0
     # mixer
@@ -386,8 +388,18 @@ ATTITUDE_PARAMS: tuple[ParamSpec, ...] = (
         "Fraction of the torque-limited angular acceleration the braking curve plans with",
     ),
     _spec(
+        "ATT_ACC_ADAPT", "accel_adapt_min", 0.1, 1.0, "",
+        "Lowest torque effectiveness the law may learn (measured/modelled acceleration); "
+        "1 = no learning",
+    ),
+    _spec(
         "ATT_LAG_COMP", "lag_comp", 0.0, 2.0, "",
         "Rotor-lag compensation: fraction of the mean of MOT_TAU_UP/DN the law predicts over",
+    ),
+    _spec(
+        "ATT_PHI_PRED", "phi_pred", 0.0, 3.0, "",
+        "Angle prediction: the braking curve is evaluated this many lag horizons "
+        "(ATT_LAG_COMP * mean rotor lag) ahead on the measured rate; 0 = off",
     ),
     _spec("ATT_ANG_K", "angle_gain", 0.1, 100.0, "1/s", "Angle gain near the target"),
     _spec("ATT_RATE_K", "rate_gain", 0.1, 500.0, "1/s", "Body-rate loop gain"),

@@ -222,11 +222,12 @@ def test_integrator_is_clamped_and_frozen_while_saturated():
     assert ctl.integral_torque[0] == pytest.approx(-0.2)
     # frozen while the mixer reports saturation
     ctl.reset()
+    # (a step small enough that the along-track demand is not clamped, which also freezes it)
     ctl.set_saturated(True)
-    ctl.update(qm.IDENTITY, (0.0, 0.0, 0.0), qm.from_euler(0.05, 0.0, 0.0), 0.002)
+    ctl.update(qm.IDENTITY, (0.0, 0.0, 0.0), qm.from_euler(0.003, 0.0, 0.0), 0.002)
     assert ctl.integral_torque == (0.0, 0.0, 0.0)
     ctl.set_saturated(False)
-    ctl.update(qm.IDENTITY, (0.0, 0.0, 0.0), qm.from_euler(0.05, 0.0, 0.0), 0.002)
+    ctl.update(qm.IDENTITY, (0.0, 0.0, 0.0), qm.from_euler(0.003, 0.0, 0.0), 0.002)
     assert ctl.integral_torque[0] > 0.0
 
 

@@ -49,6 +49,9 @@ NOMINAL_STEPS: list[tuple[str, qm.Quat, float]] = [
     ("random 90", qm.from_axis_angle((0.3, -0.5, 0.8), 90 * DEG), 1.3),
     ("random 10", qm.from_axis_angle((-0.6, 0.2, 0.7), 10 * DEG), 1.3),
     ("combined", COMBINED, 1.3),
+    # small steps: overshoot only (tests/test_attitude.py flies these too)
+    ("small 1", qm.from_axis_angle((0.3, -0.9, 0.3), 1 * DEG), math.inf),
+    ("small 5", qm.from_axis_angle((0.3, -0.9, 0.3), 5 * DEG), math.inf),
 ]
 ROBUST_STEPS: list[tuple[str, qm.Quat]] = [
     ("roll 10", qm.from_axis_angle((1, 0, 0), 10 * DEG)),
@@ -57,11 +60,89 @@ ROBUST_STEPS: list[tuple[str, qm.Quat]] = [
     ("yaw 90", qm.from_axis_angle((0, 0, 1), 90 * DEG)),
 ]
 
-GRID = {
-    "ATT_ACC_MARGIN": [0.65, 0.7, 0.75],
-    "ATT_LAG_COMP": [0.75, 1.0, 1.25],
-    "ATT_ANG_K": [20.0, 25.0, 30.0],
-    "ATT_RATE_K": [100.0, 150.0],
+# Stage 1 (coarse, docs/CONTROL.md): margin 0.65/0.7/0.75 x lag comp 0.75/1/1.25 x angle gain
+# 20/25/30 x rate gain 100/150. Stage 2 (the default grid) refines around the stage-1 best.
+GRIDS = {
+    "coarse": {
+        "ATT_ACC_MARGIN": [0.65, 0.7, 0.75],
+        "ATT_LAG_COMP": [0.75, 1.0, 1.25],
+        "ATT_ANG_K": [20.0, 25.0, 30.0],
+        "ATT_RATE_K": [100.0, 150.0],
+    },
+    "fine": {
+        "ATT_ACC_MARGIN": [0.65, 0.7, 0.75],
+        "ATT_LAG_COMP": [1.0, 1.15, 1.3],
+        "ATT_ANG_K": [22.0, 25.0, 28.0],
+        "ATT_RATE_K": [150.0, 200.0, 250.0],
+    },
+    # Stage 3: with the torque-effectiveness learning (ATT_ACC_ADAPT) the braking curve can
+    # plan with more of the authority
+    "adapt": {
+        "ATT_ACC_ADAPT": [0.5],
+        "ATT_ACC_MARGIN": [0.85, 0.9, 0.95],
+        "ATT_LAG_COMP": [1.0, 1.25, 1.5],
+        "ATT_ANG_K": [22.0, 25.0, 28.0],
+        "ATT_RATE_K": [100.0, 150.0, 250.0],
+    },
+    # Stage 4: with the predicted remaining angle (ATT_PHI_PRED) the approach is damped for
+    # any rotor lag, so the angle gain can rise
+    "predict": {
+        "ATT_ACC_ADAPT": [0.5],
+        "ATT_PHI_PRED": [0.5, 0.75, 1.0],
+        "ATT_ACC_MARGIN": [0.85, 0.9, 0.95],
+        "ATT_LAG_COMP": [1.0],
+        "ATT_ANG_K": [30.0, 40.0, 50.0],
+        "ATT_RATE_K": [150.0, 250.0],
+    },
+    # Stage 6: the same with the 1- and 5-degree steps' overshoot in the score
+    "final": {
+        "ATT_ACC_ADAPT": [0.5],
+        "ATT_PHI_PRED": [0.75, 0.9, 1.2],
+        "ATT_ACC_MARGIN": [0.85, 0.88],
+        "ATT_LAG_COMP": [1.0, 1.2],
+        "ATT_ANG_K": [30.0, 40.0, 50.0],
+        "ATT_RATE_K": [100.0, 150.0, 250.0],
+    },
+    # Stage 7: with the prediction near 1 (physically: the body runs one lag ahead of w_p),
+    # the braking curve can plan with more of the authority
+    "margin": {
+        "ATT_ACC_ADAPT": [0.5],
+        "ATT_PHI_PRED": [0.9, 1.0],
+        "ATT_ACC_MARGIN": [0.92, 0.95, 0.98],
+        "ATT_LAG_COMP": [0.9, 1.0],
+        "ATT_ANG_K": [40.0, 50.0],
+        "ATT_RATE_K": [150.0, 250.0],
+    },
+    # Stage 8: the integral gain damps the small steps (its integrand is the feedback
+    # acceleration, which a lagging approach leaves positive), so the prediction can drop back
+    "integral": {
+        "ATT_ACC_ADAPT": [0.5],
+        "ATT_PHI_PRED": [0.6, 0.75],
+        "ATT_RATE_I": [600.0, 900.0, 1200.0],
+        "ATT_ACC_MARGIN": [0.85, 0.88],
+        "ATT_LAG_COMP": [1.0, 1.1],
+        "ATT_ANG_K": [50.0, 60.0],
+        "ATT_RATE_K": [250.0],
+    },
+    # Stage 9: refine stage 8 (more integral, higher angle gain)
+    "integral2": {
+        "ATT_ACC_ADAPT": [0.5],
+        "ATT_PHI_PRED": [0.5, 0.6],
+        "ATT_RATE_I": [1200.0, 1600.0, 2000.0],
+        "ATT_ACC_MARGIN": [0.85],
+        "ATT_LAG_COMP": [1.1, 1.2],
+        "ATT_ANG_K": [60.0, 70.0],
+        "ATT_RATE_K": [250.0],
+    },
+    # Stage 5: refine around the stage-4 best (margin 0.85, prediction 0.75, gain 50)
+    "refine": {
+        "ATT_ACC_ADAPT": [0.5],
+        "ATT_PHI_PRED": [0.6, 0.75],
+        "ATT_ACC_MARGIN": [0.85, 0.88, 0.9],
+        "ATT_LAG_COMP": [0.9, 1.0, 1.1],
+        "ATT_ANG_K": [50.0, 60.0, 70.0],
+        "ATT_RATE_K": [250.0, 350.0],
+    },
 }
 
 
@@ -95,9 +176,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--out", type=Path, default=None, help="CSV of every gain set")
+    ap.add_argument("--top", type=int, default=15, help="rows to print")
+    ap.add_argument("--grid", choices=sorted(GRIDS), default="integral2", help="which grid")
     args = ap.parse_args(argv)
-    keys = list(GRID)
-    combos = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*GRID.values())]
+    grid = GRIDS[args.grid]
+    keys = list(grid)
+    combos = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
     with ProcessPoolExecutor(max_workers=args.jobs) as ex:
         rows = list(ex.map(evaluate, combos))
     rows.sort(key=lambda r: (r["score"], r["mean_ratio"]))
@@ -109,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             w.writeheader()
             w.writerows(rows)
     print(" ".join(f"{c:>14}" for c in cols))
-    for r in rows[:15]:
+    for r in rows[: args.top]:
         print(" ".join(f"{r[c]:>14.3f}" for c in cols))
     return 0
 

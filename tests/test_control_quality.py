@@ -1,0 +1,76 @@
+"""Control-quality targets (issue 9, docs/CONTROL.md) on a representative subset, flown on the
+real simulator dynamics (analysis/stepsim.py: controller + mixer at 500 Hz, RK4 at 1 kHz on the
+stand, motor lag, collective at hover). The bound is computed (analysis/bounds.py), never
+hard-coded; the full table is tools/compare_controllers.py."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from analysis.stepsim import CASES, StepJob, fly_batch, params_for_vehicle
+from fc import quaternion as qm
+from sitl.vehicle import load_vehicle
+
+DEG = math.pi / 180.0
+IRIS = load_vehicle("iris")
+FREE = {"ATT_RATE_MAX": 2000.0}  # >= 720 deg/s and not binding: the torque is the limit
+
+COMBINED = qm.from_axis_angle((0.5, -0.5, 1.0), 90 * DEG)  # tilt and yaw in equal share
+NOMINAL = [  # (name, goal, settling-ratio limit)
+    ("roll 10", qm.from_axis_angle((1, 0, 0), 10 * DEG), 1.5),
+    ("roll 30", qm.from_axis_angle((1, 0, 0), 30 * DEG), 1.2),
+    ("roll 90", qm.from_axis_angle((1, 0, 0), 90 * DEG), 1.2),
+    ("roll -180", qm.from_axis_angle((-1, 0, 0), 180 * DEG), 1.2),
+    ("pitch 90", qm.from_axis_angle((0, 1, 0), 90 * DEG), 1.2),
+    ("yaw 90", qm.from_axis_angle((0, 0, 1), 90 * DEG), 1.3),
+    ("combined 90", COMBINED, 1.3),
+]
+ROBUST = ("motor lag x2", "inertia -30%")
+
+
+@pytest.fixture(scope="module")
+def flights():
+    p_free = params_for_vehicle(IRIS, overrides=FREE)
+    jobs = [StepJob(IRIS, p_free, qm.IDENTITY, g) for _, g, _ in NOMINAL]
+    for name in ROBUST:
+        case = next(c for c in CASES if c.name == name)
+        p = params_for_vehicle(IRIS, case=case, overrides=FREE)
+        jobs.append(StepJob(IRIS, p, qm.IDENTITY, qm.from_axis_angle((1, 0, 0), 90 * DEG), case,
+                            seed=3))
+    # both laws at PX4's 220 deg/s, same 90 deg roll
+    goal = qm.from_axis_angle((1, 0, 0), 90 * DEG)
+    for ctl in (0, 1):
+        p = params_for_vehicle(IRIS, overrides={"ATT_RATE_MAX": 220.0, "ATT_CONTROLLER": ctl})
+        jobs.append(StepJob(IRIS, p, qm.IDENTITY, goal))
+    return fly_batch(jobs, 2.5)
+
+
+@pytest.mark.parametrize("k", range(len(NOMINAL)), ids=[n for n, _, _ in NOMINAL])
+def test_slerp_law_is_near_the_time_optimal_bound(flights, k):
+    name, _, limit = NOMINAL[k]
+    r = flights[k]
+    assert not r.bound.rate_limit_binds
+    assert r.ratio <= limit, (name, r.ratio, r.settling_s, r.bound.band_s)
+    assert r.metrics.overshoot_deg <= 0.02 * r.metrics.step_deg, name
+    assert r.metrics.max_great_circle_deviation_deg <= 1.0, name
+    assert r.metrics.final_error_deg < 0.2
+
+
+@pytest.mark.parametrize("k", range(len(ROBUST)), ids=list(ROBUST))
+def test_robustness_cases_converge_with_bounded_overshoot(flights, k):
+    r = flights[len(NOMINAL) + k]
+    assert r.metrics.settling_time_s is not None  # entered the 2-deg band and stayed
+    assert r.metrics.final_error_deg < 0.5
+    assert r.overshoot_frac <= 0.10, (ROBUST[k], r.overshoot_frac)
+
+
+def test_slerp_settles_30_percent_faster_than_the_px4_cascade_at_220_dps(flights):
+    slerp, px4 = flights[-2], flights[-1]
+    assert slerp.bound.rate_limit_binds  # 220 deg/s binds on a 90 deg Iris roll
+    assert math.isfinite(px4.settling_s)
+    assert slerp.settling_s <= 0.7 * px4.settling_s, (slerp.settling_s, px4.settling_s)
+    # and both respect the bound
+    assert slerp.settling_s >= slerp.bound.rate_limited_band_s
+    assert px4.settling_s >= px4.bound.rate_limited_band_s
