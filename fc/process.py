@@ -92,6 +92,8 @@ class FlightController:
         self.codec_sim = MavCodec(options.system_id, 1)
         aq_cls = mavlink.MAVLink_attitude_quaternion_message
         self._aq_unpacker = FastUnpacker(self.codec_sim, aq_cls)
+        truth_cls = mavlink.MAVLink_hil_state_quaternion_message
+        self._truth_unpacker = FastUnpacker(self.codec_sim, truth_cls)
         self._pack_actuators = FastPacker(
             self.codec_sim, mavlink.MAVLink_hil_actuator_controls_message
         ).pack
@@ -217,6 +219,9 @@ class FlightController:
             self._log(data)
             f = fast[2]
             self._on_attitude(f[0], (f[1], f[2], f[3], f[4]), (f[5], f[6], f[7]), t_wall)
+            return
+        if self._truth_unpacker.unpack(data) is not None:
+            self._log(data)  # ground truth: for the log only, the law never sees it
             return
         for msg in self.codec_sim.decode(data):
             self._log(msg.get_msgbuf())
