@@ -36,6 +36,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fc import quaternion_batch as qb
+
 Array = NDArray[np.float64]
 
 SETTLE_BAND_DEG = 2.0
@@ -82,25 +84,6 @@ class StepMetrics:
 
 # --------------------------------------------------------------------------------------------
 # Quaternion helpers on arrays
-
-
-def _qmul(a: Array, b: Array) -> Array:
-    """Row-wise Hamilton product of (N, 4) arrays (or broadcastable)."""
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
-def _conj(q: Array) -> Array:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def angle_deg(q_a: Array, q_b: Array) -> Array:
@@ -282,7 +265,7 @@ def _one_step(ts: Array, qs: Array, goal: Array, band_deg: float) -> dict[str, A
         goal = -goal
     err = angle_deg(qs, goal[None, :])
     # step axis (world frame) and angle of q_goal * conj(q_start), shortest path
-    d = _qmul(goal[None, :], _conj(start[None, :]))[0]
+    d = qb.mul(goal[None, :], qb.conj(start[None, :]))[0]
     s = float(np.linalg.norm(d[1:]))
     step_deg = math.degrees(2.0 * math.atan2(s, abs(float(d[0]))))
     axis = d[1:] / s if s > 1e-12 else np.array([1.0, 0.0, 0.0])
@@ -290,7 +273,7 @@ def _one_step(ts: Array, qs: Array, goal: Array, band_deg: float) -> dict[str, A
         axis = -axis
     # progress: signed rotation angle about the axis of q(t) * conj(q_start); qs is continuous
     # and starts at q_start, so rel starts at identity and the angle runs past 180 degrees
-    rel = _qmul(qs, _conj(start[None, :]))
+    rel = qb.mul(qs, qb.conj(start[None, :]))
     progress = np.degrees(2.0 * np.arctan2(rel[:, 1:] @ axis, rel[:, 0]))
     path_deg = step_deg
     if step_deg >= NEAR_HALF_TURN_DEG and -float(progress.min()) > float(progress.max()):
@@ -299,7 +282,7 @@ def _one_step(ts: Array, qs: Array, goal: Array, band_deg: float) -> dict[str, A
         progress = -progress
         path_deg = 360.0 - step_deg
     # great-circle deviation: distance of q from the plane span{start, q_step} in R^4
-    q_step = _qmul(np.concatenate([[0.0], axis])[None, :], start[None, :])[0]
+    q_step = qb.mul(np.concatenate([[0.0], axis])[None, :], start[None, :])[0]
     proj = np.outer(qs @ start, start) + np.outer(qs @ q_step, q_step)
     off = np.linalg.norm(qs - proj, axis=1)
     gc_dev = float(np.degrees(2.0 * np.arcsin(np.clip(off.max(), 0.0, 1.0))))

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 
+from fc import quaternion as qm
 from fc.attitude import AttitudeOutput, accel_capacity
 from fc.params import AttitudeParams
 from fc.quaternion import Quat, Vec3, canonical
@@ -51,17 +52,6 @@ def max_axis_torques(params: AttitudeParams) -> Vec3:
         accel_capacity(params, (1.0, 0.0, 0.0)) * params.ixx,
         accel_capacity(params, (0.0, 1.0, 0.0)) * params.iyy,
         accel_capacity(params, (0.0, 0.0, 1.0)) * params.izz,
-    )
-
-
-def _qmul(a: Quat, b: Quat) -> Quat:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
     )
 
 
@@ -222,14 +212,14 @@ class Px4AttitudeController:
             # thrust axes exactly opposite: full attitude control already gives the right yaw
             qd_red = qd
         else:
-            qd_red = _qmul(qd_red, q)
+            qd_red = qm.mul(qd_red, q)
         inv_red = (qd_red[0], -qd_red[1], -qd_red[2], -qd_red[3])
-        q_mix = canonical(_qmul(inv_red, qd))
+        q_mix = canonical(qm.mul(inv_red, qd))
         mw = min(max(q_mix[0], -1.0), 1.0)
         mz = min(max(q_mix[3], -1.0), 1.0)
         yw = self._yaw_w
-        qd = _qmul(qd_red, (math.cos(yw * math.acos(mw)), 0.0, 0.0, math.sin(yw * math.asin(mz))))
-        qe = canonical(_qmul((q[0], -q[1], -q[2], -q[3]), qd))
+        qd = qm.mul(qd_red, (math.cos(yw * math.acos(mw)), 0.0, 0.0, math.sin(yw * math.asin(mz))))
+        qe = canonical(qm.mul((q[0], -q[1], -q[2], -q[3]), qd))
         k = self._k_att
         lim = self._rate_lim
         out = []
@@ -312,12 +302,12 @@ def _diagnostics(q: Quat, w: Vec3, qt: Quat, torque: Vec3, w_sp: Vec3) -> Attitu
     """The SLERP law's diagnostic fields for this step (difference, eigen-axis, the seed's
     split of ``q_dot``), computed the same way, so logs of both controllers compare."""
     qw, qx, qy, qz = q
-    d = canonical(_qmul(qt, (qw, -qx, -qy, -qz)))
+    d = canonical(qm.mul(qt, (qw, -qx, -qy, -qz)))
     s = math.sqrt(d[1] * d[1] + d[2] * d[2] + d[3] * d[3])
     if s > 1e-15:
         phi = 2.0 * math.atan2(s, d[0])
         v = (d[1] / s, d[2] / s, d[3] / s)
-        vb4 = _qmul(_qmul((qw, -qx, -qy, -qz), (0.0, *v)), q)
+        vb4 = qm.mul(qm.mul((qw, -qx, -qy, -qz), (0.0, *v)), q)
         b = (vb4[1], vb4[2], vb4[3])
     else:
         phi = 0.0
@@ -329,7 +319,7 @@ def _diagnostics(q: Quat, w: Vec3, qt: Quat, torque: Vec3, w_sp: Vec3) -> Attitu
         0.5 * (qz * wx + qw * wy - qx * wz),
         0.5 * (-qy * wx + qx * wy + qw * wz),
     )
-    qs = _qmul(q, (0.0, *b))
+    qs = qm.mul(q, (0.0, *b))
     k = sum(a * c for a, c in zip(qd, qs, strict=True))
     qpar = (k * qs[0], k * qs[1], k * qs[2], k * qs[3])
     qperp = (qd[0] - qpar[0], qd[1] - qpar[1], qd[2] - qpar[2], qd[3] - qpar[3])
