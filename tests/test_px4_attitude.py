@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import pytest
 
@@ -16,6 +17,16 @@ from tests.closed_loop import simulate
 
 P = with_param(default_params(), "ATT_CONTROLLER", 1)
 DEG = math.pi / 180.0
+
+
+def px4(p=P) -> Any:
+    """The cascade as the closed-loop integrator's controller (it is typed for the SLERP law;
+    the interface is the same)."""
+    return Px4AttitudeController(p)
+
+
+def neg(q) -> tuple[float, float, float, float]:
+    return (-q[0], -q[1], -q[2], -q[3])
 
 
 def test_flight_core_picks_the_law_by_att_controller():
@@ -36,7 +47,7 @@ def test_normalized_torque_one_is_the_axis_authority_at_hover():
 @pytest.mark.parametrize("axis", [(1, 0, 0), (0, 1, 0), (0, 0, 1), (0.4, -0.3, 0.8)])
 def test_converges_from_large_steps(axis):
     qt = qm.from_axis_angle(axis, 120 * DEG)
-    tr = simulate(P, qm.IDENTITY, qt, 6.0, controller=Px4AttitudeController(P))
+    tr = simulate(P, qm.IDENTITY, qt, 6.0, controller=px4())
     # PX4's yaw loop is slow on this airframe (MC_YAWRATE_P 0.2): converging, not settled
     assert max(tr.angle_to_target[-100:]) < 1.5 * DEG
     assert tr.angle_to_target[-1] < 0.5 * max(tr.angle_to_target[-1500:])
@@ -45,12 +56,12 @@ def test_converges_from_large_steps(axis):
 def test_q_sign_does_not_matter():
     qt = qm.from_euler(0.4, -0.2, 1.0)
     tr = simulate(P, qm.IDENTITY, qt, 4.0, negate_every_step=True,
-                  controller=Px4AttitudeController(P))
+                  controller=px4())
     assert tr.angle_to_target[-1] < 0.5 * DEG
     a, b = Px4AttitudeController(P), Px4AttitudeController(P)
     q = qm.from_euler(0.1, 0.2, 0.3)
     oa = a.update(q, (0.1, 0.2, 0.3), qt, 0.002)
-    ob = b.update(tuple(-c for c in q), (0.1, 0.2, 0.3), tuple(-c for c in qt), 0.002)
+    ob = b.update(neg(q), (0.1, 0.2, 0.3), neg(qt), 0.002)
     assert ob.torque == pytest.approx(oa.torque)
 
 
@@ -65,7 +76,7 @@ def test_rate_setpoint_respects_the_per_axis_limits():
     # closed loop: the flown rates stay near the limits (PX4 has no hard rate clamp; the loop
     # tracks the clamped setpoint)
     tr = simulate(P, qm.IDENTITY, qm.from_axis_angle((1, 0, 0), 180 * DEG), 2.0,
-                  controller=Px4AttitudeController(P))
+                  controller=px4())
     assert max(abs(w[0]) for w in tr.w) < 1.15 * lim[0]
 
 
@@ -104,8 +115,7 @@ def test_yaw_weight_puts_tilt_first():
     assert Px4AttitudeController(p1).rate_setpoint(q, qt) == pytest.approx(
         tuple(2 * qe[i + 1] * k[i] for i in range(3)))
     # closed loop at the default weight: tilt error goes below 5 deg before the yaw error
-    ctl = Px4AttitudeController(P)
-    tr = simulate(P, qm.IDENTITY, qt, 4.0, controller=ctl)
+    tr = simulate(P, qm.IDENTITY, qt, 4.0, controller=px4())
     z_t = qm.rotate(qt, (0, 0, 1))
 
     def tilt(q):
@@ -138,7 +148,7 @@ def test_integrator_limits_and_saturation_flags():
 def test_constant_disturbance_is_integrated_out():
     qt = qm.from_euler(0.2, -0.1, 0.5)
     tr = simulate(P, qm.IDENTITY, qt, 8.0, disturbance=(0.1, -0.08, 0.02),
-                  controller=Px4AttitudeController(P))
+                  controller=px4())
     assert max(tr.angle_to_target[-100:]) < 0.2 * DEG
 
 
