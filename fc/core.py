@@ -21,6 +21,7 @@ from enum import IntEnum
 
 from fc import quaternion as qm
 from fc.attitude import SlerpAttitudeController
+from fc.latency import LatencyConfig, LinkDelayCompensator, scale_torque
 from fc.mixer import Mixer, MixerOutput
 from fc.params import AttitudeParams, hover_thrust_fraction
 from fc.px4_attitude import Px4AttitudeController, max_axis_torques
@@ -110,6 +111,8 @@ class FlightCore:
         self.last_setpoint_sim = -math.inf
         self.last_setpoint_wall = -math.inf
         self.last_step: ControlStep | None = None
+        self.latency_config: LatencyConfig | None = None  # None: no link-delay compensation
+        self.link_delay: LinkDelayCompensator | None = None
 
     # -- configuration -----------------------------------------------------------------------
     def _build(self) -> None:
@@ -124,6 +127,28 @@ class FlightCore:
         # N*m per unit of normalized torque (ACTUATOR_CONTROL_TARGET), per body axis
         self.torque_norm = max_axis_torques(self.params)
         self._cos_tilt_cap = math.cos(math.radians(self.config.thrust_tilt_max_deg))
+        self._build_link_delay()
+
+    def _build_link_delay(self) -> None:
+        cfg = getattr(self, "latency_config", None)
+        old = getattr(self, "link_delay", None)
+        if cfg is None:
+            self.link_delay = None
+            return
+        p = self.params
+        self.link_delay = LinkDelayCompensator(
+            (p.ixx, p.iyy, p.izz), 0.5 * (p.motor_tau_up + p.motor_tau_down), cfg
+        )
+        if old is not None:
+            self.link_delay.clock = old.clock  # the clock estimate survives a parameter change
+
+    def enable_link_delay(self, config: LatencyConfig | None = None) -> None:
+        """Compensate the transport delay of a real-time link (fc/latency.py): the law steers
+        on the state predicted to when the command takes effect. Never in lockstep, where
+        there is no transport delay in simulation time. ``t_wall`` must then be a clock that
+        runs at the simulator's real-time rate (the process's monotonic clock)."""
+        self.latency_config = config or LatencyConfig()
+        self._build_link_delay()
 
     def set_params(self, params: AttitudeParams) -> None:
         """Swap the parameter set (law and mixer rebuilt; integrator state reset)."""
@@ -219,6 +244,8 @@ class FlightCore:
             return False, "Arming denied: no valid attitude target"
         self.armed = True
         self.controller.reset()
+        if self.link_delay is not None:
+            self.link_delay.reset_commands()
         self._say(MAV_SEVERITY_INFO, "Armed")
         return True, "armed"
 
@@ -229,6 +256,8 @@ class FlightCore:
                 MAV_SEVERITY_NOTICE if reason == "Disarmed" else MAV_SEVERITY_CRITICAL, reason
             )
         self.controller.reset()
+        if self.link_delay is not None:
+            self.link_delay.reset_commands()
 
     # -- failsafes --------------------------------------------------------------------------
     def check_failsafes(self, t_wall: float) -> None:
@@ -265,21 +294,49 @@ class FlightCore:
         self.last_telemetry_wall = t_wall
         self.check_failsafes(t_wall)
         tgt = self.target
+        link_delay = self.link_delay
+        if link_delay is not None:
+            # steer on the state when the answer takes effect (real time only)
+            pred = link_delay.predict(t_sim, t_wall, q, w_body)
+            q_c, w_c, g = pred.q, pred.w_body, pred.derate
+        else:
+            q_c, w_c, g = q, w_body, 1.0
         if not self.armed:
             angle = qm.angle_between(q, tgt.q)
             step = ControlStep((0.0, 0.0, 0.0, 0.0), ZERO3, 0.0, None, angle)
             self.last_step = step
             return step
-        out = self.controller.update(q, w_body, tgt.q, dt, tgt.w_ff)
+        # on a jittery link, steer with a fraction g of the law's authority: the remaining
+        # angle scaled by g (the target moved toward the attitude: angle gain and braking
+        # acceleration times g) ...
+        q_goal = tgt.q if g >= 1.0 else qm.slerp(q_c, tgt.q, g)
+        out = self.controller.update(q_c, w_c, q_goal, dt, tgt.w_ff)
+        torque = out.torque
+        if g < 1.0:
+            # ... and the same fraction of the rate loop's feedback (gyroscopic and integral
+            # terms kept), so braking asks for no more acceleration than it will get
+            torque = scale_torque(torque, self.controller.integral_torque, w_c,
+                                  (self.params.ixx, self.params.iyy, self.params.izz), g)
         thrust = tgt.thrust
         if thrust is None:
             # hover thrust compensated for tilt, the compensation capped
             c = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])  # cos(tilt) = R[2][2]
             thrust = min(1.0, self.hover / max(c, self._cos_tilt_cap))
-        mix = self.mixer.mix(thrust, out.torque)
+        mix = self.mixer.mix(thrust, torque)
         # the integrator freezes while the mixer saturates (anti-windup)
-        self.controller.set_saturated(mix.saturated, mix.torque)
-        step = ControlStep(mix.motors, out.torque, thrust, mix, out.angle_remaining)
+        if g < 1.0:
+            # the law's rotor-lag model must see the scaled torque the rotors were asked for
+            # (set_saturated takes it as the model's input only when saturated is True; a
+            # second call clears the flag that the integrator's anti-windup reads)
+            self.controller.set_saturated(True, mix.torque)
+            if not mix.saturated:
+                self.controller.set_saturated(False)
+        else:
+            self.controller.set_saturated(mix.saturated, mix.torque)
+        if link_delay is not None:
+            link_delay.record(t_wall, mix.torque, self.controller.integral_torque, w_c)
+        angle = out.angle_remaining if g >= 1.0 else out.angle_remaining / g
+        step = ControlStep(mix.motors, torque, thrust, mix, angle)
         self.last_step = step
         return step
 

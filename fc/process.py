@@ -77,6 +77,8 @@ class FcOptions:
     signing_key: bytes | None = None
     scenario: Scenario | None = None
     exit_after_scenario: bool = True
+    #: real time only: compensate the link's transport delay (fc/latency.py); never in lockstep
+    link_delay_comp: bool = True
     extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
         default_factory=list
     )
@@ -89,6 +91,8 @@ class FlightController:
         self.opt = options
         self.store = ParamStore(options.params_path)
         self.core = FlightCore(self.store.attitude, self.store.config)
+        if options.link_delay_comp and not options.lockstep:
+            self.core.enable_link_delay()
         self.codec_sim = MavCodec(options.system_id, 1)
         aq_cls = mavlink.MAVLink_attitude_quaternion_message
         self._aq_unpacker = FastUnpacker(self.codec_sim, aq_cls)

@@ -61,17 +61,18 @@ def _proxy_argv(listen: int, target: int, stats: Path, seed: int, *faults: str) 
             "--stats", str(stats), *faults]
 
 
-# 3 s per step: through a jittery link the loop rings before it settles
+# 2 s per step (through a jittery link the FC derates the law: settling is slower)
 LOSSY_EVENTS = ["t = 0.2\narm = true", "t = 0.5\neuler_deg = [30, 0, 0]",
-                "t = 3.5\neuler_deg = [0, -30, 0]", "t = 6.5\neuler_deg = [0, 0, 0]"]
+                "t = 2.5\neuler_deg = [0, -30, 0]", "t = 4.5\neuler_deg = [0, 0, 0]"]
+CLEAN = "clean (proxy, no faults)"
 LOSSY = {
-    "clean (proxy, no faults)": [],
+    CLEAN: [],
     "10% loss, 5% dup, 5% reorder": ["--loss", "10", "--dup", "5", "--reorder", "5"],
     "30% loss, 5% dup, 5% reorder": ["--loss", "30", "--dup", "5", "--reorder", "5"],
     "20 ms jitter": ["--jitter-ms", "20"],
 }
-#: loss (or duplication) together with 20 ms of jitter: the loop rings (bursts up to ~20 deg)
-#: and a step may not settle; see docs/RELIABILITY.md
+#: loss (or duplication) together with 20 ms of jitter: without the FC's link-delay
+#: compensation (fc/latency.py) the loop rang (bursts up to ~20 deg) and steps did not settle
 LOSSY_AND_JITTER = {
     "10% loss, 5% dup, 5% reorder, 20 ms jitter": ["--loss", "10", "--dup", "5", "--reorder",
                                                    "5", "--jitter-ms", "20"],
@@ -79,14 +80,15 @@ LOSSY_AND_JITTER = {
                                                    "5", "--jitter-ms", "20"],
 }
 
+Runs = dict[str, tuple[list[float | None], dict[str, object]]]
 
-def _fly_lossy(tmp_path: Path, configs: dict[str, list[str]],
-               seed: int) -> dict[str, tuple[list[float | None], dict[str, object]]]:
+
+def _fly_lossy(tmp_path: Path, configs: dict[str, list[str]], seed: int) -> Runs:
     out = {}
     for i, (name, faults) in enumerate(configs.items()):
         run = tmp_path / f"run{i}"
         run.mkdir()
-        scen = write_scenario(run / "demo.toml", LOSSY_EVENTS, settle_s=3.0)
+        scen = write_scenario(run / "demo.toml", LOSSY_EVENTS, settle_s=2.0)
         sim_port, proxy_port, gcs_port = free_ports(3)
         with processes(run) as procs:
             procs.start("sim", sim_argv(sim_port, lockstep=False))
@@ -110,28 +112,33 @@ def _ratios(a: list[float | None], b: list[float | None]) -> list[float | None]:
             for x, y in zip(a, b, strict=True)]
 
 
-@pytest.mark.slow
-def test_lossy_link_real_time_every_step_still_settles(tmp_path: Path) -> None:
-    runs = _fly_lossy(tmp_path, LOSSY, 100)
-    baseline = runs["clean (proxy, no faults)"][0]
+@pytest.fixture(scope="module")
+def lossy_runs(tmp_path_factory: pytest.TempPathFactory) -> Runs:
+    """Every link of both tests below, flown once (about 7 s each)."""
+    return _fly_lossy(tmp_path_factory.mktemp("lossy"), {**LOSSY, **LOSSY_AND_JITTER}, 100)
+
+
+def _check_and_record(runs: Runs, names: list[str], record_as: str) -> None:
+    baseline = runs[CLEAN][0]
     results: dict[str, object] = {}
-    for name, (settle, stats) in runs.items():
+    for name in names:
+        settle, stats = runs[name]
         results[name] = {"settling_s": settle, "slowdown_vs_clean": _ratios(settle, baseline),
                          "proxy": stats}
-    record("lossy_realtime", results)
-    for name, (settle, _stats) in runs.items():
+    record(record_as, results)
+    for name in names:
+        settle = runs[name][0]
         assert all(s is not None for s in settle), f"{name}: a step did not settle {settle}"
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="loss or duplication with 20 ms jitter: the attitude "
-                   "loop rings (phase lag); the law has no delay compensation")
-def test_lossy_link_with_jitter_every_step_still_settles(tmp_path: Path) -> None:
-    runs = _fly_lossy(tmp_path, LOSSY_AND_JITTER, 200)
-    record("lossy_jitter_realtime", {name: {"settling_s": s, "proxy": st}
-                                     for name, (s, st) in runs.items()})
-    for name, (settle, _stats) in runs.items():
-        assert all(s is not None for s in settle), f"{name}: a step did not settle {settle}"
+def test_lossy_link_real_time_every_step_still_settles(lossy_runs: Runs) -> None:
+    _check_and_record(lossy_runs, list(LOSSY), "lossy_realtime")
+
+
+@pytest.mark.slow
+def test_lossy_link_with_jitter_every_step_still_settles(lossy_runs: Runs) -> None:
+    _check_and_record(lossy_runs, [CLEAN, *LOSSY_AND_JITTER], "lossy_jitter_realtime")
 
 
 @pytest.mark.slow
