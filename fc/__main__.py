@@ -63,6 +63,19 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="mark actuator messages with the lockstep flag (use with sitl --lockstep)",
     )
+    p.add_argument(
+        "--cpu",
+        type=int,
+        metavar="N",
+        help="pin the process to the N-th CPU it may use (see sitl --cpu)",
+    )
+    p.add_argument(
+        "--lockstep-spin-us",
+        type=float,
+        default=500.0,
+        help="lockstep: poll this long for the simulator's answer before sleeping, us "
+        "(0 = never; default 500): saves the wake-up latency, costs CPU while waiting",
+    )
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system ID 1..255 (default 1)")
     p.add_argument("--log-dir", default="logs", help="directory for the tlog (default %(default)s)")
     p.add_argument("--tlog", help="tlog file path (default: a new timestamped file in --log-dir)")
@@ -111,6 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="fc: %(message)s", stream=sys.stderr)
+    from protocol.affinity import pin_to_cpu
+
+    why = pin_to_cpu(args.cpu)
+    if why:
+        logging.warning("%s; running unpinned", why)
 
     from fc.process import FcOptions, FlightController, install_signal_handlers, load_signing_key
     from protocol.tlog import new_log_path
@@ -148,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         signing_key=signing_key,
         scenario=scenario,
         exit_after_scenario=not args.stay,
+        spin_wait_s=max(0.0, min(args.lockstep_spin_us, 100_000.0)) / 1e6,
     )
     fc = FlightController(opts)
     for item in args.param:

@@ -77,6 +77,8 @@ class FcOptions:
     signing_key: bytes | None = None
     scenario: Scenario | None = None
     exit_after_scenario: bool = True
+    #: lockstep only: poll this long (s) for the simulator's answer before sleeping in epoll
+    spin_wait_s: float = 0.0005
     #: real time only: compensate the link's transport delay (fc/latency.py); never in lockstep
     link_delay_comp: bool = True
     extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
@@ -357,13 +359,23 @@ class FlightController:
         gcs_by_fd = {link.fileno(): link for link in self.gcs_links}
         monotonic = time.monotonic
         core = self.core
+        spin_s = self.opt.spin_wait_s if self.opt.lockstep else 0.0
         t_wall = monotonic()
         while self.running:
             if t_wall >= self._next_sim_heartbeat:
                 # tells the simulator we are here (it sends nothing before it hears from us)
                 self._send_sim(self.gcs.heartbeat())
                 self._next_sim_heartbeat = t_wall + 1.0
-            events = poll(0.01)
+            events = poll(0.0)
+            if not events:
+                if spin_s > 0.0:
+                    # lockstep: the answer is usually tens of microseconds away; a short spin
+                    # saves the sleep and wake-up (and the cold caches) of a blocking wait
+                    deadline = monotonic() + spin_s
+                    while not events and monotonic() < deadline:
+                        events = poll(0.0)
+                if not events:
+                    events = poll(0.01)
             t_wall = monotonic()
             for fd, _mask in events:
                 if fd == sim_fd:

@@ -102,6 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="advance one control period per HIL_ACTUATOR_CONTROLS whose time_usec "
                         "matches the current telemetry time (on the millisecond); default: "
                         "real time")
+    g.add_argument("--cpu", type=int, metavar="N",
+                   help="pin the process to the N-th CPU it may use (lockstep: the launcher pins "
+                        "the simulator and the flight controller to different CPUs)")
+    g.add_argument("--lockstep-spin-us", type=float, default=500.0, metavar="US",
+                   help="lockstep: poll this long for the flight controller's answer before "
+                        "sleeping, us (0 = never; default 500): saves the wake-up latency, "
+                        "costs CPU while waiting")
     g.add_argument("--lockstep-resend-ms", type=_positive_float, default=50.0, metavar="MS",
                    help="lockstep: resend the current telemetry after this much wall-clock "
                         "silence, ms (default %(default)g)")
@@ -179,6 +186,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(name)s: %(levelname)s: %(message)s",
         stream=sys.stderr,
     )
+    from protocol.affinity import pin_to_cpu
+
+    why = pin_to_cpu(args.cpu)
+    if why:
+        logging.getLogger("sitl").warning("%s; running unpinned", why)
     log = logging.getLogger("sitl")
 
     from protocol.mavlink import LinkError, parse_endpoint
@@ -233,6 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             endpoint,
             speed=args.speed,
             lockstep_resend_s=args.lockstep_resend_ms / 1000.0,
+            lockstep_spin_s=args.lockstep_spin_us / 1e6,
             duration_s=args.duration,
             tlog=tlog,
         )

@@ -557,6 +557,7 @@ class SimulatorProcess:
         core: the simulator core (its config says lockstep or real time).
         endpoint: where to bind (``in``) or whom to send to (``out``).
         speed: real-time factor (simulation seconds per wall second), > 0.
+        lockstep_spin_s: lockstep: poll this long (s) for the answer before a blocking wait.
         lockstep_resend_s: lockstep: resend the current telemetry after this much wall-clock
             silence, s.
         duration_s: stop after this much simulation time, s (None: run until stopped).
@@ -574,6 +575,7 @@ class SimulatorProcess:
         *,
         speed: float = 1.0,
         lockstep_resend_s: float = 0.05,
+        lockstep_spin_s: float = 0.0005,
         duration_s: float | None = None,
         tlog: Any = None,
         can: Any = None,
@@ -590,6 +592,9 @@ class SimulatorProcess:
         self.endpoint = endpoint
         self.speed = float(speed)
         self.resend_s = float(lockstep_resend_s)
+        if not (math.isfinite(lockstep_spin_s) and 0.0 <= lockstep_spin_s <= 0.1):
+            raise ConfigError("--lockstep-spin-us must be between 0 and 100000")
+        self.spin_s = float(lockstep_spin_s)
         self.duration_us = None if duration_s is None else int(round(duration_s * 1e6))
         self.tlog = tlog
         # CAN (sitl/can_escs.py): `can` is an opened CanEscs (see attach_can and _advance).
@@ -812,6 +817,7 @@ class SimulatorProcess:
         poller.register(sock.fileno(), select.POLLIN)
         poller.register(wake.fileno(), select.POLLIN)
         sock_fd = sock.fileno()
+        spin_s = self.spin_s
         k_sent = -1
         last_send = 0.0
 
@@ -831,7 +837,15 @@ class SimulatorProcess:
             if self._done():
                 break
             timeout_ms = (last_send + resend - monotonic()) * 1000.0
-            events = poller.poll(timeout_ms if timeout_ms > 0 else 0)
+            events = poller.poll(0)
+            if not events and spin_s > 0.0:
+                # the answer is usually tens of microseconds away: a short spin saves the
+                # sleep and wake-up (and the cold caches) of a blocking wait
+                deadline = monotonic() + spin_s
+                while not events and monotonic() < deadline:
+                    events = poller.poll(0)
+            if not events:
+                events = poller.poll(timeout_ms if timeout_ms > 0 else 0)
             if not events:
                 if monotonic() - last_send >= resend:
                     self.stats.resends += 1

@@ -200,6 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="test hook: the simulator ignores DroneCAN RawCommands between these simulated "
         "times, s",
     )
+    p.add_argument(
+        "--no-pin",
+        action="store_true",
+        help="lockstep: do not pin the simulator and the flight controller to CPUs 0 and 1",
+    )
     p.add_argument("--json", action="store_true", help="print the step table as JSON on stdout")
     p.add_argument(
         "--timeout",
@@ -295,6 +300,9 @@ def _run(
     sim_argv = [py, "-m", "sitl", "--link", f"udpin:127.0.0.1:{sim_port}", "--seed", str(args.seed)]
     if lockstep:
         sim_argv.append("--lockstep")
+        if len(os.sched_getaffinity(0)) >= 2 and not args.no_pin:
+            # the two processes hand over every period: one CPU each, no migrations
+            sim_argv += ["--cpu", "0"]
     else:
         sim_argv += ["--speed", str(args.speed)]
     if args.free_flight:
@@ -327,6 +335,8 @@ def _run(
         fc_argv += ["--gcs", g]
     if lockstep:
         fc_argv.append("--lockstep")
+        if len(os.sched_getaffinity(0)) >= 2 and not args.no_pin:
+            fc_argv += ["--cpu", "1"]
     if scenario is not None:
         fc_argv += ["--scenario", str(args.scenario)]
     for item in args.param:
@@ -454,4 +464,8 @@ def report(
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except BrokenPipeError:  # the table piped into `head` and the like
+        sys.stderr.close()
+        sys.exit(EXIT_OK)
