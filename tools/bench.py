@@ -348,7 +348,24 @@ def pair_commands(sim_port: int, gcs_port: int, tlog: Path, scenario: Path,
     fc = [*(fc_prefix or ["-m"]), "fc", "--lockstep", "--scenario", str(scenario),
           "--sim", f"udpout:127.0.0.1:{sim_port}", "--gcs", f"{gcs_port}:0",
           "--tlog", str(tlog), "--params", "none"]
+    if len(os.sched_getaffinity(0)) >= 2:
+        # as tools/sitl_launch.py does in lockstep: one CPU each
+        sim += ["--cpu", "0"]
+        fc += ["--cpu", "1"]
     return sim, fc
+
+
+def long_scenario(path: Path, seconds: float = 60.0) -> Path:
+    """A lockstep benchmark flight: a random attitude target every simulated second."""
+    rng = np.random.default_rng(7)
+    lines = ['name = "bench"', "thrust = 0.52", "[[event]]", "t = 0.1", "arm = true"]
+    t = 0.5
+    while t < seconds:
+        r, p, y = rng.uniform(-40, 40), rng.uniform(-40, 40), rng.uniform(-180, 180)
+        lines += ["[[event]]", f"t = {t:.1f}", f"euler_deg = [{r:.1f}, {p:.1f}, {y:.1f}]"]
+        t += 1.0
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 @dataclass
@@ -411,11 +428,15 @@ def lockstep_once(scenario: Path, workdir: Path, timeout_s: float = 120.0) -> Lo
 
 def bench_lockstep(quick: bool) -> list[Figure]:
     """(d) both processes in lockstep on scenarios/default.toml: best of 1 (quick) or 3 runs."""
-    scenario = ROOT / "scenarios" / "default.toml"
     runs: list[LockstepRun] = []
     base = "real time (1.0)"
     try:
         with tempfile.TemporaryDirectory() as tmp:
+            scenario = (
+                ROOT / "scenarios" / "default.toml"
+                if quick
+                else long_scenario(Path(tmp) / "bench.toml")
+            )
             for _ in range(1 if quick else 3):
                 runs.append(lockstep_once(scenario, Path(tmp)))
         bad = [r for r in runs if r.fc_exit != 0 or r.sim_exit != 0]
@@ -428,15 +449,17 @@ def bench_lockstep(quick: bool) -> list[Figure]:
     best_c = max(runs, key=lambda r: r.rtf_cpu)
     runs_json = [asdict(r) for r in runs]
     cycles = best_c.sim_s * CONTROL_RATE_HZ
-    met = "met" if best_c.rtf_cpu >= RTF_TARGET else "NOT met"
+    met = "met" if best_w.rtf_wall >= RTF_TARGET else "NOT met"
     return [
         Figure("lockstep_rtf_wall", "lockstep real-time factor, sim s / wall s", best_w.rtf_wall,
                "x", base, 1.0, best_w.rtf_wall,
-               f"best of {len(runs)}: {best_w.sim_s:.1f} sim s in {best_w.wall_s:.2f} wall s",
+               f"target >= {RTF_TARGET:g}x {met}; best of {len(runs)}: {best_w.sim_s:.1f} sim s "
+               f"in {best_w.wall_s:.2f} wall s (worst {min(r.rtf_wall for r in runs):.1f}x)",
                extra={"runs": runs_json}),
         Figure("lockstep_rtf_cpu", "lockstep real-time factor, sim s / CPU s (both)",
                best_c.rtf_cpu, "x", base, 1.0, best_c.rtf_cpu,
-               f"target >= {RTF_TARGET:g}x {met}; CPU per 2 ms cycle: fc "
+               "includes the lockstep spin-wait (a waiting process polls up to 0.5 ms); "
+               "CPU per 2 ms cycle: fc "
                f"{1e6 * best_c.cpu_fc_s / cycles:.0f} us + sim "
                f"{1e6 * best_c.cpu_sim_s / cycles:.0f} us",
                extra={"runs": runs_json}),
