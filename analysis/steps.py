@@ -319,28 +319,3 @@ def _one_step(ts: Array, qs: Array, goal: Array, band_deg: float) -> dict[str, A
         q_start=tuple(float(x) for x in start),
         q_goal=tuple(float(x) for x in goal),
     )
-
-
-def format_table(steps: list[StepMetrics], title: str = "") -> str:
-    """A readable fixed-width table of step metrics."""
-
-    def f(x: float | None, nd: int = 3) -> str:
-        return "never" if x is None else f"{x:.{nd}f}"
-
-    lines = []
-    if title:
-        lines.append(title)
-    header = (
-        f"{'#':>2} {'t0 s':>7} {'step deg':>8} {'rise s':>7} {'settle s':>8} {'overshoot':>9}"
-        f" {'final deg':>9} {'gc dev':>7} {'peak dps':>8}"
-    )
-    lines.append(header)
-    lines.append("-" * len(header))
-    for i, s in enumerate(steps, 1):
-        lines.append(
-            f"{i:>2} {s.t_start_s:>7.2f} {s.step_deg:>8.1f} {f(s.rise_time_s):>7} "
-            f"{f(s.settling_time_s):>8} {s.overshoot_deg:>8.2f}d {s.final_error_deg:>9.2f}"
-            f" {s.max_great_circle_deviation_deg:>7.2f} "
-            f"{(f(s.peak_rate_dps, 0) if s.peak_rate_dps is not None else '-'):>8}"
-        )
-    return "\n".join(lines)

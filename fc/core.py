@@ -16,7 +16,7 @@ Timeouts (see docs/FLIGHT_CONTROLLER.md):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from enum import IntEnum
 
 from fc import quaternion as qm
@@ -339,7 +339,3 @@ class FlightCore:
         step = ControlStep(mix.motors, torque, thrust, mix, angle)
         self.last_step = step
         return step
-
-
-def with_config_value(config: FcConfig, field_name: str, value: float) -> FcConfig:
-    return replace(config, **{field_name: value})
