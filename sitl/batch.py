@@ -25,14 +25,23 @@ over rows of N floats; figures in docs/BENCHMARKS.md "Physics step rate"):
 - Translation is linear in the velocity once the four stage thrust vectors are known, so the
   RK4 of ``(p, v)`` is applied in closed form: coefficients of ``v`` and of each stage's force
   are precomputed per ``dt`` (the same RK4, summed in another order).
+
+Large batches (N >= :data:`NUMBA_MIN_N`) take another road when numba is installed (the optional
+extra ``fast``; ``SITL_BATCH_NUMBA=0`` turns it off): a compiled kernel, :func:`_kernel_py`,
+that is the scalar code of :func:`sitl.dynamics.make_stepper` run per vehicle in one pass and
+without the GIL, on column blocks in parallel threads (about 3x the numpy path's rate on one
+core, and the second core adds about 40%). Both roads agree with single-vehicle runs to 1e-9;
+the thread split changes no bit of the result.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import threading
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,6 +61,56 @@ _Q = slice(6, 10)
 _W = slice(10, 13)
 _R = slice(13, 17)
 ROWS = 17
+
+MIN_THREAD_COLUMNS = 4096
+"""Fewest vehicles per thread when ``step_batch`` picks the thread count itself."""
+MAX_AUTO_THREADS = 8
+
+
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on every platform
+        return os.cpu_count() or 1
+
+
+def _thread_count(n: int, threads: int | None, compiled: bool) -> int:
+    """Column blocks for a batch of ``n`` (``threads`` as given to :func:`step_batch`).
+
+    By default only the compiled kernel is split: it runs without the GIL, whereas the numpy
+    path (about 110 short numpy calls per block) hands the GIL over at every call, and two
+    threads measured slower than one here (3.2 M against 3.9 M vehicle-steps/s at N = 10,000).
+    """
+    if threads is None:
+        if not compiled:
+            return 1
+        return max(1, min(_usable_cpus(), MAX_AUTO_THREADS, n // MIN_THREAD_COLUMNS))
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads!r}")
+    return min(int(threads), n)
+
+
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def _executor(workers: int) -> ThreadPoolExecutor:
+    """A process-wide pool of at least ``workers`` threads (grown on demand, never shrunk)."""
+    global _pool
+    with _pool_lock:
+        if _pool is None or _pool._max_workers < workers:
+            old = _pool
+            _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="step_batch")
+            if old is not None:
+                old.shutdown(wait=False)
+        return _pool
+
+
+def _cols(x: Any, sl: slice, n: int) -> Any:
+    """Columns ``sl`` of a per-vehicle input (last axis ``n``); shared inputs as they are."""
+    if isinstance(x, np.ndarray) and x.ndim >= 1 and x.shape[-1] == n and n > 1:
+        return x[..., sl]
+    return x
 
 
 def _shared(a: F64) -> Param:
@@ -196,6 +255,55 @@ def _matvec_into(M: F64, nz: list[list[bool]], x: F64, out: F64, tmp: F64) -> No
             out[i] = 0.0
 
 
+_PER_VEHICLE = (
+    "mass",
+    "kf_m",
+    "cl_m",
+    "ca",
+    "inv_m",
+    "J",
+    "I",
+    "ax",
+    "ay",
+    "az",
+    "idle",
+    "span",
+    "tau_up",
+    "tau_down",
+    "_kf_m_s",
+    "_cl_m_s",
+    "_inv_m_s",
+    "_ca_s",
+    "_idle_s",
+    "_span_s",
+    "_tau_up_s",
+    "_tau_dn_s",
+)
+"""Attributes of :class:`BatchVehicles` whose last axis is the vehicle (when arrays)."""
+
+
+def _slice_consts(c: _DtConstants, sl: slice) -> _DtConstants:
+    """The constants of columns ``sl`` (per-vehicle rows sliced, shared values kept)."""
+
+    def cut(x: Any) -> Any:
+        return x[..., sl] if isinstance(x, np.ndarray) else x
+
+    per = c.coef is None  # beta, delta are (4, N) rows when the drag is per vehicle
+    return dataclasses.replace(
+        c,
+        eh_up=cut(c.eh_up),
+        ef_up=cut(c.ef_up),
+        eh_dn=cut(c.eh_dn),
+        ef_dn=cut(c.ef_dn),
+        alpha=cut(c.alpha),
+        gamma=cut(c.gamma),
+        beta=cut(c.beta) if per else c.beta,
+        delta=cut(c.delta) if per else c.delta,
+        beta_sum=cut(c.beta_sum),
+        delta_sum=cut(c.delta_sum),
+    )
+
+
 class BatchVehicles:
     """Per-vehicle parameters as arrays of length N (rows for the 3x3 tensors).
 
@@ -271,11 +379,14 @@ class BatchVehicles:
             self._Im = np.ascontiguousarray(self.I[:, :, 0])
             self._Mw = _rate_map(self.J[:, :, 0], self._Im, self._ca_s)
         self._consts: dict[float, _DtConstants] = {}
+        self._part_cache: dict[int, list[tuple[slice, BatchVehicles]]] = {}
+        self._krows: dict[float, F64] = {}  # constants of the compiled kernel, per dt
         self._local = threading.local()
 
     def __getstate__(self) -> dict[str, Any]:
         d = self.__dict__.copy()
         del d["_local"]  # work buffers are per process and thread
+        d["_part_cache"] = {}
         return d
 
     def __setstate__(self, d: dict[str, Any]) -> None:
@@ -343,6 +454,39 @@ class BatchVehicles:
             c = dataclasses.replace(c, lag=lag_m)
         self._consts[dt] = c
         return c
+
+    def _parts(self, k: int) -> list[tuple[slice, BatchVehicles]]:
+        """The batch as ``k`` column blocks: ``(columns, parameters of those vehicles)``.
+
+        A block shares every decision of this batch (shared floats, matrices, skipped inertia
+        entries), so its columns are computed exactly as they would be here.
+        """
+        if k <= 1:
+            return [(slice(0, self.n), self)]
+        got = self._part_cache.get(k)
+        if got is None:
+            edges = [self.n * i // k for i in range(k + 1)]
+            got = [
+                (slice(a, b), self._block(a, b)) for a, b in zip(edges[:-1], edges[1:], strict=True)
+            ]
+            self._part_cache[k] = got
+        return got
+
+    def _block(self, a: int, b: int) -> BatchVehicles:
+        blk = object.__new__(BatchVehicles)
+        d = self.__dict__.copy()
+        for name in _PER_VEHICLE:
+            v = d[name]
+            if isinstance(v, np.ndarray):
+                d[name] = v[..., a:b]
+        d["vehicles"] = self.vehicles[a:b]
+        d["n"] = b - a
+        d["_dt_cache"] = {}
+        d["_consts"] = {}
+        d["_part_cache"] = {}
+        d["_local"] = threading.local()
+        blk.__dict__.update(d)
+        return blk
 
     def _work(self) -> _Work:
         w: _Work | None = getattr(self._local, "work", None)
@@ -449,6 +593,7 @@ def step_batch(
     external_force_world: ArrayLike | None = None,
     external_torque_body: ArrayLike | None = None,
     wind_world: ArrayLike | None = None,
+    threads: int | None = None,
 ) -> BatchState:
     """Advance all N vehicles by ``dt`` s; the model of :func:`sitl.dynamics.step`.
 
@@ -462,6 +607,11 @@ def step_batch(
         external_force_world: ``(3,)`` or ``(N, 3)`` N, world NED.
         external_torque_body: ``(3,)`` or ``(N, 3)`` N*m, body FRD.
         wind_world: ``(3,)`` or ``(N, 3)`` m/s, world NED.
+        threads: split the batch into this many column blocks stepped in parallel threads.
+            ``None``: with the compiled kernel (numba installed, N >= :data:`NUMBA_MIN_N`), one
+            block per usable CPU, each of at least :data:`MIN_THREAD_COLUMNS` vehicles; on the
+            numpy path, one block (see :func:`_thread_count`). The result does not depend on
+            it, bit for bit (every column is computed by the same operations in the same order).
 
     Returns:
         The new state (a new array; ``state`` is not modified).
@@ -476,7 +626,6 @@ def step_batch(
     if y.shape != (ROWS, n):
         raise ValueError(f"state has shape {y.shape}, expected ({ROWS}, {n})")
     h = float(dt)
-    h2 = 0.5 * h
     u = np.asarray(motor_commands, dtype=np.float64)
     if u.shape == (4,):
         u = u[:, None]
@@ -484,6 +633,8 @@ def step_batch(
         u = u.T
     else:
         raise ValueError(f"motor_commands must be (4,) or ({n}, 4), got {u.shape}")
+    if armed is not True:
+        armed = np.broadcast_to(np.asarray(armed, dtype=bool), (n,))
     F = _rows(external_force_world, n, 3)
     TQ = _rows(external_torque_body, n, 3)
     WD = _rows(wind_world, n, 3)
@@ -493,9 +644,72 @@ def step_batch(
     else:
         st = None
 
+    kern = _numba_kernel() if n >= NUMBA_MIN_N else None
+    if kern is not None:
+        out, on_ground = _step_compiled(
+            kern, params, state, u, F, TQ, WD, armed, st, all_stand, h, threads
+        )
+        return BatchState(out, on_ground, state.time + h)
     c = params._dt_constants(h)
-    w = params._work()
     out = np.empty_like(y)
+    on_ground = np.zeros(n, dtype=bool)
+    parts = params._parts(_thread_count(n, threads, compiled=False))
+    if len(parts) == 1:
+        _step_cols(
+            params, c, y, state.on_ground, u, F, TQ, WD, armed, st, all_stand, h, out, on_ground
+        )
+        return BatchState(out, on_ground, state.time + h)
+
+    def run(part: tuple[slice, BatchVehicles]) -> None:
+        sl, pp = part
+        _step_cols(
+            pp,
+            _slice_consts(c, sl),
+            y[:, sl],
+            state.on_ground[sl],
+            _cols(u, sl, n),
+            _cols(F, sl, n),
+            _cols(TQ, sl, n),
+            _cols(WD, sl, n),
+            _cols(armed, sl, n),
+            None if st is None else st[sl],
+            all_stand,
+            h,
+            out[:, sl],
+            on_ground[sl],
+        )
+
+    futures = [_executor(len(parts) - 1).submit(run, part) for part in parts[1:]]
+    run(parts[0])  # this thread takes the first part
+    for f in futures:
+        f.result()
+    return BatchState(out, on_ground, state.time + h)
+
+
+def _step_cols(
+    params: BatchVehicles,
+    c: _DtConstants,
+    y: F64,
+    og_prev: NDArray[np.bool_],
+    u: F64,
+    F: F64 | None,
+    TQ: F64 | None,
+    WD: F64 | None,
+    armed: Any,
+    st: NDArray[np.bool_] | None,
+    all_stand: bool,
+    h: float,
+    out: F64,
+    on_ground: NDArray[np.bool_],
+) -> None:
+    """One step of the vehicles of ``params`` (columns of ``y``) into ``out`` and ``on_ground``.
+
+    ``y``, ``out`` (``(17, n)``) and ``on_ground`` may be column views of larger arrays; the
+    inputs are rows ``(k, n)`` or ``(k, 1)`` (shared); ``c`` holds the constants of ``params``.
+    """
+    n = params.n
+    h2 = 0.5 * h
+    w = params._work()
     t3, t4 = w.t3, w.t4
 
     # ---- motors: exact first-order lag; speeds at t0, t0 + h/2, t0 + h ----
@@ -629,8 +843,18 @@ def step_batch(
         out[_P] = y[_P]
         out[_V] = 0.0
 
-    # ---- stand and ground ----
-    on_ground = np.zeros(n, dtype=bool)
+    _stand_and_ground(y, out, og_prev, st, all_stand, on_ground)
+
+
+def _stand_and_ground(
+    y: F64,
+    out: F64,
+    og_prev: NDArray[np.bool_],
+    st: NDArray[np.bool_] | None,
+    all_stand: bool,
+    on_ground: NDArray[np.bool_],
+) -> None:
+    """The stand (centre of mass pinned) and the ground contact, applied to ``out`` in place."""
     free: NDArray[np.bool_] | None = None
     if st is not None:
         if st.any():
@@ -638,7 +862,7 @@ def step_batch(
             out[3:6, st] = 0.0
         free = ~st
     if all_stand:
-        return BatchState(out, on_ground, state.time + h)
+        return
     contact = out[2] >= 0.0
     if free is not None:
         contact &= free
@@ -647,11 +871,10 @@ def step_batch(
         out[2, contact] = 0.0
         out[3:6, contact] = 0.0
         out[10:13, contact] = 0.0
-        held = contact & state.on_ground
+        held = contact & og_prev
         if held.any():
             out[6:10, held] = y[6:10, held]
-        on_ground = contact
-    return BatchState(out, on_ground, state.time + h)
+        on_ground[...] = contact
 
 
 def _rate_dot_general(params: BatchVehicles, W: F64, tau: F64, out: F64, t3: F64, t4: F64) -> None:
@@ -673,3 +896,358 @@ def _rate_dot_general(params: BatchVehicles, W: F64, tau: F64, out: F64, t3: F64
         np.multiply(W, params._ca_s, out=hj)
         m -= hj
     _matvec_into(params.I, params._inz, m, out, t4[3])
+
+
+# ---------------------------------------------------------------------------------------------
+# Optional compiled kernel (numba): the same model, one fused pass per vehicle, without the GIL.
+# ---------------------------------------------------------------------------------------------
+
+_ZERO = np.zeros((3, 1))
+_ONE = np.ones((1, 1))
+
+
+def _step_compiled(
+    kern: Any,
+    params: BatchVehicles,
+    state: BatchState,
+    u: F64,
+    F: F64 | None,
+    TQ: F64 | None,
+    WD: F64 | None,
+    armed: Any,
+    st: NDArray[np.bool_] | None,
+    all_stand: bool,
+    h: float,
+    threads: int | None,
+) -> tuple[F64, NDArray[np.bool_]]:
+    """:func:`step_batch` by the compiled kernel, in column blocks on parallel threads."""
+    n = params.n
+    P = params._krows.get(h)
+    if P is None:
+        P = params._krows[h] = _param_rows(params, h)
+    y = np.ascontiguousarray(state.y, dtype=np.float64)
+    uu = np.ascontiguousarray(u, dtype=np.float64)
+    arm = _ONE if armed is True else np.ascontiguousarray(np.asarray(armed, dtype=np.float64)[None])
+    Fk = _ZERO if F is None else F
+    Tk = _ZERO if TQ is None else TQ
+    Wk = _ZERO if WD is None else WD
+    out = np.empty_like(y)
+    k = _thread_count(n, threads, compiled=True)
+    if k == 1:
+        kern(y, uu, arm, Fk, Tk, Wk, P, h, 0, n, out)
+    else:
+        edges = [n * i // k for i in range(k + 1)]
+        pool = _executor(k - 1)
+        futures = [
+            pool.submit(kern, y, uu, arm, Fk, Tk, Wk, P, h, edges[i], edges[i + 1], out)
+            for i in range(1, k)
+        ]
+        kern(y, uu, arm, Fk, Tk, Wk, P, h, edges[0], edges[1], out)
+        for f in futures:
+            f.result()
+    if all_stand:
+        out[_P] = y[_P]
+        out[_V] = 0.0
+    on_ground = np.zeros(n, dtype=bool)
+    _stand_and_ground(y, out, state.on_ground, st, all_stand, on_ground)
+    return out, on_ground
+
+
+NUMBA_MIN_N = 256
+"""Smallest batch that ``step_batch`` hands to the compiled kernel when numba is installed."""
+
+_KERNEL: Any = None
+_KERNEL_TRIED = False
+_kernel_lock = threading.Lock()
+
+
+def _numba_kernel() -> Any:
+    """The compiled :func:`_kernel_py` (``nogil``, cached on disk), or ``None`` without numba.
+
+    ``SITL_BATCH_NUMBA=0`` in the environment turns it off.
+    """
+    global _KERNEL, _KERNEL_TRIED
+    if _KERNEL_TRIED:
+        return _KERNEL
+    with _kernel_lock:
+        if not _KERNEL_TRIED:
+            if os.environ.get("SITL_BATCH_NUMBA", "1") != "0":
+                try:
+                    import numba  # type: ignore[import-not-found, import-untyped, unused-ignore]
+                except ImportError:
+                    pass
+                else:
+                    _KERNEL = numba.njit(nogil=True, cache=True, error_model="numpy")(_kernel_py)
+            _KERNEL_TRIED = True
+    return _KERNEL
+
+
+def _param_rows(params: BatchVehicles, dt: float) -> F64:
+    """``(40, N)`` per-vehicle constants of :func:`_kernel_py` for ``dt`` (see its docstring)."""
+    n = params.n
+    h2 = 0.5 * dt
+
+    def lag(tau: F64, x: float) -> F64:
+        return np.array([math.exp(-x / t) for t in tau], dtype=np.float64)
+
+    rows = [
+        params.kf_m,
+        params.cl_m,
+        params.ca,
+        params.inv_m,
+        *params.J.reshape(9, n),
+        *params.I.reshape(9, n),
+        *params.ax,
+        *params.ay,
+        *params.az,
+        params.idle,
+        params.span,
+        lag(params.tau_up, h2),
+        lag(params.tau_up, dt),
+        lag(params.tau_down, h2),
+        lag(params.tau_down, dt),
+    ]
+    return np.ascontiguousarray(np.array(rows, dtype=np.float64))
+
+
+def _kernel_py(
+    y: F64, u: F64, arm: F64, F: F64, TQ: F64, WD: F64, P: F64, h: float, lo: int, hi: int, out: F64
+) -> None:
+    """Columns ``lo:hi`` of one step into ``out``: :func:`sitl.dynamics.make_stepper`'s code.
+
+    Inputs are rows ``(k, N)`` or ``(k, 1)`` (shared): ``u`` commands, ``arm`` 1.0 / 0.0,
+    ``F`` N world, ``TQ`` N m body, ``WD`` m/s world. ``P`` is :func:`_param_rows`. The
+    translation is always integrated; the stand and the ground are applied afterwards.
+    """
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    g = GRAVITY
+    for i in range(lo, hi):
+        iu = i if u.shape[1] > 1 else 0
+        ia = i if arm.shape[1] > 1 else 0
+        jf = i if F.shape[1] > 1 else 0
+        jt = i if TQ.shape[1] > 1 else 0
+        jw = i if WD.shape[1] > 1 else 0
+        kf_m = P[0, i]
+        cl_m = P[1, i]
+        ca = P[2, i]
+        inv_m = P[3, i]
+        J00, J01, J02, J10, J11, J12, J20, J21, J22 = (
+            P[4, i],
+            P[5, i],
+            P[6, i],
+            P[7, i],
+            P[8, i],
+            P[9, i],
+            P[10, i],
+            P[11, i],
+            P[12, i],
+        )
+        I00, I01, I02, I10, I11, I12, I20, I21, I22 = (
+            P[13, i],
+            P[14, i],
+            P[15, i],
+            P[16, i],
+            P[17, i],
+            P[18, i],
+            P[19, i],
+            P[20, i],
+            P[21, i],
+        )
+        ax1, ax2, ax3, ax4 = P[22, i], P[23, i], P[24, i], P[25, i]
+        ay1, ay2, ay3, ay4 = P[26, i], P[27, i], P[28, i], P[29, i]
+        az1, az2, az3, az4 = P[30, i], P[31, i], P[32, i], P[33, i]
+        idle = P[34, i]
+        span = P[35, i]
+        eh_up, ef_up, eh_dn, ef_dn = P[36, i], P[37, i], P[38, i], P[39, i]
+
+        # ---- motors ----
+        o1, o2, o3, o4 = y[13, i], y[14, i], y[15, i], y[16, i]
+        if arm[0, ia] != 0.0:
+            u1, u2, u3, u4 = u[0, iu], u[1, iu], u[2, iu], u[3, iu]
+            t1 = idle + span * (0.0 if u1 < 0.0 else 1.0 if u1 > 1.0 else u1)
+            t2 = idle + span * (0.0 if u2 < 0.0 else 1.0 if u2 > 1.0 else u2)
+            t3 = idle + span * (0.0 if u3 < 0.0 else 1.0 if u3 > 1.0 else u3)
+            t4 = idle + span * (0.0 if u4 < 0.0 else 1.0 if u4 > 1.0 else u4)
+        else:
+            t1 = t2 = t3 = t4 = 0.0
+        e1 = o1 - t1
+        e2 = o2 - t2
+        e3 = o3 - t3
+        e4 = o4 - t4
+        if e1 <= 0.0:
+            m1 = t1 + e1 * eh_up
+            n1 = t1 + e1 * ef_up
+        else:
+            m1 = t1 + e1 * eh_dn
+            n1 = t1 + e1 * ef_dn
+        if e2 <= 0.0:
+            m2 = t2 + e2 * eh_up
+            n2 = t2 + e2 * ef_up
+        else:
+            m2 = t2 + e2 * eh_dn
+            n2 = t2 + e2 * ef_dn
+        if e3 <= 0.0:
+            m3 = t3 + e3 * eh_up
+            n3 = t3 + e3 * ef_up
+        else:
+            m3 = t3 + e3 * eh_dn
+            n3 = t3 + e3 * ef_dn
+        if e4 <= 0.0:
+            m4 = t4 + e4 * eh_up
+            n4 = t4 + e4 * ef_up
+        else:
+            m4 = t4 + e4 * eh_dn
+            n4 = t4 + e4 * ef_dn
+        fx, fy, fz = F[0, jf], F[1, jf], F[2, jf]
+        tqx, tqy, tqz = TQ[0, jt], TQ[1, jt], TQ[2, jt]
+        s1, s2, s3, s4 = o1 * o1, o2 * o2, o3 * o3, o4 * o4
+        Ta = kf_m * (s1 + s2 + s3 + s4)
+        txa = ax1 * s1 + ax2 * s2 + ax3 * s3 + ax4 * s4 + tqx
+        tya = ay1 * s1 + ay2 * s2 + ay3 * s3 + ay4 * s4 + tqy
+        tza = az1 * s1 + az2 * s2 + az3 * s3 + az4 * s4 + tqz
+        s1, s2, s3, s4 = m1 * m1, m2 * m2, m3 * m3, m4 * m4
+        Tb = kf_m * (s1 + s2 + s3 + s4)
+        txb = ax1 * s1 + ax2 * s2 + ax3 * s3 + ax4 * s4 + tqx
+        tyb = ay1 * s1 + ay2 * s2 + ay3 * s3 + ay4 * s4 + tqy
+        tzb = az1 * s1 + az2 * s2 + az3 * s3 + az4 * s4 + tqz
+        s1, s2, s3, s4 = n1 * n1, n2 * n2, n3 * n3, n4 * n4
+        Tc = kf_m * (s1 + s2 + s3 + s4)
+        txc = ax1 * s1 + ax2 * s2 + ax3 * s3 + ax4 * s4 + tqx
+        tyc = ay1 * s1 + ay2 * s2 + ay3 * s3 + ay4 * s4 + tqy
+        tzc = az1 * s1 + az2 * s2 + az3 * s3 + az4 * s4 + tqz
+
+        qw, qx, qy, qz = y[6, i], y[7, i], y[8, i], y[9, i]
+        wx, wy, wz = y[10, i], y[11, i], y[12, i]
+
+        # ---- rotation: RK4 on (q, w); stage k1 ----
+        hx = J00 * wx + J01 * wy + J02 * wz
+        hy = J10 * wx + J11 * wy + J12 * wz
+        hz = J20 * wx + J21 * wy + J22 * wz
+        mx = txa - (wy * hz - wz * hy) - ca * wx
+        my = tya - (wz * hx - wx * hz) - ca * wy
+        mz = tza - (wx * hy - wy * hx) - ca * wz
+        k1wx = I00 * mx + I01 * my + I02 * mz
+        k1wy = I10 * mx + I11 * my + I12 * mz
+        k1wz = I20 * mx + I21 * my + I22 * mz
+        k1qw = -0.5 * (qx * wx + qy * wy + qz * wz)
+        k1qx = 0.5 * (qw * wx + qy * wz - qz * wy)
+        k1qy = 0.5 * (qw * wy - qx * wz + qz * wx)
+        k1qz = 0.5 * (qw * wz + qx * wy - qy * wx)
+        # stage 2 at y + h/2 k1
+        bw = qw + h2 * k1qw
+        bx = qx + h2 * k1qx
+        by = qy + h2 * k1qy
+        bz = qz + h2 * k1qz
+        vx_ = wx + h2 * k1wx
+        vy_ = wy + h2 * k1wy
+        vz_ = wz + h2 * k1wz
+        hx = J00 * vx_ + J01 * vy_ + J02 * vz_
+        hy = J10 * vx_ + J11 * vy_ + J12 * vz_
+        hz = J20 * vx_ + J21 * vy_ + J22 * vz_
+        mx = txb - (vy_ * hz - vz_ * hy) - ca * vx_
+        my = tyb - (vz_ * hx - vx_ * hz) - ca * vy_
+        mz = tzb - (vx_ * hy - vy_ * hx) - ca * vz_
+        k2wx = I00 * mx + I01 * my + I02 * mz
+        k2wy = I10 * mx + I11 * my + I12 * mz
+        k2wz = I20 * mx + I21 * my + I22 * mz
+        k2qw = -0.5 * (bx * vx_ + by * vy_ + bz * vz_)
+        k2qx = 0.5 * (bw * vx_ + by * vz_ - bz * vy_)
+        k2qy = 0.5 * (bw * vy_ - bx * vz_ + bz * vx_)
+        k2qz = 0.5 * (bw * vz_ + bx * vy_ - by * vx_)
+        b2w, b2x, b2y, b2z = bw, bx, by, bz
+        # stage 3 at y + h/2 k2
+        bw = qw + h2 * k2qw
+        bx = qx + h2 * k2qx
+        by = qy + h2 * k2qy
+        bz = qz + h2 * k2qz
+        vx_ = wx + h2 * k2wx
+        vy_ = wy + h2 * k2wy
+        vz_ = wz + h2 * k2wz
+        hx = J00 * vx_ + J01 * vy_ + J02 * vz_
+        hy = J10 * vx_ + J11 * vy_ + J12 * vz_
+        hz = J20 * vx_ + J21 * vy_ + J22 * vz_
+        mx = txb - (vy_ * hz - vz_ * hy) - ca * vx_
+        my = tyb - (vz_ * hx - vx_ * hz) - ca * vy_
+        mz = tzb - (vx_ * hy - vy_ * hx) - ca * vz_
+        k3wx = I00 * mx + I01 * my + I02 * mz
+        k3wy = I10 * mx + I11 * my + I12 * mz
+        k3wz = I20 * mx + I21 * my + I22 * mz
+        k3qw = -0.5 * (bx * vx_ + by * vy_ + bz * vz_)
+        k3qx = 0.5 * (bw * vx_ + by * vz_ - bz * vy_)
+        k3qy = 0.5 * (bw * vy_ - bx * vz_ + bz * vx_)
+        k3qz = 0.5 * (bw * vz_ + bx * vy_ - by * vx_)
+        b3w, b3x, b3y, b3z = bw, bx, by, bz
+        # stage 4 at y + h k3
+        bw = qw + h * k3qw
+        bx = qx + h * k3qx
+        by = qy + h * k3qy
+        bz = qz + h * k3qz
+        vx_ = wx + h * k3wx
+        vy_ = wy + h * k3wy
+        vz_ = wz + h * k3wz
+        hx = J00 * vx_ + J01 * vy_ + J02 * vz_
+        hy = J10 * vx_ + J11 * vy_ + J12 * vz_
+        hz = J20 * vx_ + J21 * vy_ + J22 * vz_
+        mx = txc - (vy_ * hz - vz_ * hy) - ca * vx_
+        my = tyc - (vz_ * hx - vx_ * hz) - ca * vy_
+        mz = tzc - (vx_ * hy - vy_ * hx) - ca * vz_
+        k4wx = I00 * mx + I01 * my + I02 * mz
+        k4wy = I10 * mx + I11 * my + I12 * mz
+        k4wz = I20 * mx + I21 * my + I22 * mz
+        k4qw = -0.5 * (bx * vx_ + by * vy_ + bz * vz_)
+        k4qx = 0.5 * (bw * vx_ + by * vz_ - bz * vy_)
+        k4qy = 0.5 * (bw * vy_ - bx * vz_ + bz * vx_)
+        k4qz = 0.5 * (bw * vz_ + bx * vy_ - by * vx_)
+
+        nqw = qw + h6 * (k1qw + 2.0 * (k2qw + k3qw) + k4qw)
+        nqx = qx + h6 * (k1qx + 2.0 * (k2qx + k3qx) + k4qx)
+        nqy = qy + h6 * (k1qy + 2.0 * (k2qy + k3qy) + k4qy)
+        nqz = qz + h6 * (k1qz + 2.0 * (k2qz + k3qz) + k4qz)
+        nrm = 1.0 / math.sqrt(nqw * nqw + nqx * nqx + nqy * nqy + nqz * nqz)
+        out[6, i] = nqw * nrm
+        out[7, i] = nqx * nrm
+        out[8, i] = nqy * nrm
+        out[9, i] = nqz * nrm
+        out[10, i] = wx + h6 * (k1wx + 2.0 * (k2wx + k3wx) + k4wx)
+        out[11, i] = wy + h6 * (k1wy + 2.0 * (k2wy + k3wy) + k4wy)
+        out[12, i] = wz + h6 * (k1wz + 2.0 * (k2wz + k3wz) + k4wz)
+        out[13, i] = n1
+        out[14, i] = n2
+        out[15, i] = n3
+        out[16, i] = n4
+
+        # ---- translation: RK4 on (p, v); the attitude at each stage is the rotation stage's ----
+        px, py, pz = y[0, i], y[1, i], y[2, i]
+        ux, uy, uz = y[3, i], y[4, i], y[5, i]
+        wdx, wdy, wdz = WD[0, jw], WD[1, jw], WD[2, jw]
+        gx = fx * inv_m
+        gy = fy * inv_m
+        gz = fz * inv_m + g
+        a1x = -Ta * 2.0 * (qx * qz + qw * qy) - cl_m * (ux - wdx) + gx
+        a1y = -Ta * 2.0 * (qy * qz - qw * qx) - cl_m * (uy - wdy) + gy
+        a1z = -Ta * (qw * qw - qx * qx - qy * qy + qz * qz) - cl_m * (uz - wdz) + gz
+        v2x = ux + h2 * a1x
+        v2y = uy + h2 * a1y
+        v2z = uz + h2 * a1z
+        a2x = -Tb * 2.0 * (b2x * b2z + b2w * b2y) - cl_m * (v2x - wdx) + gx
+        a2y = -Tb * 2.0 * (b2y * b2z - b2w * b2x) - cl_m * (v2y - wdy) + gy
+        a2z = -Tb * (b2w * b2w - b2x * b2x - b2y * b2y + b2z * b2z) - cl_m * (v2z - wdz) + gz
+        v3x = ux + h2 * a2x
+        v3y = uy + h2 * a2y
+        v3z = uz + h2 * a2z
+        a3x = -Tb * 2.0 * (b3x * b3z + b3w * b3y) - cl_m * (v3x - wdx) + gx
+        a3y = -Tb * 2.0 * (b3y * b3z - b3w * b3x) - cl_m * (v3y - wdy) + gy
+        a3z = -Tb * (b3w * b3w - b3x * b3x - b3y * b3y + b3z * b3z) - cl_m * (v3z - wdz) + gz
+        v4x = ux + h * a3x
+        v4y = uy + h * a3y
+        v4z = uz + h * a3z
+        a4x = -Tc * 2.0 * (bx * bz + bw * by) - cl_m * (v4x - wdx) + gx
+        a4y = -Tc * 2.0 * (by * bz - bw * bx) - cl_m * (v4y - wdy) + gy
+        a4z = -Tc * (bw * bw - bx * bx - by * by + bz * bz) - cl_m * (v4z - wdz) + gz
+        out[0, i] = px + h6 * (ux + 2.0 * (v2x + v3x) + v4x)
+        out[1, i] = py + h6 * (uy + 2.0 * (v2y + v3y) + v4y)
+        out[2, i] = pz + h6 * (uz + 2.0 * (v2z + v3z) + v4z)
+        out[3, i] = ux + h6 * (a1x + 2.0 * (a2x + a3x) + a4x)
+        out[4, i] = uy + h6 * (a1y + 2.0 * (a2y + a3y) + a4y)
+        out[5, i] = uz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z)

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+import sitl.batch as batch_mod
 from sitl.batch import BatchState, BatchVehicles, step_batch
 from sitl.dynamics import initial_state, make_stepper
 from sitl.vehicle import default_vehicle, hover_command, load_vehicle
@@ -149,3 +150,85 @@ def test_batch_conserves_angular_momentum_torque_free() -> None:
         b = step_batch(params, b, (0, 0, 0, 0), DT, armed=False, stand=True)
     assert np.max(np.abs(L(b) - l0)) / np.max(np.abs(l0)) < 1e-7
     assert math.isclose(b.time, 2.0)
+
+
+def _need_kernel() -> None:
+    if batch_mod._numba_kernel() is None:
+        pytest.skip("the compiled kernel needs numba (extra 'fast')")
+
+
+def _mixed_run(n: int, steps: int, threads: int, seed: int = 5, shared: bool = False):
+    """A batch with own parameters (or one shared vehicle), ground, stand, disturbances."""
+    rng = np.random.default_rng(seed)
+    vehicles = [default_vehicle()] * n if shared else _fleet(rng, n)
+    states = []
+    for i, v in enumerate(vehicles):
+        q = rng.normal(size=4)
+        z = 0.0 if i % 7 == 3 else -0.01 if i % 7 == 5 else -20.0
+        states.append(
+            initial_state(
+                v,
+                (rng.normal(), rng.normal(), z),
+                tuple(q / np.linalg.norm(q)),
+                tuple(rng.normal(0, 1, 3)),
+                rotor_speed=v.rotor_speed_for(hover_command(v)),
+            )
+        )
+    armed = rng.uniform(size=n) > 0.1
+    stand = rng.uniform(size=n) < 0.1
+    force = rng.normal(0, 0.5, (n, 3))
+    torque = rng.normal(0, 0.01, (n, 3))
+    wind = rng.normal(0, 3, (n, 3))
+    params = BatchVehicles.from_vehicles(vehicles)
+    b = BatchState.from_states(states)
+    hovers = np.array([hover_command(v) for v in vehicles])
+    for _ in range(steps):
+        cmds = np.clip(hovers[:, None] + rng.normal(0, 0.3, (n, 4)), 0, 1)
+        b = step_batch(
+            params,
+            b,
+            cmds,
+            DT,
+            armed=armed,
+            stand=stand,
+            external_force_world=force,
+            external_torque_body=torque,
+            wind_world=wind,
+            threads=threads,
+        )
+    return b
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("shared", [False, True])
+def test_thread_split_gives_identical_results(
+    monkeypatch: pytest.MonkeyPatch, compiled: bool, shared: bool
+) -> None:
+    if compiled:
+        _need_kernel()
+    monkeypatch.setattr(batch_mod, "NUMBA_MIN_N", 1 if compiled else 1 << 62)
+    n = 301  # odd, so the blocks differ in size
+    one = _mixed_run(n, 60, threads=1, shared=shared)
+    assert one.on_ground.any() and not one.on_ground.all()
+    for k in (2, 3):
+        split = _mixed_run(n, 60, threads=k, shared=shared)
+        assert np.array_equal(split.y, one.y)  # bit for bit, not merely close
+        assert np.array_equal(split.on_ground, one.on_ground)
+
+
+def test_compiled_kernel_matches_numpy_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    _need_kernel()
+    n = 64
+    monkeypatch.setattr(batch_mod, "NUMBA_MIN_N", 1)
+    compiled = _mixed_run(n, 300, threads=2)
+    monkeypatch.setattr(batch_mod, "NUMBA_MIN_N", 1 << 62)
+    plain = _mixed_run(n, 300, threads=1)
+    np.testing.assert_allclose(compiled.y, plain.y, rtol=0, atol=1e-9)
+    assert np.array_equal(compiled.on_ground, plain.on_ground)
+
+
+def test_compiled_kernel_matches_single_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The first test of this file again, through the compiled kernel when numba is there."""
+    _need_kernel()
+    monkeypatch.setattr(batch_mod, "NUMBA_MIN_N", 1)
+    test_batch_matches_single_runs_with_own_parameters_commands_and_disturbances()

@@ -4,7 +4,9 @@ Each figure comes with a baseline measured in the same run, reported as a ratio:
 
 * single vehicle: :func:`sitl.dynamics.step` against a naive numpy-per-step implementation of
   the same model (numpy arrays, ``J @ w``, ``np.cross``, a rotation matrix per stage);
-* batch at N: :func:`sitl.batch.step_batch` against a Python loop of N single-vehicle steps.
+* batch at N: :func:`sitl.batch.step_batch` against a Python loop of N single-vehicle steps;
+  with numba installed (extra ``fast``), large batches run the compiled kernel, and the numpy
+  path is timed as well.
 
 Usage::
 
@@ -20,6 +22,7 @@ import time
 
 import numpy as np
 
+import sitl.batch as batch_mod
 from sitl.batch import BatchState, BatchVehicles, step_batch
 from sitl.dynamics import initial_state, make_stepper, step
 from sitl.vehicle import GRAVITY, Vehicle, default_vehicle, hover_command
@@ -137,8 +140,8 @@ def bench_single(v: Vehicle, min_seconds: float) -> tuple[float, float, float]:
     )
 
 
-def bench_batch(v: Vehicle, n: int, min_seconds: float) -> tuple[float, float]:
-    """(batch vehicle-steps/s, loop-of-single-steps vehicle-steps/s) at N = n."""
+def bench_batch(v: Vehicle, n: int, min_seconds: float) -> tuple[float, float, float]:
+    """(step_batch, step_batch numpy path only, loop of single steps) vehicle-steps/s at N = n."""
     u = hover_command(v)
     rng = np.random.default_rng(0)
     states = [
@@ -163,7 +166,14 @@ def bench_batch(v: Vehicle, n: int, min_seconds: float) -> tuple[float, float]:
         for i in range(m):
             states[i] = fast(states[i], ctuples[i], True, False, zero, zero, zero)
 
-    return _rate(run_batch, n, min_seconds), _rate(run_loop, m, min_seconds)
+    auto = _rate(run_batch, n, min_seconds)
+    keep = batch_mod.NUMBA_MIN_N
+    batch_mod.NUMBA_MIN_N = 1 << 62  # numpy path only
+    try:
+        plain = _rate(run_batch, n, min_seconds)
+    finally:
+        batch_mod.NUMBA_MIN_N = keep
+    return auto, plain, _rate(run_loop, m, min_seconds)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -182,11 +192,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  make_stepper() function      {fps:12,.0f}   {fps / nps:6.1f}x naive numpy")
     print(f"  naive numpy per step         {nps:12,.0f}   (baseline)")
     print(f"  real-time factor of step()   {sps * DT:12,.1f}x")
-    print("\nbatch (vehicle-steps/s)")
-    print(f"  {'N':>6}  {'step_batch':>14}  {'loop of steps':>14}  {'ratio':>7}")
+    kern = batch_mod._numba_kernel() is not None
+    print(
+        f"\nbatch (vehicle-steps/s); compiled kernel (numba) "
+        f"{'for N >= ' + str(batch_mod.NUMBA_MIN_N) if kern else 'not installed'}"
+    )
+    print(
+        f"  {'N':>6}  {'step_batch':>14}  {'numpy path':>14}  {'loop of steps':>14}  {'ratio':>7}"
+    )
     for n in (1, 100, 1000, 10000):
-        b, loop = bench_batch(v, n, min_seconds)
-        print(f"  {n:>6}  {b:14,.0f}  {loop:14,.0f}  {b / loop:6.1f}x")
+        b, plain, loop = bench_batch(v, n, min_seconds)
+        print(f"  {n:>6}  {b:14,.0f}  {plain:14,.0f}  {loop:14,.0f}  {b / loop:6.1f}x")
     return 0
 
 
