@@ -243,9 +243,11 @@ def bench_physics(quick: bool) -> list[Figure]:
     for n in BATCH_SIZES:
         w = f"batch step_batch, N = {n:,}"
         try:
-            b, loop = sim.bench_batch(v, n, min_seconds)
+            b, plain, loop = sim.bench_batch(v, n, min_seconds)
             figs.append(Figure(f"batch_{n}", w, b, "vehicle-steps/s",
-                               "loop of single steps", loop, b / loop))
+                               "loop of single steps", loop, b / loop,
+                               f"numpy path alone {plain:,.0f}/s ({b / plain:.2f}x)",
+                               extra={"numpy_path_vehicle_steps_per_s": plain}))
         except Exception as exc:
             figs.append(_failed(f"batch_{n}", w, "vehicle-steps/s", "loop of single steps", exc))
     return figs
