@@ -166,8 +166,18 @@ class ParamStore:
 
     # -- files -------------------------------------------------------------------------------
     def load(self) -> list[str]:
-        """Load ``path`` if it exists. Returns the problems found (each refused line)."""
-        if self.path is None or not self.path.exists():
+        """Load ``path`` if it exists. Returns the problems found (each refused line).
+
+        Temporary files of a save that was killed before its rename (``NAME.*.tmp`` beside the
+        file) are removed: the file itself is always the last complete save."""
+        if self.path is None:
+            return []
+        for stale in self.path.parent.glob(self.path.name + ".*.tmp"):
+            try:
+                stale.unlink()
+            except OSError as exc:
+                log.warning("cannot remove %s: %s", stale, exc.strerror)
+        if not self.path.exists():
             return []
         values, problems = read_parm(self.path)
         return problems + self.set_many(values, str(self.path))

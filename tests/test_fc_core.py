@@ -334,6 +334,10 @@ def test_kill_mid_save_leaves_the_old_file_whole(tmp_path: Path) -> None:
     assert problems == []
     assert len(values) == n, "the file is whole"
     assert set(values.values()) == {1.0}, "the last complete save, not a mix of two"
+    # the next start loads the last complete save and clears the killed save's leftover
+    store = ParamStore(path)
+    store.load()
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
 # -- scenarios ---------------------------------------------------------------------------------
