@@ -365,7 +365,8 @@ class FlightController:
             if t_wall >= self._next_sim_heartbeat:
                 # tells the simulator we are here (it sends nothing before it hears from us)
                 self._send_sim(self.gcs.heartbeat())
-                self._next_sim_heartbeat = t_wall + 1.0
+                # 10 Hz until the simulator answers, so a late-starting one links at once
+                self._next_sim_heartbeat = t_wall + (0.1 if core.telemetry_lost else 1.0)
             events = poll(0.0)
             if not events:
                 if spin_s > 0.0:

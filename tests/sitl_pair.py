@@ -2,45 +2,15 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import socket
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from tools.procs import ROOT, free_udp_port, spawn, stop
 
+__all__ = ["ROOT", "SitlPair", "free_udp_port", "spawn", "stop", "wait_for"]
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def spawn(argv: list[str], log: Path) -> subprocess.Popen[bytes]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    fh = open(log, "wb")  # noqa: SIM115 - closed with the process by the caller's stop()
-    return subprocess.Popen(
-        [sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-        env=env, cwd=str(ROOT), start_new_session=True,
-    )
-
-
-def stop(proc: subprocess.Popen[bytes] | None, timeout: float = 5.0) -> int | None:
-    if proc is None:
-        return None
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
 
 
 @dataclass

@@ -91,7 +91,8 @@ def test_ground_station_flies_the_vehicle(pair: SitlPair) -> None:
         ack = command(gcs, 31999)
         assert ack is not None and ack.result == mavlink.MAV_RESULT_UNSUPPORTED
 
-        # arm
+        # arm, once the vehicle reports its attitude (the pre-arm check wants telemetry)
+        assert recv(gcs, "ATTITUDE", 10.0) is not None, pair.logs()
         ack = command(gcs, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED, pair.logs()
         assert recv(

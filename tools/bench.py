@@ -38,7 +38,6 @@ import math
 import os
 import platform
 import re
-import signal
 import socket
 import struct
 import subprocess
@@ -58,6 +57,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TOOLS = ROOT / "tools"
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+from tools.procs import free_udp_port, spawn, stop  # noqa: E402
 
 BATCH_SIZES = (1, 10, 100, 1000, 10000)
 CONTROL_RATE_HZ = 500.0
@@ -256,12 +257,6 @@ def bench_physics(quick: bool) -> list[Figure]:
 # ----------------------------------------------------------------------------- (d) lockstep
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class GroundStation(threading.Thread):
     """Binds the FC's ground-station port, sends a 1 Hz HEARTBEAT back, and stamps every
     ATTITUDE (sim time ``time_boot_ms``) with the wall clock at reception."""
@@ -313,29 +308,6 @@ class GroundStation(threading.Thread):
         self.running = False
         self.join(2.0)
         self.sock.close()
-
-
-def spawn(argv: list[str], log: Path) -> subprocess.Popen[bytes]:
-    """Start ``python ARGV`` in the project root with its output in ``log``."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    with open(log, "wb") as fh:
-        return subprocess.Popen([sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=env, cwd=str(ROOT))
-
-
-def stop(proc: subprocess.Popen[bytes] | None, timeout: float = 10.0) -> int | None:
-    """SIGTERM, wait, SIGKILL if it will not go; the exit code."""
-    if proc is None:
-        return None
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
 
 
 def pair_commands(sim_port: int, gcs_port: int, tlog: Path, scenario: Path,

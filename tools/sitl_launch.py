@@ -17,7 +17,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -30,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 from analysis.flightlog import FlightLogError, load_flight  # noqa: E402
 from fc.scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
 from protocol.tlog import TlogError, new_log_path  # noqa: E402
+from tools.procs import free_udp_port  # noqa: E402
 
 EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTED = (
     0,
@@ -39,12 +39,6 @@ EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTE
     4,
     130,
 )
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Child:

@@ -23,12 +23,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
-import signal
 import socket
 import struct
-import subprocess
 import sys
 import threading
 import time
@@ -43,6 +40,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from protocol.tlog import read_tlog  # noqa: E402
+from tools.procs import free_udp_port, spawn, stop  # noqa: E402
 
 FC_ID = (1, 1)
 SIM_ID = (1, 51)
@@ -50,12 +48,6 @@ GCS_ID = (255, 190)
 HEARTBEAT_ID = 0
 HIL_ACTUATOR_CONTROLS_ID = 93
 ATTITUDE_ID = 30
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def write_scenario(path: Path, duration_s: float, rng: np.random.Generator) -> int:
@@ -176,32 +168,6 @@ class SoakResult:
         return all(self.checks.values()) and not self.problems
 
 
-def _spawn(argv: list[str], log: Path) -> subprocess.Popen[bytes]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    fh = open(log, "wb")  # noqa: SIM115 - the child holds it; closed when the child exits
-    try:
-        return subprocess.Popen(
-            [sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL, env=env, cwd=str(ROOT), start_new_session=True,
-        )
-    finally:
-        fh.close()
-
-
-def _stop(proc: subprocess.Popen[bytes] | None, timeout: float = 10.0) -> int | None:
-    if proc is None:
-        return None
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
-
-
 def _rss_mib(p: psutil.Process) -> float:
     try:
         return float(p.memory_info().rss) / (1 << 20)
@@ -256,10 +222,10 @@ def run_soak(duration_s: float, seed: int, out: Path, warmup_s: float | None = N
     samples: list[Sample] = []
     t0 = time.monotonic()
     try:
-        sim = _spawn(["-m", "sitl", "--link", f"udpin:127.0.0.1:{sim_port}", "--lockstep",
+        sim = spawn(["-m", "sitl", "--link", f"udpin:127.0.0.1:{sim_port}", "--lockstep",
                       "--stand", "--tlog", str(sim_tlog), "--seed", str(seed)], out / "sim.log")
         time.sleep(0.3)
-        fc = _spawn(["-m", "fc", "--sim", f"udpout:127.0.0.1:{sim_port}", "--lockstep",
+        fc = spawn(["-m", "fc", "--sim", f"udpout:127.0.0.1:{sim_port}", "--lockstep",
                      "--gcs", f"{gcs_port}:0", "--tlog", str(fc_tlog), "--params", "none",
                      "--scenario", str(scen)], out / "fc.log")
         p_fc, p_sim = psutil.Process(fc.pid), psutil.Process(sim.pid)
@@ -279,13 +245,13 @@ def run_soak(duration_s: float, seed: int, out: Path, warmup_s: float | None = N
         fc_exit = fc.poll()
         problems_timeout = fc_exit is None
         if fc_exit is None:
-            fc_exit = _stop(fc)
+            fc_exit = stop(fc)
         time.sleep(0.3)  # let the ground station drain what the FC sent last
         sim_alive = sim.poll() is None
-        sim_exit = _stop(sim)
+        sim_exit = stop(sim)
     finally:
-        _stop(fc)
-        _stop(sim)
+        stop(fc)
+        stop(sim)
         gcs.close()
     wall = time.monotonic() - t0
     fc_log = (out / "fc.log").read_text(errors="replace")
