@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -37,6 +38,17 @@ def _gcs_spec(text: str) -> tuple[Endpoint, list[tuple[str, int]]]:
     if len(parts) > 2 or not (0 < target < 65536 and 0 <= local < 65536):
         raise argparse.ArgumentTypeError(f"bad --gcs {text!r}: ports must be 1..65535")
     return Endpoint("in", "127.0.0.1", local), [("127.0.0.1", target)]
+
+
+def _spin_us(text: str) -> float:
+    """--lockstep-spin-us: a number of microseconds in [0, 100000]."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and 0.0 <= v <= 100_000.0):
+        raise argparse.ArgumentTypeError(f"must be in [0, 100000] us, got {text!r}")
+    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -71,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--lockstep-spin-us",
-        type=float,
+        type=_spin_us,
         default=500.0,
         help="lockstep: poll this long for the simulator's answer before sleeping, us "
         "(0 = never; default 500): saves the wake-up latency, costs CPU while waiting",
@@ -166,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         signing_key=signing_key,
         scenario=scenario,
         exit_after_scenario=not args.stay,
-        spin_wait_s=max(0.0, min(args.lockstep_spin_us, 100_000.0)) / 1e6,
+        spin_wait_s=args.lockstep_spin_us / 1e6,
     )
     fc = FlightController(opts)
     for item in args.param:

@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cpu", type=int, metavar="N",
                    help="pin the process to the N-th CPU it may use (lockstep: the launcher pins "
                         "the simulator and the flight controller to different CPUs)")
-    g.add_argument("--lockstep-spin-us", type=float, default=500.0, metavar="US",
+    g.add_argument("--lockstep-spin-us", type=_nonneg_float, default=500.0, metavar="US",
                    help="lockstep: poll this long for the flight controller's answer before "
                         "sleeping, us (0 = never; default 500): saves the wake-up latency, "
                         "costs CPU while waiting")

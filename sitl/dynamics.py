@@ -36,6 +36,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from fc.quaternion import rotate
 from sitl.vehicle import GRAVITY, Vehicle, inverse_inertia
 
 Vec3 = tuple[float, float, float]
@@ -501,18 +502,3 @@ def angular_momentum_world(vehicle: Vehicle, state: State) -> Vec3:
     w = state.w_body
     hb = tuple(J[i][0] * w[0] + J[i][1] * w[1] + J[i][2] * w[2] for i in range(3))
     return rotate(state.q, (hb[0], hb[1], hb[2]))
-
-
-def rotate(q: Sequence[float], v: Sequence[float]) -> Vec3:
-    """``q * (0, v) * conj(q)`` for a unit ``q``: body -> world when ``q`` is the attitude."""
-    qw, qx, qy, qz = q
-    vx, vy, vz = v
-    # t = 2 * (q_vec x v); v' = v + qw * t + q_vec x t
-    tx = 2.0 * (qy * vz - qz * vy)
-    ty = 2.0 * (qz * vx - qx * vz)
-    tz = 2.0 * (qx * vy - qy * vx)
-    return (
-        vx + qw * tx + (qy * tz - qz * ty),
-        vy + qw * ty + (qz * tx - qx * tz),
-        vz + qw * tz + (qx * ty - qy * tx),
-    )
