@@ -86,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_spin_us,
         default=500.0,
         help="lockstep: poll this long for the simulator's answer before sleeping, us "
-        "(0 = never; default 500): saves the wake-up latency, costs CPU while waiting",
+        "(0 = never; default 500; off with --can): saves the wake-up latency, costs CPU while "
+        "waiting",
     )
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system ID 1..255 (default 1)")
     p.add_argument("--log-dir", default="logs", help="directory for the tlog (default %(default)s)")
@@ -178,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         signing_key=signing_key,
         scenario=scenario,
         exit_after_scenario=not args.stay,
-        spin_wait_s=args.lockstep_spin_us / 1e6,
+        # as the simulator: no spinning when a CAN bus (and its hub) shares the CPUs
+        spin_wait_s=0.0 if args.can != "none" else args.lockstep_spin_us / 1e6,
     )
     fc = FlightController(opts)
     for item in args.param:

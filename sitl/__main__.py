@@ -107,8 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the simulator and the flight controller to different CPUs)")
     g.add_argument("--lockstep-spin-us", type=_nonneg_float, default=500.0, metavar="US",
                    help="lockstep: poll this long for the flight controller's answer before "
-                        "sleeping, us (0 = never; default 500): saves the wake-up latency, "
-                        "costs CPU while waiting")
+                        "sleeping, us (0 = never; default 500; off with --can): saves the "
+                        "wake-up latency, costs CPU while waiting")
     g.add_argument("--lockstep-resend-ms", type=_positive_float, default=50.0, metavar="MS",
                    help="lockstep: resend the current telemetry after this much wall-clock "
                         "silence, ms (default %(default)g)")
@@ -245,7 +245,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             endpoint,
             speed=args.speed,
             lockstep_resend_s=args.lockstep_resend_ms / 1000.0,
-            lockstep_spin_s=args.lockstep_spin_us / 1e6,
+            # spinning only pays in a two-party hand-over: with CAN a third process (the bus
+            # hub) needs the CPU that a spinning wait would take from it
+            lockstep_spin_s=(
+                0.0 if args.can.strip().lower() != "none" else args.lockstep_spin_us / 1e6
+            ),
             duration_s=args.duration,
             tlog=tlog,
         )
