@@ -40,6 +40,10 @@ Motors = tuple[float, float, float, float]
 Col4 = tuple[float, float, float, float]
 
 
+# A rotor thrust this close to its limit (N) counts as within it: round-off, not saturation.
+FEASIBLE_TOL_N = 1e-9
+
+
 @dataclass(frozen=True)
 class MixerOutput:
     """Result of one mix.
@@ -67,17 +71,32 @@ _set = object.__setattr__
 
 
 def _fast_output(
-    motors: Motors, thrust: float, torque: Vec3, saturated: bool, yaw_reduced: bool,
-    thrust_reduced: bool, roll_pitch_reduced: bool = False, thrust_raised: bool = False,
+    motors: Motors,
+    thrust: float,
+    torque: Vec3,
+    saturated: bool,
+    yaw_reduced: bool,
+    thrust_reduced: bool,
+    roll_pitch_reduced: bool = False,
+    thrust_raised: bool = False,
 ) -> MixerOutput:
     """``MixerOutput(...)`` built without the frozen dataclass's per-field
     ``object.__setattr__`` calls (half the cost on the hot path); identical result."""
     out = _new(MixerOutput)
-    _set(out, "__dict__", {
-        "motors": motors, "thrust": thrust, "torque": torque, "saturated": saturated,
-        "yaw_reduced": yaw_reduced, "thrust_reduced": thrust_reduced,
-        "roll_pitch_reduced": roll_pitch_reduced, "thrust_raised": thrust_raised,
-    })
+    _set(
+        out,
+        "__dict__",
+        {
+            "motors": motors,
+            "thrust": thrust,
+            "torque": torque,
+            "saturated": saturated,
+            "yaw_reduced": yaw_reduced,
+            "thrust_reduced": thrust_reduced,
+            "roll_pitch_reduced": roll_pitch_reduced,
+            "thrust_raised": thrust_raised,
+        },
+    )
     return out
 
 
@@ -99,8 +118,10 @@ def allocation_inverse(p: AttitudeParams) -> tuple[Col4, Col4, Col4, Col4]:
     Raises:
         ParamError: if the geometry is singular.
     """
-    a = [list(r) + [1.0 if i == j else 0.0 for j in range(4)]
-         for i, r in enumerate(allocation_matrix(p))]
+    a = [
+        list(r) + [1.0 if i == j else 0.0 for j in range(4)]
+        for i, r in enumerate(allocation_matrix(p))
+    ]
     for c in range(4):  # Gauss-Jordan with partial pivoting, once per parameter set
         piv = max(range(c, 4), key=lambda r: abs(a[r][c]))
         if abs(a[piv][c]) < 1e-12:
@@ -170,9 +191,15 @@ class Mixer:
         t3 = c0[2] * s_req + cx[2] * tx + cy[2] * ty + cz[2] * tz
         t4 = c0[3] * s_req + cx[3] * tx + cy[3] * ty + cz[3] * tz
         lo, hi = self._t_min, self._t_max
+        lo_tol, hi_tol = lo - FEASIBLE_TOL_N, hi + FEASIBLE_TOL_N
         if (
-            lo <= t1 <= hi and lo <= t2 <= hi and lo <= t3 <= hi and lo <= t4 <= hi
-        ):  # fast path: nothing saturates
+            lo_tol <= t1 <= hi_tol
+            and lo_tol <= t2 <= hi_tol
+            and lo_tol <= t3 <= hi_tol
+            and lo_tol <= t4 <= hi_tol
+        ):  # fast path: nothing saturates (beyond round-off, which is clipped)
+            t1, t2 = min(max(t1, lo), hi), min(max(t2, lo), hi)
+            t3, t4 = min(max(t3, lo), hi), min(max(t4, lo), hi)
             k_f, w0, span = self._k_f, self._w_idle, self._w_span
             return _fast_output(
                 (
@@ -291,10 +318,18 @@ def _max_gain_free(lo: Col4, hi: Col4, base: Col4, d: Col4, upper: float) -> flo
     and the lowest S must not exceed ``upper``.
     """
     # fast accept: everything fits at g = 1
-    l1 = max(lo[0] - base[0] - d[0], lo[1] - base[1] - d[1], lo[2] - base[2] - d[2],
-             lo[3] - base[3] - d[3])
-    u1 = min(hi[0] - base[0] - d[0], hi[1] - base[1] - d[1], hi[2] - base[2] - d[2],
-             hi[3] - base[3] - d[3])
+    l1 = max(
+        lo[0] - base[0] - d[0],
+        lo[1] - base[1] - d[1],
+        lo[2] - base[2] - d[2],
+        lo[3] - base[3] - d[3],
+    )
+    u1 = min(
+        hi[0] - base[0] - d[0],
+        hi[1] - base[1] - d[1],
+        hi[2] - base[2] - d[2],
+        hi[3] - base[3] - d[3],
+    )
     if l1 <= u1 and l1 <= upper:
         return 1.0
     g = 1.0

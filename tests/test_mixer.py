@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fc.mixer import Mixer, MixerOutput
+from fc.mixer import FEASIBLE_TOL_N, Mixer, MixerOutput
 from fc.params import AttitudeParams, default_params, hover_thrust_fraction, with_param
 
 P = default_params()
@@ -119,7 +119,7 @@ def feasible(p: AttitudeParams, thrust: float, torque) -> bool:
     ])
     t = np.linalg.solve(m, np.array([thrust * 4 * p.k_f * p.omega_max**2, *torque]))
     lo, hi = p.k_f * p.omega_idle**2, p.k_f * p.omega_max**2
-    return bool(np.all(t >= lo - 1e-9) and np.all(t <= hi + 1e-9))
+    return bool(np.all(t >= lo - FEASIBLE_TOL_N) and np.all(t <= hi + FEASIBLE_TOL_N))
 
 
 def test_pure_thrust_limits():
