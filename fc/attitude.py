@@ -41,6 +41,24 @@ the target this gives ``T w'' + (1 + c k_ang T) w' + k_ang w = 0``, well damped 
 true lag is twice the estimate, and on large steps it starts braking earlier by the angle the
 lag will still carry the body.
 
+Entry to the rate limit (``ATT_RATE_ENTRY``, ``k``): ``w_p = w + T alpha_est`` is the rate
+the body reaches if the torque is left to fade through the lag, so a step that accelerates to
+the rate limit would cut its torque when ``w_p`` reaches the limit and then creep up to it
+over several lag times (on a 135-deg Iris roll at 220 deg/s that creep is most of the time
+lost to the bound). The rotors can take the torque down faster: commanding the full opposite
+torque brings it to zero with only ``tau a_max (x - ln(1 + x))`` of rate still to come
+(``x = alpha / a_max``, ``tau`` the lag) instead of ``tau a_max x``. While the curve is clamped
+at the rate limit with room to spare (its unclamped value at least ``w_p + T a_max / 2``, so
+the brake is never affected) and the modelled along-track acceleration is positive, the
+along-track loop steers on ``w + tau a_max ln(1 + k x) / k``, with ``tau`` the physical mean
+rotor lag and ``alpha`` from the torque model at that lag (the one the learning keeps): equal
+to the faded prediction to first order (the same lag cancellation and damping at the limit),
+between the faded (``k -> 0``) and the fully reversed prediction for large ``x``, so the
+acceleration is held longer and the rate loop then reverses the torque. ``k`` is small enough
+that the nominal body rate does not pass the limit (the real rotor torque falls more slowly
+than the first-order model says: the rotors that spun up must now spin down, at
+``MOT_TAU_DN``); 0 switches it off.
+
 Torque effectiveness (``ATT_ACC_ADAPT``): while the modelled acceleration is large, the law
 compares it (the lag model's torque over the estimated inertia) with the measured one (the gyro
 difference) and keeps a least-squares ratio with a 1 s memory, clamped to ``[ATT_ACC_ADAPT,
@@ -173,6 +191,7 @@ class SlerpAttitudeController:
         # torque lag estimate: mean rotor time constant, scaled by ATT_LAG_COMP
         self._lag = params.lag_comp * 0.5 * (params.motor_tau_up + params.motor_tau_down)
         self._phi_lead = params.phi_pred * self._lag
+        self._entry_k = params.rate_entry
         self._tex = self._tey = self._tez = 0.0
         self._tcx = self._tcy = self._tcz = 0.0
         self._k_i = params.rate_int_gain
@@ -216,6 +235,18 @@ class SlerpAttitudeController:
         self._tcx = self._tcy = self._tcz = 0.0
         self._adapt_reset()
 
+    def _phys_lag(self, dt: float) -> None:
+        """Advance the torque model at the physical mean rotor lag (``_tax``...: a first-order
+        lag of the demands, N*m), used by the learning and by the entry to the rate limit."""
+        ta = self._tau_phys
+        if ta > 0.0:
+            fa = dt / (ta + dt)
+            self._tax += fa * (self._tcx - self._tax)
+            self._tay += fa * (self._tcy - self._tay)
+            self._taz += fa * (self._tcz - self._taz)
+        else:
+            self._tax, self._tay, self._taz = self._tcx, self._tcy, self._tcz
+
     def _learn(
         self, wx: float, wy: float, wz: float, gx: float, gy: float, gz: float, dt: float
     ) -> None:
@@ -229,15 +260,8 @@ class SlerpAttitudeController:
         the least-squares ratio has a 1 s memory. Only ever lowers the plan (clamped to 1):
         an airframe with more authority than estimated is simply flown with the estimate.
         """
-        ta = self._tau_phys
         ox, oy, oz = self._tax, self._tay, self._taz
-        if ta > 0.0:
-            fa = dt / (ta + dt)
-            self._tax = ox + fa * (self._tcx - ox)
-            self._tay = oy + fa * (self._tcy - oy)
-            self._taz = oz + fa * (self._tcz - oz)
-        else:
-            self._tax, self._tay, self._taz = self._tcx, self._tcy, self._tcz
+        self._phys_lag(dt)
         if self._w_seen:
             apx = (0.5 * (ox + self._tax) - gx) / self._jx
             apy = (0.5 * (oy + self._tay) - gy) / self._jy
@@ -358,8 +382,11 @@ class SlerpAttitudeController:
             vx = vy = vz = bx = by = bz = 0.0
             a_full = _INF
 
-        if self._adapt_min < 1.0 and dt > 0.0:
-            self._learn(wx, wy, wz, gx, gy, gz, dt)
+        if dt > 0.0:
+            if self._adapt_min < 1.0:
+                self._learn(wx, wy, wz, gx, gy, gz, dt)
+            elif self._entry_k > 0.0:
+                self._phys_lag(dt)
 
         # kinematics and the seed's split (diagnostics): q_dot = 0.5 q (0, w)
         qd0 = 0.5 * (-qx * wx - qy * wy - qz * wz)
@@ -390,11 +417,12 @@ class SlerpAttitudeController:
             else:
                 w_sp = math.sqrt(2.0 * a * (phi_p - 0.5 * phi_lin))
                 slope = a / w_sp
+            w_c = w_sp
             if w_sp >= self._rate_max:
                 w_sp = self._rate_max
                 slope = 0.0
         else:
-            w_sp = slope = 0.0
+            w_sp = slope = w_c = 0.0
 
         fx, fy, fz = w_ff
         sx, sy, sz = w_sp * bx + fx, w_sp * by + fy, w_sp * bz + fz
@@ -403,6 +431,20 @@ class SlerpAttitudeController:
         kr = self._k_rate
         # along track: feedback plus the curve's deceleration d(w_sp)/dt = -slope * phi_dot
         a_par = kr * e_par - slope * (w_par if w_par > 0.0 else 0.0)
+        # entry to the rate limit (ATT_RATE_ENTRY, see the module docstring): while the curve
+        # is clamped at the rate limit with room to spare above the passively predicted rate
+        # w_par (so the brake is not affected), steer on the rate the body reaches when the
+        # torque (modelled at the physical mean rotor lag) is reversed rather than left to fade
+        ke = self._entry_k
+        if ke > 0.0 and slope == 0.0 and w_par > 0.0 and w_c >= w_par + 0.5 * lag * a_full:
+            x = ((self._tax - gx) / jx * bx + (self._tay - gy) / jy * by
+                 + (self._taz - gz) / jz * bz) / a_full
+            if x > 0.0:
+                w_m = wx * bx + wy * by + wz * bz
+                a_par = kr * (
+                    w_sp + fx * bx + fy * by + fz * bz - w_m
+                    - self._tau_phys * a_full * math.log1p(ke * x) / ke
+                )
         clamped = False
         if a_par > a_full:
             a_par, clamped = a_full, True

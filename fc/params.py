@@ -271,6 +271,7 @@ class AttitudeParams:
     accel_adapt_min: float = 0.5
     lag_comp: float = 1.2
     phi_pred: float = 0.5
+    rate_entry: float = 1.0
     angle_gain: float = 70.0
     rate_gain: float = 250.0
     rate_int_gain: float = 2000.0
@@ -400,6 +401,11 @@ ATTITUDE_PARAMS: tuple[ParamSpec, ...] = (
         "ATT_PHI_PRED", "phi_pred", 0.0, 3.0, "",
         "Angle prediction: the braking curve is evaluated this many lag horizons "
         "(ATT_LAG_COMP * mean rotor lag) ahead on the measured rate; 0 = off",
+    ),
+    _spec(
+        "ATT_RATE_ENTRY", "rate_entry", 0.0, 20.0, "",
+        "Entry to the rate limit: the predicted rate counts on reversing the rotor torque "
+        "(T*a*ln(1+k*x)/k instead of T*alpha, x = alpha/a); 0 = off (passive fade)",
     ),
     _spec("ATT_ANG_K", "angle_gain", 0.1, 100.0, "1/s", "Angle gain near the target"),
     _spec("ATT_RATE_K", "rate_gain", 0.1, 500.0, "1/s", "Body-rate loop gain"),

@@ -41,6 +41,11 @@ def flights():
                             seed=3))
     # both laws at PX4's 220 deg/s, same 90 deg roll
     goal = qm.from_axis_angle((1, 0, 0), 90 * DEG)
+    # the entry to the rate limit (ATT_RATE_ENTRY) on and off, 135 deg roll at 220 deg/s
+    roll135 = qm.from_axis_angle((1, 0, 0), 135 * DEG)
+    for entry in (None, 0.0):
+        ov = {"ATT_RATE_MAX": 220.0} | ({} if entry is None else {"ATT_RATE_ENTRY": entry})
+        jobs.append(StepJob(IRIS, params_for_vehicle(IRIS, overrides=ov), qm.IDENTITY, roll135))
     for ctl in (0, 1):
         p = params_for_vehicle(IRIS, overrides={"ATT_RATE_MAX": 220.0, "ATT_CONTROLLER": ctl})
         jobs.append(StepJob(IRIS, p, qm.IDENTITY, goal))
@@ -74,3 +79,15 @@ def test_slerp_settles_30_percent_faster_than_the_px4_cascade_at_220_dps(flights
     # and both respect the bound
     assert slerp.settling_s >= slerp.bound.rate_limited_band_s
     assert px4.settling_s >= px4.bound.rate_limited_band_s
+
+
+def test_entry_to_the_rate_limit_is_faster_and_keeps_the_limit(flights):
+    on, off = flights[-4], flights[-3]
+    assert on.bound.rate_limit_binds
+    for r in (on, off):
+        assert r.metrics.peak_rate_dps is not None
+        assert r.metrics.peak_rate_dps <= 220.0, r.metrics.peak_rate_dps
+        assert r.metrics.overshoot_deg <= 0.02 * r.metrics.step_deg
+        assert r.metrics.final_error_deg < 0.2
+    assert on.settling_s < off.settling_s, (on.settling_s, off.settling_s)
+    assert on.settling_s >= on.bound.rate_limited_band_s
