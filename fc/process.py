@@ -181,11 +181,12 @@ class FlightController:
         self.running = False
 
     def _bad_packet_count(self) -> int:
-        """Malformed input on every link (SYS_STATUS errors_comm): MAVLink and CAN."""
+        """Malformed input on every link (SYS_STATUS errors_comm): MAVLink packets and CAN
+        frames or transfers that break DroneCAN's rules (not foreign traffic)."""
         bad = self.codec_gcs.stats.packets_bad + self.codec_sim.stats.packets_bad
         port = getattr(self.can, "port", None)
         if port is not None:
-            bad += port.counters.rx.rejected_frames
+            bad += port.counters.rx.malformed
         return int(bad)
 
     def _save_params(self) -> None:

@@ -601,6 +601,16 @@ class RxCounters:
         """Transfers lost: bad CRC, payload that would not decode, or abandoned."""
         return self.bad_crc + self.bad_payload + self.timeouts
 
+    @property
+    def malformed(self) -> int:
+        """Frames and transfers that break DroneCAN's transport rules (what a ground station
+        should see as communication errors): bad length, toggle, transfer ID or missing start
+        frames, and lost transfers. Frames that are merely not ours (11-bit IDs, remote frames,
+        services, anonymous, our own echo, other data types) are legitimate traffic on a shared
+        bus and are not counted here."""
+        return (self.bad_length + self.toggle_errors + self.transfer_id_errors
+                + self.missed_start + self.rejected_transfers)
+
 
 @dataclass(slots=True)
 class _Session:

@@ -421,6 +421,27 @@ def test_garbage_never_raises_and_is_accounted(frames: list[tuple[int, bytes, bo
     assert c.rejected_frames + c.transfers <= c.frames
 
 
+def test_foreign_traffic_is_not_malformed_but_broken_framing_is() -> None:
+    """``malformed`` (what the FC reports as errors_comm) counts broken transport, not the
+    legitimate traffic of other nodes and types on a shared bus."""
+    r = dc.Reassembler({dc.EscStatus.DATA_TYPE_ID: dc.EscStatus}, local_node_id=11)
+    foreign = [(RAW[0], RAW[1], {}),  # another data type (RawCommand not accepted here)
+               (RAW[0] & 0x7FF, RAW[1], {"is_extended": False}),
+               (RAW[0], b"", {"is_data_frame": False}),
+               (RAW[0] | 0x80, RAW[1], {}),  # a service transfer
+               ((RAW[0] & ~0x7F) | 11, RAW[1], {})]  # our own echo
+    for cid, data, kw in foreign:
+        r.feed(cid, data, 0.0, **kw)
+    c = r.counters
+    assert (c.unknown_type, c.not_extended, c.not_data, c.service, c.own) == (1, 1, 1, 1, 1)
+    assert c.malformed == 0
+    frames = _status_frames()
+    broken = [frames[1], _replace_tail(frames[0], frames[0][1][-1] | 0x20), frames[2]]
+    for i, (cid, data) in enumerate(broken):
+        r.feed(cid, data, 0.1 + i * 1e-3)
+    assert r.counters.malformed == len(broken)
+
+
 # ---------------------------------------------------------------------------------------------
 # Conversion
 

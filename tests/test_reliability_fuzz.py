@@ -231,8 +231,12 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
             time.sleep(0.3)
             procs.start("fc", fc_argv(sim_port, f"{gcs_port}:0", tmp_path, "--scenario",
                                       str(scen), "--can", hub.spec))
+            gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255,
+                                             source_component=190, dialect="common")
             time.sleep(3.0)  # linked, armed, settled on the target
             assert procs.procs["fc"].poll() is None, procs.logs()
+            before = _recv(gcs, "SYS_STATUS", 5.0)
+            assert before is not None and before.errors_comm == 0, procs.logs()
             bus = can.Bus(hub.spec.split(":", 1)[1], interface="remote")
             t0 = time.time()
             try:
@@ -245,6 +249,16 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
             finally:
                 bus.shutdown()
             t1 = time.time()
+            # a ground station sees the broken framing as errors_comm (every RawCommand with
+            # bad framing breaks a transport rule), not the foreign traffic (other IDs, 11-bit,
+            # remote frames): at most the spoofed status frames (each one frame and perhaps one
+            # abandoned transfer) come on top
+            floor = min(65535, kinds["raw_command_bad_framing"])
+            ceiling = kinds["raw_command_bad_framing"] + 2 * kinds["spoofed_status"]
+            after = _recv(gcs, "SYS_STATUS", 30.0, lambda m: m.errors_comm >= floor)
+            gcs.close()
+            assert after is not None, "the broken CAN frames are not in errors_comm"
+            assert after.errors_comm <= ceiling, (after.errors_comm, kinds)
             time.sleep(0.5)
             assert procs.procs["fc"].poll() is None, "the FC died\n" + procs.logs()
             assert procs.procs["sim"].poll() is None, "the simulator died\n" + procs.logs()
@@ -269,6 +283,7 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
     assert (wall > t1).sum() >= 5, "the flight did not go on after the CAN fuzz"
     assert errs.max() < 2.0, f"max error {errs.max():.3f} deg"
     record("fuzz_can", {"frames": N_FRAMES, "kinds": kinds, "fuzz_wall_s": t1 - t0,
+                        "errors_comm_after": after.errors_comm,
                         "max_error_deg": float(errs.max()),
                         "sim_time_during_fuzz_s": float(np.ptp(t_s[hold][during])),
                         "periods": sims.periods, "applied": sims.applied})

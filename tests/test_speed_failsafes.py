@@ -1,9 +1,10 @@
 """Timeouts at any speed factor: a wall-clock ground station against a fast lockstep pair.
 
 In lockstep the simulation runs many times faster than real time. A ground station streaming
-SET_ATTITUDE_TARGET at 20 Hz of its own (wall) clock then looks like a ~1 Hz stream in
-simulation time; a setpoint-loss timeout counted in simulation time alone would trip (the trap
-other SITLs fall into). Ours needs both clocks to pass the timeout (docs/FLIGHT_CONTROLLER.md).
+SET_ATTITUDE_TARGET at 5 Hz of its own (wall) clock (0.2 s apart, well within COM_OF_LOSS_T =
+0.5 s) then looks like a stream with gaps of a second or more in simulation time; a
+setpoint-loss timeout counted in simulation time alone would trip (the trap other SITLs fall
+into). Ours needs both clocks to pass the timeout (docs/FLIGHT_CONTROLLER.md).
 """
 
 from __future__ import annotations
@@ -17,8 +18,12 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from fc import quaternion as qm
+from fc.core import FcConfig
 from protocol.tlog import read_tlog
 from tests.sitl_pair import SitlPair
+
+SETPOINT_PERIOD_S = 0.2  # wall clock
+LOSS_TIMEOUT_S = FcConfig().setpoint_timeout_s  # COM_OF_LOSS_T default
 
 
 @pytest.fixture
@@ -50,7 +55,7 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
             while time.monotonic() < deadline:
                 if stream and time.monotonic() >= next_sp:
                     setpoint()
-                    next_sp = time.monotonic() + 0.05  # 20 Hz of wall clock, as MAVSDK
+                    next_sp = time.monotonic() + SETPOINT_PERIOD_S
                 m = gcs.recv_match(blocking=True, timeout=0.02)
                 if m is not None:
                     seen.append(m)
@@ -65,7 +70,12 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
         att = [m for m in seen if m.get_type() == "ATTITUDE_QUATERNION"]
         assert len(att) > 10
         sim_span = (att[-1].time_boot_ms - att[0].time_boot_ms) / 1000.0
-        assert sim_span > 8.0, f"lockstep ran only {sim_span:.1f} sim s in 4 wall s: not fast"
+        # the trap is only set when the setpoints are further apart than the timeout in
+        # simulation time, i.e. the pair runs faster than 0.5 / 0.2 = 2.5x real time
+        speed = sim_span / 4.0
+        assert speed * SETPOINT_PERIOD_S > LOSS_TIMEOUT_S, (
+            f"lockstep ran at {speed:.1f}x real time: setpoints were not more than "
+            f"{LOSS_TIMEOUT_S} s of simulation time apart, so the test proves nothing")
         texts = [m.text for m in seen if m.get_type() == "STATUSTEXT"]
         assert not any("lost" in t for t in texts), texts
         modes = {(m.custom_mode >> 16) & 0xFF for m in seen if m.get_type() == "HEARTBEAT"}
