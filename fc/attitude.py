@@ -59,6 +59,23 @@ that the nominal body rate does not pass the limit (the real rotor torque falls 
 than the first-order model says: the rotors that spun up must now spin down, at
 ``MOT_TAU_DN``); 0 switches it off.
 
+Gyroscopic rate cap (``ATT_GYRO_MARGIN``, ``f``): rotating about the body step axis ``b`` at
+along-track rate ``s`` needs the gyroscopic torque ``s^2 (b x J b)`` (``J`` the law's inertia
+estimate; the torque demand feeds it forward), which is zero about a principal axis and grows
+with ``s^2`` about any other. With the collective at hover it competes with the along-track and
+across-track torques for the same rotor headroom; a fast enough random-axis step on an airframe
+with unequal inertias (the racer at 1300-1400 deg/s) asks for more than the rotors have, the
+mixer gives up yaw first, and the body leaves the great circle. The along-track setpoint is
+therefore capped at ``s_g = sqrt(f * effectiveness * t(b))``, where ``t(b)`` is the largest
+scale with ``t (b x J b)`` within the rotors' headroom at hover (the same ratio test as
+``a_max``, in the direction of the gyroscopic torque): at ``s_g`` that torque takes the
+fraction ``f`` of what the rotors can give in its direction. ``s_g`` is ``inf`` for a
+principal axis, so pure roll, pitch and yaw steps are untouched; it only ever lowers the rate
+limit. Cost: ``t(b)`` depends on the axis only and is kept for the last axis (constant along a
+great-circle step); it is evaluated only when the curve is above a lower bound of ``s_g`` over
+all axes (``|b x J b| <= (J_max - J_min) / 2``, each rotor's share ``|A_i| |tau|``), so the
+tracking path never pays for it. 0 switches it off.
+
 Torque effectiveness (``ATT_ACC_ADAPT``): while the modelled acceleration is large, the law
 compares it (the lag model's torque over the estimated inertia) with the measured one (the gyro
 difference) and keeps a least-squares ratio with a 1 s memory, clamped to ``[ATT_ACC_ADAPT,
@@ -210,7 +227,72 @@ class SlerpAttitudeController:
         caps = (self._cap.about(1.0, 0.0, 0.0), self._cap.about(0.0, 1.0, 0.0),
                 self._cap.about(0.0, 0.0, 1.0))
         self._inv_cap2 = tuple(1.0 / (c * c) if 0.0 < c < _INF else 0.0 for c in caps)
+        self._gyro_init(params)
         self._adapt_reset()
+
+    def _gyro_init(self, p: AttitudeParams) -> None:
+        """Precompute the gyroscopic rate cap (ATT_GYRO_MARGIN, see the module docstring): a
+        lower bound of the cap over every axis (rad/s, ``inf`` when off or when the inertia
+        estimate is isotropic), below which the along-track curve never needs the exact cap,
+        and an empty one-axis memo of ``t(b)``."""
+        self._gyro_margin = p.gyro_margin
+        self._gyro_axis: Vec3 = (2.0, 0.0, 0.0)  # memo of the last axis (none yet)
+        self._gyro_t = _INF
+        cap = self._cap
+        # allocation rows: rotor thrust change per N*m of body torque
+        rows = [(cap.ax[i] / p.ixx, cap.ay[i] / p.iyy, cap.az[i] / p.izz) for i in range(4)]
+        j_spread = max(p.ixx, p.iyy, p.izz) - min(p.ixx, p.iyy, p.izz)
+        if self._gyro_margin <= 0.0 or j_spread <= 0.0:
+            self._gyro_floor = _INF
+            return
+        # |b x J b| <= (J_max - J_min) / 2 for a unit b, and a torque tau is feasible at hover
+        # if |A_i| |tau| <= min(up_i, dn_i) for every rotor (A_i its row): so the gyroscopic
+        # torque of rate s is within budget for any axis while s^2 (J_max - J_min) / 2 <=
+        # margin * ATT_ACC_ADAPT * min_i min(up_i, dn_i) / |A_i|
+        t_min = _INF
+        for i in range(4):
+            n = math.sqrt(sum(c * c for c in rows[i]))
+            if n > 0.0:
+                t_min = min(t_min, min(cap.up[i], cap.dn[i]) / n)
+        self._gyro_floor = math.sqrt(
+            self._gyro_margin * self._adapt_min * t_min / (0.5 * j_spread)
+        )
+
+    def _gyro_t_about(self, bx: float, by: float, bz: float) -> float:
+        """Largest ``t`` with ``t (b x J b)`` (N*m) within the rotors' headroom at hover, for the
+        body step axis ``b`` (``inf`` for a principal axis of the estimated inertia): the
+        gyroscopic torque of along-track rate ``s`` is ``s^2 (b x J b)``."""
+        jx, jy, jz = self._jx, self._jy, self._jz
+        hx, hy, hz = jx * bx, jy * by, jz * bz
+        # b x J b as the angular acceleration J^-1 (b x J b), so the capacity rows apply
+        dx = (by * hz - bz * hy) / jx
+        dy = (bz * hx - bx * hz) / jy
+        dz = (bx * hy - by * hx) / jz
+        cax, cay, caz, cup, cdn = self._cap_rows
+        t = _INF
+        for i in (0, 1, 2, 3):
+            c = cax[i] * dx + cay[i] * dy + caz[i] * dz
+            if c > 1e-15:
+                c = cup[i] / c
+            elif c < -1e-15:
+                c = -cdn[i] / c
+            else:
+                continue
+            if c < t:
+                t = c
+        return t
+
+    def _gyro_rate(self, bx: float, by: float, bz: float) -> float:
+        """The gyroscopic rate cap about body step axis ``b``, rad/s: the along-track rate at
+        which the gyroscopic torque ``s^2 (b x J b)`` takes ``ATT_GYRO_MARGIN`` of the torque
+        available in its direction (times the learned effectiveness). The axis-only part is
+        kept for the last axis (it is constant along a great-circle step)."""
+        ox, oy, oz = self._gyro_axis
+        ex, ey, ez = bx - ox, by - oy, bz - oz
+        if ex * ex + ey * ey + ez * ez > 1e-8:
+            self._gyro_t = self._gyro_t_about(bx, by, bz)
+            self._gyro_axis = (bx, by, bz)
+        return math.sqrt(self._gyro_margin * self._eff * self._gyro_t)
 
     def _adapt_reset(self) -> None:
         self._tax = self._tay = self._taz = 0.0
@@ -417,9 +499,16 @@ class SlerpAttitudeController:
             else:
                 w_sp = math.sqrt(2.0 * a * (phi_p - 0.5 * phi_lin))
                 slope = a / w_sp
+            # rate limit: the lesser of ATT_RATE_MAX and the gyroscopic cap (ATT_GYRO_MARGIN),
+            # evaluated only when the curve is above the cap's lower bound over all axes
+            r_max = self._rate_max
+            if w_sp > self._gyro_floor:
+                w_g = self._gyro_rate(bx, by, bz)
+                if w_g < r_max:
+                    r_max = w_g
             w_c = w_sp
-            if w_sp >= self._rate_max:
-                w_sp = self._rate_max
+            if w_sp >= r_max:
+                w_sp = r_max
                 slope = 0.0
         else:
             w_sp = slope = w_c = 0.0

@@ -272,6 +272,7 @@ class AttitudeParams:
     lag_comp: float = 1.2
     phi_pred: float = 0.5
     rate_entry: float = 1.0
+    gyro_margin: float = 0.25
     angle_gain: float = 70.0
     rate_gain: float = 250.0
     rate_int_gain: float = 2000.0
@@ -406,6 +407,12 @@ ATTITUDE_PARAMS: tuple[ParamSpec, ...] = (
         "ATT_RATE_ENTRY", "rate_entry", 0.0, 20.0, "",
         "Entry to the rate limit: the predicted rate counts on reversing the rotor torque "
         "(T*a*ln(1+k*x)/k instead of T*alpha, x = alpha/a); 0 = off (passive fade)",
+    ),
+    _spec(
+        "ATT_GYRO_MARGIN", "gyro_margin", 0.0, 1.0, "",
+        "Gyroscopic rate cap: the along-track rate is capped where the gyroscopic torque "
+        "s^2 (a x J a) about the step axis a takes this fraction of the torque available in "
+        "its direction (inf for a principal axis); 0 = off",
     ),
     _spec("ATT_ANG_K", "angle_gain", 0.1, 100.0, "1/s", "Angle gain near the target"),
     _spec("ATT_RATE_K", "rate_gain", 0.1, 500.0, "1/s", "Body-rate loop gain"),

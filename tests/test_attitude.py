@@ -105,6 +105,33 @@ def test_rate_setpoint_respects_the_rate_limit():
     assert math.hypot(*out.rate_setpoint) == pytest.approx(P.rate_max_dps * DEG)
 
 
+def test_gyroscopic_rate_cap():
+    """ATT_GYRO_MARGIN: about a non-principal axis the along-track setpoint stops where the
+    gyroscopic torque s^2 (a x J a) takes that fraction of the torque the rotors have in its
+    direction; about a principal axis there is no cap (identical output with it off)."""
+    fast = with_param(P, "ATT_RATE_MAX", 3000.0)
+    on, off = with_param(fast, "ATT_GYRO_MARGIN", 0.25), with_param(fast, "ATT_GYRO_MARGIN", 0.0)
+    mixer = Mixer(P)
+    hover = hover_thrust_fraction(P)
+    for principal in [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)]:
+        goal = qm.from_axis_angle(principal, 3.0)
+        a = SlerpAttitudeController(on).update(qm.IDENTITY, (0.0, 0.0, 0.0), goal, 0.002)
+        b = SlerpAttitudeController(off).update(qm.IDENTITY, (0.0, 0.0, 0.0), goal, 0.002)
+        assert a == b
+    goal = qm.from_axis_angle((0.6, -0.3, 0.74), 3.0)
+    out = SlerpAttitudeController(on).update(qm.IDENTITY, (0.0, 0.0, 0.0), goal, 0.002)
+    free = SlerpAttitudeController(off).update(qm.IDENTITY, (0.0, 0.0, 0.0), goal, 0.002)
+    s = math.hypot(*out.rate_setpoint)
+    assert s < math.hypot(*free.rate_setpoint)
+    v = out.axis_body
+    jv = (P.ixx * v[0], P.iyy * v[1], P.izz * v[2])
+    g = (v[1] * jv[2] - v[2] * jv[1], v[2] * jv[0] - v[0] * jv[2], v[0] * jv[1] - v[1] * jv[0])
+    # the gyroscopic torque at the capped rate, scaled to the whole budget: at the rotor limit
+    k = s * s / 0.25
+    assert not mixer.mix(hover, (0.999 * k * g[0], 0.999 * k * g[1], 0.999 * k * g[2])).saturated
+    assert mixer.mix(hover, (1.01 * k * g[0], 1.01 * k * g[1], 1.01 * k * g[2])).saturated
+
+
 def test_accel_capacity_matches_the_mixer_limit():
     mixer = Mixer(P)
     hover = hover_thrust_fraction(P)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from analysis.stepsim import CASES, StepJob, fly_batch, params_for_vehicle
@@ -91,3 +92,26 @@ def test_entry_to_the_rate_limit_is_faster_and_keeps_the_limit(flights):
         assert r.metrics.final_error_deg < 0.2
     assert on.settling_s < off.settling_s, (on.settling_s, off.settling_s)
     assert on.settling_s >= on.bound.rate_limited_band_s
+
+
+RACER = load_vehicle("racer")
+
+
+def test_gyroscopic_rate_cap_keeps_the_racer_on_the_great_circle():
+    """Racer, rate limit 2000 deg/s, 180-deg random-axis step (the axis of
+    tools/compare_controllers.py): without ATT_GYRO_MARGIN the rate reaches ~1400 deg/s, where
+    the gyroscopic torque about the non-principal axis takes most of the authority, and the
+    body leaves the great circle by ~20 deg; with the default cap it stays within 1 deg and
+    does not overshoot, and the step is faster."""
+    rng = np.random.default_rng(180 + 1000)
+    goal = qm.from_axis_angle(tuple(float(c) for c in rng.normal(size=3)), 180 * DEG)
+    jobs = [StepJob(RACER, params_for_vehicle(RACER, overrides=FREE | ov), qm.IDENTITY, goal)
+            for ov in ({}, {"ATT_GYRO_MARGIN": 0.0})]
+    on, off = fly_batch(jobs, 0.6)
+    assert on.metrics.max_great_circle_deviation_deg <= 1.0
+    assert on.metrics.overshoot_deg <= 0.02 * on.metrics.step_deg
+    assert on.metrics.final_error_deg < 0.2
+    assert off.metrics.max_great_circle_deviation_deg > 5.0
+    assert on.settling_s < off.settling_s
+    assert on.metrics.peak_rate_dps is not None and off.metrics.peak_rate_dps is not None
+    assert on.metrics.peak_rate_dps < off.metrics.peak_rate_dps

@@ -13,6 +13,11 @@ the worst target: ``score = max(value / limit)`` over
 A score <= 1 meets every target on the set. Ties are broken by the mean settling ratio.
 
     .venv/bin/python tools/sweep_gains.py --jobs 2 --out docs/sweep.csv
+
+``--gyro 0,0.1,0.2`` sweeps ``ATT_GYRO_MARGIN`` instead (the other gains at their defaults):
+for each value the Iris score as above, plus the racer's random-axis 135/180-deg steps (the
+axes of tools/compare_controllers.py) and its combined 180-deg step with the rate limit at
+2000 deg/s: settling ratio, overshoot %, great-circle deviation, peak rate.
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ import math
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -172,13 +179,63 @@ def evaluate(overrides: dict[str, float], duration: float = 1.6) -> dict[str, fl
             "gc": worst_gc, "robust": worst_rob, "mean_ratio": mean_ratio}
 
 
+def _compare_goal(category: str, angle_deg: int) -> qm.Quat:
+    """The random-axis / combined goals of tools/compare_controllers.py (same seeds)."""
+    a = angle_deg * DEG
+    if category == "random":
+        rng = np.random.default_rng(angle_deg + 1000)
+        return qm.from_axis_angle(tuple(float(c) for c in rng.normal(size=3)), a)
+    rng = np.random.default_rng(angle_deg + 2000)
+    az = float(rng.uniform(0, 2 * math.pi))
+    return qm.from_axis_angle((math.cos(az), math.sin(az), 1.0), a)
+
+
+GYRO_RACER_STEPS = (("random", 135), ("random", 180), ("combined", 180))
+
+
+def evaluate_gyro(margin: float) -> dict[str, float]:
+    """``ATT_GYRO_MARGIN = margin``: the Iris sweep score and the racer's large off-axis
+    steps (rate limit 2000 deg/s)."""
+    row = evaluate({"ATT_GYRO_MARGIN": margin})
+    v = load_vehicle("racer")
+    p = params_for_vehicle(v, overrides={"ATT_RATE_MAX": FREE_RATE_DPS,
+                                         "ATT_GYRO_MARGIN": margin})
+    res = fly_batch([StepJob(v, p, qm.IDENTITY, _compare_goal(c, a))
+                     for c, a in GYRO_RACER_STEPS], 1.0)
+    for (c, a), r in zip(GYRO_RACER_STEPS, res, strict=True):
+        k = f"racer_{c}{a}"
+        row[f"{k}_ratio"] = r.ratio
+        row[f"{k}_os_pct"] = 100.0 * r.overshoot_frac
+        row[f"{k}_gc_deg"] = r.metrics.max_great_circle_deviation_deg
+        row[f"{k}_peak_dps"] = r.metrics.peak_rate_dps or 0.0
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--out", type=Path, default=None, help="CSV of every gain set")
     ap.add_argument("--top", type=int, default=15, help="rows to print")
     ap.add_argument("--grid", choices=sorted(GRIDS), default="integral2", help="which grid")
+    ap.add_argument("--gyro", default=None,
+                    help="comma-separated ATT_GYRO_MARGIN values to sweep instead of --grid")
     args = ap.parse_args(argv)
+    if args.gyro is not None:
+        margins = [float(x) for x in args.gyro.split(",")]
+        with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+            rows = list(ex.map(evaluate_gyro, margins))
+        cols = ["ATT_GYRO_MARGIN", "score", *(k for k in rows[0] if k.startswith("racer_"))]
+        if args.out:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            with open(args.out, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(rows)
+        print("| " + " | ".join(cols) + " |")
+        print("|" + "---:|" * len(cols))
+        for r in rows:
+            print("| " + " | ".join(f"{r[c]:.3g}" for c in cols) + " |")
+        return 0
     grid = GRIDS[args.grid]
     keys = list(grid)
     combos = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
