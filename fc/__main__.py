@@ -15,6 +15,7 @@ from pathlib import Path
 
 from fc.params import ParamError
 from fc.scenario import ScenarioError, load_scenario
+from protocol.canbus import bus_has_relay_process
 from protocol.mavlink import Endpoint, LinkError, parse_endpoint
 
 EXIT_OK = 0
@@ -179,8 +180,8 @@ def main(argv: list[str] | None = None) -> int:
         signing_key=signing_key,
         scenario=scenario,
         exit_after_scenario=not args.stay,
-        # as the simulator: no spinning when a CAN bus (and its hub) shares the CPUs
-        spin_wait_s=0.0 if args.can != "none" else args.lockstep_spin_us / 1e6,
+        # as the simulator: no spinning when a CAN hub (a third process) shares the CPUs
+        spin_wait_s=0.0 if bus_has_relay_process(args.can) else args.lockstep_spin_us / 1e6,
     )
     fc = FlightController(opts)
     for item in args.param:

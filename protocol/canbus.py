@@ -2,9 +2,12 @@
 DroneCAN port that ties a bus to the pure codecs of :mod:`protocol.dronecan`.
 
 - ``--can INTERFACE:CHANNEL`` specs: :func:`parse_can_spec`, :func:`open_bus`,
-  :func:`default_can_spec` (``socketcan:vcan0`` where vcan0 exists, else None: start a hub).
-- :func:`start_hub`: python-can-remote's server on the ``virtual`` interface, bound to
-  127.0.0.1, as a subprocess; processes join it with the spec ``remote:ws://127.0.0.1:PORT/``.
+  :func:`default_can_spec` (``socketcan:vcan0`` where vcan0 exists, else the hub-less UDP
+  loopback bus ``udploop:127.0.0.1:BASE`` of :mod:`protocol.canloop` on a free base from
+  :func:`free_udploop_base`).
+- :func:`start_hub` (an option, no longer the default): python-can-remote's server on the
+  ``virtual`` interface, bound to 127.0.0.1, as a subprocess; processes join it with the spec
+  ``remote:ws://127.0.0.1:PORT/``.
   Each client gets its own virtual bus on the hub's channel 0, so every frame one client sends
   reaches every other client. A sender does NOT get its own frames back unless it opens the
   bus with ``receive_own_messages=True`` (the option is forwarded to the hub).
@@ -21,6 +24,7 @@ import contextlib
 import ipaddress
 import logging
 import os
+import random
 import re
 import socket
 import subprocess
@@ -42,11 +46,15 @@ __all__ = [
     "CanBusError",
     "CanHub",
     "CanLogWriter",
+    "bus_has_relay_process",
     "DroneCanPort",
     "PortCounters",
+    "UDPLOOP_SLOTS",
     "default_can_spec",
+    "free_udploop_base",
     "open_bus",
     "parse_can_spec",
+    "parse_udploop_channel",
     "read_can_log",
     "start_hub",
     "vcan0_available",
@@ -82,19 +90,27 @@ def parse_can_spec(spec: str, *, allow_multicast: bool = False) -> tuple[str, st
     channel = channel.strip()
     if not sep or not interface or not channel:
         raise ValueError(f"bad CAN spec {spec!r}: expected INTERFACE:CHANNEL (for example "
-                         "socketcan:vcan0, remote:ws://127.0.0.1:54701/, virtual:sim) or none")
+                         "socketcan:vcan0, udploop:127.0.0.1:47000, "
+                         "remote:ws://127.0.0.1:54701/, virtual:sim) or none")
     if not _INTERFACE_RE.match(interface):
         raise ValueError(f"bad CAN spec {spec!r}: {interface!r} is not an interface name")
     import can
 
-    if interface not in can.VALID_INTERFACES:
+    if interface not in can.VALID_INTERFACES and interface != UDPLOOP_INTERFACE:
+        # (udploop is ours: open_bus opens it even where the entry point is not installed)
         raise ValueError(f"bad CAN spec {spec!r}: python-can has no interface {interface!r} "
                          f"(known: {', '.join(sorted(can.VALID_INTERFACES))})")
     if interface == "udp_multicast" and not allow_multicast:
         raise ValueError(f"CAN spec {spec!r} refused: udp_multicast sends to a multicast group "
-                         "on the default route and leaves this machine; use a hub "
-                         "(remote:ws://127.0.0.1:PORT/) or socketcan:vcan0, or pass the allow "
-                         "flag inside a private network namespace")
+                         "on the default route and leaves this machine; use "
+                         "udploop:127.0.0.1:BASE, a hub (remote:ws://127.0.0.1:PORT/) or "
+                         "socketcan:vcan0, or pass the allow flag inside a private network "
+                         "namespace")
+    if interface == UDPLOOP_INTERFACE:
+        try:
+            parse_udploop_channel(channel)
+        except ValueError as exc:
+            raise ValueError(f"bad CAN spec {spec!r}: {exc}") from exc
     return interface, channel
 
 
@@ -102,10 +118,11 @@ def open_bus(spec: str | tuple[str, str], *, receive_own_messages: bool = False,
              allow_multicast: bool = False) -> can.BusABC:
     """Open the python-can bus of a spec (see :func:`parse_can_spec`).
 
-    ``receive_own_messages`` makes the bus hand back the frames it sent (virtual, socketcan and
-    the hub honour it). Raises ValueError on a bad spec or ``none``, and CanBusError with the
-    reason when the interface cannot open (socketcan without AF_CAN, vcan0 missing, no hub
-    listening...). The caller owns the bus: call ``bus.shutdown()``.
+    ``receive_own_messages`` makes the bus hand back the frames it sent (virtual, socketcan,
+    udploop and the hub honour it). Raises ValueError on a bad spec or ``none``, and
+    CanBusError with the reason when the interface cannot open (socketcan without AF_CAN, vcan0
+    missing, no hub listening, every udploop slot taken...). The caller owns the bus: call
+    ``bus.shutdown()``.
     """
     parsed = parse_can_spec(spec, allow_multicast=allow_multicast) if isinstance(spec, str) \
         else spec
@@ -119,10 +136,17 @@ def open_bus(spec: str | tuple[str, str], *, receive_own_messages: bool = False,
     text = f"{interface}:{channel}"
     if interface == "socketcan" and not _af_can_available():
         raise CanBusError(f"cannot open CAN bus {text}: this kernel has no SocketCAN (AF_CAN "
-                          "sockets cannot be created); use a hub instead (see tools/vcan_setup.md)")
+                          "sockets cannot be created); use udploop:127.0.0.1:BASE or a hub instead "
+                          "(see tools/vcan_setup.md)")
     try:
-        bus: can.BusABC = can.Bus(channel=channel, interface=interface,
-                                  receive_own_messages=receive_own_messages)
+        if interface == UDPLOOP_INTERFACE:  # directly: works without the entry point too
+            from protocol.canloop import UdpLoopbackBus
+
+            bus: can.BusABC = UdpLoopbackBus(channel,
+                                             receive_own_messages=receive_own_messages)
+        else:
+            bus = can.Bus(channel=channel, interface=interface,
+                          receive_own_messages=receive_own_messages)
     except Exception as exc:  # python-can raises CanError, OSError, ValueError, ImportError...
         reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
         raise CanBusError(f"cannot open CAN bus {text}: {reason}") from exc
@@ -145,10 +169,122 @@ def vcan0_available(name: str = "vcan0") -> bool:
     return Path("/sys/class/net", name).exists() and _af_can_available()
 
 
-def default_can_spec() -> str | None:
-    """``"socketcan:vcan0"`` where vcan0 is usable, else None: the launcher should start a hub
-    (:func:`start_hub`) and pass its ``.spec`` to both processes."""
-    return "socketcan:vcan0" if vcan0_available() else None
+def default_can_spec() -> str:
+    """``"socketcan:vcan0"`` where vcan0 is usable, else ``"udploop:127.0.0.1:BASE"``: the
+    hub-less UDP loopback bus (:mod:`protocol.canloop`) on a base whose ports are all free now
+    (:func:`free_udploop_base`). Pass the same spec to every process of the bus. Raises
+    CanBusError when no free base is found."""
+    if vcan0_available():
+        return "socketcan:vcan0"
+    return f"{UDPLOOP_INTERFACE}:127.0.0.1:{free_udploop_base()}"
+
+
+_RELAYED_INTERFACES = frozenset({"remote", "socketcand"})
+
+
+def bus_has_relay_process(spec: str) -> bool:
+    """True when the bus of ``spec`` runs through a relay process of its own (the hub,
+    ``remote:``; ``socketcand:``), which needs CPU time on every frame: the lockstep
+    processes then must not spin-wait. False for ``none``, the UDP loopback bus, socketcan,
+    virtual. Never raises (a bad spec is reported where it is opened)."""
+    interface = spec.strip().partition(":")[0].strip().lower()
+    return interface in _RELAYED_INTERFACES
+
+
+# --------------------------------------------------------------------------------------------
+# UDP loopback bus (protocol.canloop): channel syntax and a free base
+
+UDPLOOP_INTERFACE = "udploop"
+"""The python-can interface name of :class:`protocol.canloop.UdpLoopbackBus` (entry point)."""
+UDPLOOP_SLOTS = 8
+"""Default number of slots (UDP ports, i.e. bus members) of a UDP loopback bus."""
+UDPLOOP_HOSTS = ("127.0.0.1", "localhost")
+_UDPLOOP_MIN_BASE = 20000  # keeps clear of the MAVLink ports (4560, 14540, 14550, 18570...)
+
+
+def parse_udploop_channel(channel: str) -> tuple[str, int]:
+    """``"127.0.0.1:BASE"`` or ``"localhost:BASE"`` -> ``("127.0.0.1", BASE)``.
+
+    Only 127.0.0.1 is accepted (the project's traffic stays on it); raises ValueError with the
+    reason for any other host (``0.0.0.0``, a LAN address, ``::1``, ``127.0.0.2``...) or a base
+    that is not a port number 1..65535.
+    """
+    host, sep, port_text = channel.strip().rpartition(":")
+    host = host.strip().strip("[]").lower()
+    if not sep or not host:
+        raise ValueError(f"udploop channel {channel!r}: expected 127.0.0.1:BASE")
+    if host not in UDPLOOP_HOSTS:
+        kind = "a loopback address, but" if _is_loopback(host) else "not loopback:"
+        raise ValueError(f"udploop channel {channel!r} refused: host {host!r} is {kind} the "
+                         "UDP loopback CAN bus only runs on 127.0.0.1 (or localhost)")
+    try:
+        base = int(port_text)
+    except ValueError:
+        raise ValueError(f"udploop channel {channel!r}: base {port_text!r} is not a port "
+                         "number") from None
+    if not 1 <= base <= 65535:
+        raise ValueError(f"udploop channel {channel!r}: base {base} outside 1..65535")
+    return "127.0.0.1", base
+
+
+def _ephemeral_ports() -> tuple[int, int]:
+    """The kernel's range for port-0 binds (Linux ``ip_local_port_range``; 32768..60999 if
+    unreadable)."""
+    try:
+        lo, hi = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[:2]
+        return int(lo), int(hi)
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def _udp_ports_free(host: str, ports: range) -> bool:
+    socks: list[socket.socket] = []
+    try:
+        for port in ports:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(s)
+            s.bind((host, port))  # no SO_REUSEADDR: with it UDP would share the port
+    except OSError:
+        return False
+    finally:
+        for s in socks:
+            s.close()
+    return True
+
+
+def free_udploop_base(slots: int = UDPLOOP_SLOTS, *, rng: random.Random | None = None,
+                      attempts: int = 200) -> int:
+    """A base port for ``udploop:127.0.0.1:BASE`` whose ``slots`` UDP ports on 127.0.0.1 are
+    all free right now.
+
+    Bases are drawn (``rng``, default a fresh unseeded one) from outside the kernel's
+    ephemeral range, so that no socket bound to port 0 later (a MAVLink link, a test's free
+    port) lands inside the bus's range and receives its frames; and from 20000 up, clear of
+    the fixed MAVLink ports. Free *now* only: another program may take a port before the bus
+    members bind (a member then takes the next free slot, see :class:`UdpLoopbackBus`).
+    Raises ValueError for ``slots`` outside 2..256, CanBusError when no free base turns up
+    in ``attempts`` draws.
+    """
+    if not 2 <= slots <= 256:
+        raise ValueError(f"udploop slots {slots} outside 2..256")
+    rng = rng or random.Random()
+    lo, hi = _ephemeral_ports()
+    windows = [(a, b - slots + 1) for a, b in ((_UDPLOOP_MIN_BASE, lo - 1), (hi + 1, 65535))
+               if b - slots + 1 >= a]
+    if not windows:  # an unusual ephemeral range covering everything: take any base
+        windows = [(1024, 65535 - slots + 1)]
+    sizes = [b - a + 1 for a, b in windows]
+    for _ in range(attempts):
+        pick = rng.randrange(sum(sizes))
+        for (a, _b), size in zip(windows, sizes, strict=True):
+            if pick < size:
+                base = a + pick
+                break
+            pick -= size
+        if _udp_ports_free("127.0.0.1", range(base, base + slots)):
+            return base
+    raise CanBusError(f"no free udploop base: {attempts} draws of {slots} consecutive UDP "
+                      "ports on 127.0.0.1 all had a port in use")
 
 
 # --------------------------------------------------------------------------------------------

@@ -193,6 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         logging.getLogger("sitl").warning("%s; running unpinned", why)
     log = logging.getLogger("sitl")
 
+    from protocol.canbus import bus_has_relay_process
     from protocol.mavlink import LinkError, parse_endpoint
     from sitl.process import ConfigError, SimConfig, SimulatorCore, SimulatorProcess
     from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
@@ -245,10 +246,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             endpoint,
             speed=args.speed,
             lockstep_resend_s=args.lockstep_resend_ms / 1000.0,
-            # spinning only pays in a two-party hand-over: with CAN a third process (the bus
-            # hub) needs the CPU that a spinning wait would take from it
+            # spinning only pays in a two-party hand-over: a CAN hub is a third process that
+            # needs the CPU a spinning wait would take from it (the UDP loopback bus is not)
             lockstep_spin_s=(
-                0.0 if args.can.strip().lower() != "none" else args.lockstep_spin_us / 1e6
+                0.0 if bus_has_relay_process(args.can) else args.lockstep_spin_us / 1e6
             ),
             duration_s=args.duration,
             tlog=tlog,

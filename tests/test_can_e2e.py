@@ -1,8 +1,10 @@
 """End to end with real processes: the launch script flies the default demo (lockstep, test
 stand) with the simulator's motors on DroneCAN, and fails over between CAN and MAVLink.
 
-Each run is the launcher as a user runs it (``tools/sitl_launch.py``, CAN on its default: a
-loopback hub here, since this kernel has no SocketCAN). What is checked: every step settles
+Each run is the launcher as a user runs it (``tools/sitl_launch.py``, CAN on its default: the
+hub-less UDP loopback bus ``udploop`` here, since this kernel has no SocketCAN; one run goes
+through the python-can-remote hub, ``--can hub``, which stays an option). What is checked:
+every step settles
 (exit 0), the simulator's log shows which source flew and each switch, and the flight
 controller's CAN log (.asc next to the tlog) decodes into exactly the motor commands of its
 HIL_ACTUATOR_CONTROLS, one RawCommand per control step.
@@ -95,12 +97,13 @@ def assert_can_log_matches_tlog(tlog: Path) -> int:
     return len(sent)
 
 
-def test_demo_flies_on_can_actuators(tmp_path: Path) -> None:
-    run = launch(tmp_path, "--actuators", "can")
+@pytest.mark.parametrize("bus", ["auto", "hub"])
+def test_demo_flies_on_can_actuators(tmp_path: Path, bus: str) -> None:
+    run = launch(tmp_path, "--can", bus, "--actuators", "can")
     assert run.code == 0, run.stdout + run.stderr[-3000:]
     assert "every step settled" in run.stdout
     # CAN from the start, and never lost: one switch, before the first step (t = 0.5 s; the
-    # first ESC command comes round the hub within 10 ms when quiet, later under load)
+    # first ESC command arrives within 10 ms when quiet, later under load, most with the hub)
     assert [s[:2] for s in run.switches] == [("none", "can")] and run.switches[0][2] < 0.5
     summary = run.sim_summary()
     assert "actuators can: source can, switches 1" in summary
@@ -124,13 +127,13 @@ def test_auto_fails_over_and_keeps_flying_on_can_with_mavlink_cut(tmp_path: Path
     times = [t for _, _, t in run.switches]
     assert switches[-2:] == [("can", "mavlink"), ("mavlink", "can")]
     assert switches[0][0] == "none"  # then on CAN within the first periods
-    # on CAN before the first step (t = 0.5 s); how many periods the first ESC command takes to
-    # come round the hub (a third process) depends on the machine's load: < 10 ms when quiet,
-    # about 0.2 s with both cores busy
+    # on CAN before the first step (t = 0.5 s); how many periods the first ESC command takes
+    # depends on the machine's load: < 10 ms when quiet, about 0.2 s with both cores busy (as
+    # measured on the hub, a third process; the default UDP loopback bus has no relay)
     assert min(t for (_, b), t in zip(switches, times, strict=True) if b == "can") < 0.5
     assert 6.0 < times[-2] <= 6.1 + 0.005  # stale after the 100 ms ESC timeout
     # picked up again once CAN commands count again: within a few periods on a quiet machine,
-    # 0.14 s of simulation time with both cores busy (the hub's relay lags)
+    # 0.14 s of simulation time with both cores busy (measured on the hub, whose relay lags)
     assert 7.0 <= times[-1] < 7.5
     assert all(t < 9.0 for t in times)  # the MAVLink cut changed nothing: already on CAN
     summary = run.sim_summary()

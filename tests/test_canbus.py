@@ -1,5 +1,6 @@
 """CAN bus layer: specs, opening buses, the loopback hub, log files, and one send/receive
-contract run over every backend we use (python-can virtual, the hub, socketcan where vcan0 is)."""
+contract run over every backend we use (python-can virtual, the hub, the UDP loopback bus
+``udploop`` (more in tests/test_canloop.py), socketcan where vcan0 is)."""
 
 from __future__ import annotations
 
@@ -53,6 +54,7 @@ def _ext(can_id: int, data: bytes) -> can.Message:
         ("socketcan:vcan0", ("socketcan", "vcan0")),
         ("remote:ws://127.0.0.1:54701/", ("remote", "ws://127.0.0.1:54701/")),
         ("virtual:foo", ("virtual", "foo")),
+        ("udploop:127.0.0.1:47000", ("udploop", "127.0.0.1:47000")),
         ("  Virtual:foo ", ("virtual", "foo")),
         ("none", None),
         ("NONE", None),
@@ -90,7 +92,13 @@ def test_open_bus_none_is_a_value_error() -> None:
 def test_vcan0_detection_matches_the_system() -> None:
     has_link = os.path.exists("/sys/class/net/vcan0")
     assert canbus.vcan0_available() == (has_link and canbus._af_can_available())
-    assert canbus.default_can_spec() == ("socketcan:vcan0" if HAVE_VCAN0 else None)
+    spec = canbus.default_can_spec()
+    if HAVE_VCAN0:
+        assert spec == "socketcan:vcan0"
+    else:  # the hub-less UDP loopback bus on a base that is free now
+        assert spec.startswith("udploop:127.0.0.1:")
+        base = int(spec.rsplit(":", 1)[1])
+        assert canbus._udp_ports_free("127.0.0.1", range(base, base + canbus.UDPLOOP_SLOTS))
 
 
 @pytest.mark.skipif(canbus._af_can_available(), reason="this kernel has AF_CAN")
@@ -183,7 +191,7 @@ def test_hub_stop_is_idempotent() -> None:
 # One contract, every backend
 
 
-BACKENDS = ["virtual", "hub", pytest.param("socketcan", marks=pytest.mark.skipif(
+BACKENDS = ["virtual", "hub", "udploop", pytest.param("socketcan", marks=pytest.mark.skipif(
     not HAVE_VCAN0, reason=NO_VCAN0))]
 
 
@@ -192,6 +200,8 @@ def _spec(backend: str, hub_spec: str) -> str:
         return f"virtual:contract-{uuid.uuid4().hex[:8]}"
     if backend == "hub":
         return hub_spec
+    if backend == "udploop":
+        return f"udploop:127.0.0.1:{canbus.free_udploop_base()}"
     return "socketcan:vcan0"
 
 
@@ -307,3 +317,12 @@ def test_log_round_trip(tmp_path: Path, suffix: str) -> None:
 def test_log_suffix_is_checked(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="suffix"):
         canbus.CanLogWriter(tmp_path / "can.txt")
+
+
+@pytest.mark.parametrize(("spec", "relayed"), [
+    ("remote:ws://127.0.0.1:54701/", True), (" Remote:ws://x/", True), ("socketcand:x", True),
+    ("udploop:127.0.0.1:47000", False), ("socketcan:vcan0", False), ("virtual:x", False),
+    ("none", False), ("", False)])
+def test_bus_has_relay_process(spec: str, relayed: bool) -> None:
+    """Decides whether the lockstep processes may spin-wait (not when a hub needs the CPU)."""
+    assert canbus.bus_has_relay_process(spec) is relayed

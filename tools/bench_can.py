@@ -1,10 +1,13 @@
-"""Benchmark the CAN path: frames per second through the loopback hub, and round-trip latency
-through the hub versus a UDP loopback round trip of a MAVLink HIL_ACTUATOR_CONTROLS packet.
+"""Benchmark the CAN path: frames per second through the loopback hub and the hub-less UDP
+loopback bus (``udploop``, the default without vcan0), and round-trip latency through each
+versus a UDP loopback round trip of a MAVLink HIL_ACTUATOR_CONTROLS packet.
 
     .venv/bin/python tools/bench_can.py [--quick] [--frames N] [--round-trips N]
 
-Throughput: one sender process and one receiver (this process) joined to a fresh hub; the
-baseline is python-can's ``virtual`` bus in-process (a sender thread, the same receiver loop).
+Throughput: one sender process and one receiver (this process) on a fresh bus (hub, or
+udploop with its default 8 slots); the baseline is python-can's ``virtual`` bus in-process (a
+sender thread, the same receiver loop). The sender sends as fast as it can: udploop has no flow
+control, so a receiver that falls behind loses frames (the "received" count says how many).
 The frames are DroneCAN RawCommand transfers (8 bytes each) encoded by ``protocol.dronecan``.
 
 Latency: an echo process answers every RawCommand with the same command (CAN: decoded by the
@@ -88,9 +91,9 @@ def throughput_virtual(n: int) -> tuple[int, float]:
     return count, count / (last - t0)
 
 
-def throughput_hub(hub: canbus.CanHub, n: int) -> tuple[int, float]:
-    rx = canbus.open_bus(hub.spec)
-    child = subprocess.Popen([sys.executable, __file__, "--child-send", hub.spec, str(n)],
+def throughput_spec(spec: str, n: int) -> tuple[int, float]:
+    rx = canbus.open_bus(spec)
+    child = subprocess.Popen([sys.executable, __file__, "--child-send", spec, str(n)],
                              cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         assert child.stdout is not None
@@ -114,7 +117,7 @@ def _child_send(spec: str, n: int) -> None:
     time.sleep(0.2)  # let the receiver get to its loop
     print("go", flush=True)
     _send_frames(bus, n)
-    time.sleep(0.5)  # the hub drains to the receiver before we hang up
+    time.sleep(0.5)  # the hub drains to the receiver before we hang up (no-op for udploop)
     bus.shutdown()
 
 
@@ -263,24 +266,30 @@ def main(argv: list[str] | None = None) -> int:
           f"python-can {can.__version__}")
     n_virtual, fps_virtual = throughput_virtual(frames)
     with canbus.start_hub() as hub:
-        n_hub, fps_hub = throughput_hub(hub, frames)
+        n_hub, fps_hub = throughput_spec(hub.spec, frames)
         rtt_hub = rtt_can(hub.spec, rounds)
+    n_loop, fps_loop = throughput_spec(f"udploop:127.0.0.1:{canbus.free_udploop_base()}", frames)
+    rtt_loop = rtt_can(f"udploop:127.0.0.1:{canbus.free_udploop_base()}", rounds)
     rtt_mav = rtt_udp_mavlink(rounds)
 
     print("\n## Throughput (RawCommand frames, one sender, one receiver)")
     print(f"virtual bus, in-process : {fps_virtual:10.0f} frames/s ({n_virtual}/{frames} received)")
     print(f"hub, across processes   : {fps_hub:10.0f} frames/s ({n_hub}/{frames} received)")
+    print(f"udploop, across procs   : {fps_loop:10.0f} frames/s ({n_loop}/{frames} received)")
     print(f"hub / virtual           : {fps_hub / fps_virtual:10.3f}")
-    print(f"RawCommand at 1 kHz needs 1000 frames/s: hub headroom x{fps_hub / 1000:.0f}")
+    print(f"udploop / virtual       : {fps_loop / fps_virtual:10.3f}")
+    print(f"RawCommand at 1 kHz needs 1000 frames/s: headroom hub x{fps_hub / 1000:.0f}, "
+          f"udploop x{fps_loop / 1000:.0f}")
 
-    med_hub, med_mav = statistics.median(rtt_hub), statistics.median(rtt_mav)
+    med_mav = statistics.median(rtt_mav)
     print("\n## Round trip (echo process, encode + decode both ways)")
-    print(f"CAN via hub       : median {med_hub * 1e6:8.0f} us  p90 "
-          f"{_percentile(rtt_hub, 0.9) * 1e6:8.0f} us  ({len(rtt_hub)} round trips)")
     print(f"MAVLink over UDP  : median {med_mav * 1e6:8.0f} us  p90 "
           f"{_percentile(rtt_mav, 0.9) * 1e6:8.0f} us  ({len(rtt_mav)} round trips)")
-    print(f"CAN / MAVLink     : {med_hub / med_mav:8.2f} x")
-    print(f"added one-way latency of the CAN path: {(med_hub - med_mav) / 2 * 1e6:.0f} us")
+    for name, rtt in (("CAN via hub", rtt_hub), ("CAN via udploop", rtt_loop)):
+        med = statistics.median(rtt)
+        print(f"{name:17} : median {med * 1e6:8.0f} us  p90 "
+              f"{_percentile(rtt, 0.9) * 1e6:8.0f} us  ({len(rtt)} round trips); "
+              f"x{med / med_mav:.2f} MAVLink, added one-way {(med - med_mav) / 2 * 1e6:.0f} us")
     return 0
 
 

@@ -169,9 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--can",
         default="auto",
-        help="CAN bus for DroneCAN ESC commands: 'auto' (socketcan:vcan0 if present, else a "
-        "loopback hub that is stopped on exit), INTERFACE:CHANNEL, or 'none' (default "
-        "%(default)s); the CAN log goes next to the tlog (.asc)",
+        help="CAN bus for DroneCAN ESC commands: 'auto' (socketcan:vcan0 if present, else the "
+        "hub-less UDP loopback bus udploop:127.0.0.1:BASE on a free base), 'hub' (a "
+        "python-can-remote hub on 127.0.0.1, stopped on exit), INTERFACE:CHANNEL, or 'none' "
+        "(default %(default)s); the CAN log goes next to the tlog (.asc)",
     )
     p.add_argument(
         "--actuators",
@@ -260,10 +261,10 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             if args.can == "auto":
-                can_spec = default_can_spec() or ""
-                if not can_spec:
-                    hub = start_hub()
-                    can_spec = hub.spec
+                can_spec = default_can_spec()
+            elif args.can == "hub":
+                hub = start_hub()
+                can_spec = hub.spec
             else:
                 parse_can_spec(args.can)
                 can_spec = args.can

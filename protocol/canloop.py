@@ -1,0 +1,309 @@
+"""A hub-less CAN bus for processes on one machine: python-can over UDP unicast on 127.0.0.1.
+
+``UdpLoopbackBus`` is registered as the python-can interface ``udploop`` (entry point in
+pyproject.toml), so ``can.Bus(interface="udploop", channel="127.0.0.1:47000")`` and the
+project's spec ``--can udploop:127.0.0.1:47000`` open it.
+
+The bus is a range of ``slots`` UDP ports ``[BASE, BASE + slots)`` on 127.0.0.1 (default 8
+slots). Opening a bus binds the first free port of the range (that is the member's slot);
+every frame sent goes by ``sendto`` to every other port of the range, members or not (the
+socket is unconnected, so a datagram to a port nobody has bound is simply dropped by the
+kernel). So every member receives every other member's frames, in the order each sender sent
+them, with no relay process in between; a sender gets its own frames back only with
+``receive_own_messages=True`` (it then also sends to its own port, so the frame arrives
+through the socket like any other and :meth:`UdpLoopbackBus.fileno` stays truthful).
+
+Unlike a real CAN bus there is no arbitration and no flow control: a receiver that does not
+read fast enough loses datagrams when its socket buffer fills (the kernel drops them). At
+DroneCAN ESC rates (about 1,000 frames/s) that is far away (docs/BENCHMARKS.md).
+
+Wire format (one datagram per frame, :data:`FRAME_SIZE` = 17 bytes, network byte order)::
+
+    offset size  field
+    0      2     magic b"CL"
+    2      1     version (1)
+    3      1     flags: bit 0 extended ID, bit 1 remote frame, bit 2 error frame (others 0)
+    4      4     arbitration ID (< 2**29 extended, < 2**11 standard)
+    8      1     DLC 0..8
+    9      8     data, zero-padded after DLC bytes (all zero for a remote frame)
+
+Classic CAN only: sending a CAN FD message raises ValueError. A received datagram that is not
+exactly a valid frame, or that comes from a port outside the range, is counted
+(:attr:`UdpLoopbackBus.counters`) and dropped; reception never raises for bad input.
+Reception timestamps are ``time.time()`` when the frame is read.
+"""
+
+from __future__ import annotations
+
+import errno
+import select
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from protocol.canbus import UDPLOOP_SLOTS, parse_udploop_channel
+
+__all__ = [
+    "FRAME_SIZE",
+    "Frame",
+    "UdpLoopCounters",
+    "UdpLoopbackBus",
+    "decode_frame",
+    "encode_frame",
+]
+
+MAGIC = b"CL"
+VERSION = 1
+FLAG_EXTENDED = 0x01
+FLAG_REMOTE = 0x02
+FLAG_ERROR = 0x04
+_FLAGS_KNOWN = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
+_STRUCT = struct.Struct("!2sBBIB8s")
+FRAME_SIZE = _STRUCT.size
+_ZEROS = bytes(8)
+_RECV_SIZE = FRAME_SIZE + 1  # anything longer than a frame arrives truncated: still too long
+
+
+# --------------------------------------------------------------------------------------------
+# Pure core: frames <-> datagrams
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One classic CAN frame as the wire carries it. ``data`` is empty for a remote frame
+    (whose requested length is ``dlc``); for a data frame ``dlc == len(data)``."""
+
+    arbitration_id: int
+    data: bytes
+    dlc: int
+    is_extended_id: bool
+    is_remote_frame: bool = False
+    is_error_frame: bool = False
+
+
+def encode_frame(frame: Frame) -> bytes:
+    """The :data:`FRAME_SIZE`-byte datagram of ``frame``. Raises ValueError for an ID out of
+    range for its kind, more than 8 data bytes, a DLC that does not match, or a remote frame
+    with data."""
+    ident = frame.arbitration_id
+    limit = 1 << 29 if frame.is_extended_id else 1 << 11
+    if not 0 <= ident < limit:
+        kind = "extended (29-bit)" if frame.is_extended_id else "standard (11-bit)"
+        raise ValueError(f"CAN ID 0x{ident:X} out of range for a {kind} ID")
+    data = frame.data
+    if frame.is_remote_frame:
+        if data:
+            raise ValueError("a remote frame carries no data")
+        if not 0 <= frame.dlc <= 8:
+            raise ValueError(f"DLC {frame.dlc} outside 0..8 (classic CAN)")
+    elif len(data) > 8 or frame.dlc != len(data):
+        raise ValueError(f"classic CAN data frame with {len(data)} data bytes and DLC "
+                         f"{frame.dlc}: needs at most 8 bytes and DLC = their number")
+    flags = ((FLAG_EXTENDED if frame.is_extended_id else 0)
+             | (FLAG_REMOTE if frame.is_remote_frame else 0)
+             | (FLAG_ERROR if frame.is_error_frame else 0))
+    return _STRUCT.pack(MAGIC, VERSION, flags, ident, frame.dlc, data)  # "8s" zero-pads
+
+
+def decode_frame(datagram: bytes) -> Frame | None:
+    """The frame of a datagram, or None when it is not exactly a valid one (wrong size, magic,
+    version, unknown flags, ID out of range, DLC > 8, non-zero padding). Never raises."""
+    if len(datagram) != FRAME_SIZE:
+        return None
+    magic, version, flags, ident, dlc, payload = _STRUCT.unpack(datagram)
+    if magic != MAGIC or version != VERSION or flags & ~_FLAGS_KNOWN or dlc > 8:
+        return None
+    extended = bool(flags & FLAG_EXTENDED)
+    if ident >= (1 << 29 if extended else 1 << 11):
+        return None
+    remote = bool(flags & FLAG_REMOTE)
+    used = 0 if remote else dlc
+    if payload[used:] != _ZEROS[used:]:
+        return None
+    return Frame(ident, payload[:used], dlc, extended, remote, bool(flags & FLAG_ERROR))
+
+
+# --------------------------------------------------------------------------------------------
+# The python-can bus
+
+
+@dataclass(frozen=True, slots=True)
+class UdpLoopCounters:
+    """Counts of one :class:`UdpLoopbackBus`: frames sent (``tx_frames``) and sends that
+    failed for at least one port (``tx_errors``); frames received (own echoes included),
+    datagrams dropped because they were not a valid frame (``rx_invalid``) or came from a
+    port outside the bus's range (``rx_foreign``)."""
+
+    tx_frames: int
+    tx_errors: int
+    rx_frames: int
+    rx_invalid: int
+    rx_foreign: int
+
+
+class UdpLoopbackBus(can.BusABC):
+    """A member of a UDP loopback CAN bus (see the module docstring).
+
+    Args:
+        channel: ``"127.0.0.1:BASE"`` or ``"localhost:BASE"``; any other host is refused
+            (ValueError).
+        can_filters: python-can filters (applied in software by :meth:`recv`).
+        slots: ports in the range, 2..256 (default 8): how many members the bus can have.
+            Every member must use the same ``slots``.
+        receive_own_messages: also deliver the frames this bus sends (``is_rx`` False).
+
+    Raises ValueError for a bad channel or ``slots``, and ``can.CanInitializationError`` when
+    every port of the range is taken (the message names the range) or the socket fails.
+    Other keyword arguments (python-can's generic ones such as ``bitrate``) are ignored.
+    """
+
+    def __init__(self, channel: Any, can_filters: can.typechecking.CanFilters | None = None,
+                 *, slots: int = UDPLOOP_SLOTS, receive_own_messages: bool = False,
+                 **kwargs: object) -> None:
+        host, base = parse_udploop_channel(str(channel))
+        slots = int(slots)
+        if not 2 <= slots <= 256:
+            raise ValueError(f"udploop slots {slots} outside 2..256")
+        if base + slots - 1 > 65535:
+            raise ValueError(f"udploop channel {channel!r}: ports {base}..{base + slots - 1} "
+                             "go past 65535")
+        self.host = host
+        self.base = base
+        self.slots = slots
+        self.receive_own_messages = bool(receive_own_messages)
+        sock, port = self._bind(host, base, slots)
+        self._sock = sock
+        self.port = port
+        self.channel = f"{host}:{base}"
+        self.channel_info = (f"udploop {host}:{base} slot {port - base} of {slots} "
+                             f"(ports {base}..{base + slots - 1})")
+        targets = [p for p in range(base, base + slots) if p != port or receive_own_messages]
+        self._targets = [(host, p) for p in targets]
+        self._poller = select.poll()
+        self._poller.register(sock.fileno(), select.POLLIN)
+        self._lock = threading.Lock()  # counters only; sockets are thread-safe
+        self._tx_frames = 0
+        self._tx_errors = 0
+        self._rx_frames = 0
+        self._rx_invalid = 0
+        self._rx_foreign = 0
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    @staticmethod
+    def _bind(host: str, base: int, slots: int) -> tuple[socket.socket, int]:
+        for port in range(base, base + slots):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind((host, port))  # no SO_REUSEADDR: UDP would then share the port
+            except OSError as exc:
+                sock.close()
+                if exc.errno in (errno.EADDRINUSE, errno.EACCES):
+                    continue
+                raise can.CanInitializationError(
+                    f"udploop {host}:{base}: cannot bind port {port}: {exc}") from exc
+            sock.setblocking(False)
+            return sock, port
+        raise can.CanInitializationError(
+            f"udploop {host}:{base}: all {slots} slots are taken (UDP ports "
+            f"{base}..{base + slots - 1} on {host} are in use); use another base or more slots")
+
+    # -- state -----------------------------------------------------------------------------------
+    @property
+    def counters(self) -> UdpLoopCounters:
+        with self._lock:
+            return UdpLoopCounters(self._tx_frames, self._tx_errors, self._rx_frames,
+                                   self._rx_invalid, self._rx_foreign)
+
+    def fileno(self) -> int:
+        """The UDP socket's descriptor: readable when a datagram (perhaps an invalid one,
+        which :meth:`recv` drops) is waiting."""
+        return self._sock.fileno()
+
+    # -- sending ---------------------------------------------------------------------------------
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send ``msg`` to every other slot (and our own with ``receive_own_messages``).
+        Never blocks (``timeout`` is ignored). Raises ValueError for a CAN FD message or one
+        classic CAN cannot carry, ``can.CanOperationError`` when a port could not be sent to
+        (the others still got the frame)."""
+        if msg.is_fd:
+            raise ValueError("udploop carries classic CAN only: a CAN FD message (is_fd) "
+                             "cannot be sent")
+        data = bytes(msg.data) if msg.data is not None else b""
+        dlc = msg.dlc if msg.is_remote_frame else len(data)
+        datagram = encode_frame(Frame(msg.arbitration_id, b"" if msg.is_remote_frame else data,
+                                      dlc, msg.is_extended_id, msg.is_remote_frame,
+                                      msg.is_error_frame))
+        sendto = self._sock.sendto
+        failed: OSError | None = None
+        for addr in self._targets:
+            try:
+                sendto(datagram, addr)
+            except ConnectionRefusedError:
+                pass  # an earlier datagram's ICMP "port unreachable": nobody there, harmless
+            except OSError as exc:  # e.g. a full send buffer, or the bus was shut down
+                failed = exc
+        with self._lock:
+            if failed is None:
+                self._tx_frames += 1
+            else:
+                self._tx_errors += 1
+        if failed is not None:
+            raise can.CanOperationError(f"udploop {self.channel}: send failed: {failed}")
+
+    # -- receiving -------------------------------------------------------------------------------
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        recvfrom = self._sock.recvfrom
+        deadline = None if timeout is None else time.monotonic() + timeout
+        base, end, own = self.base, self.base + self.slots, self.port
+        while True:
+            try:
+                datagram, addr = recvfrom(_RECV_SIZE)
+            except BlockingIOError:
+                if deadline is None:
+                    self._poller.poll(None)
+                    continue
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0 or not self._poller.poll(remaining * 1000.0):
+                    return None, False
+                continue
+            except (InterruptedError, ConnectionRefusedError):
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"udploop {self.channel}: receive failed: "
+                                            f"{exc}") from exc
+            port = addr[1]
+            if not base <= port < end:
+                with self._lock:
+                    self._rx_foreign += 1
+                continue
+            frame = decode_frame(datagram)
+            if frame is None:
+                with self._lock:
+                    self._rx_invalid += 1
+                continue
+            with self._lock:
+                self._rx_frames += 1
+            msg = can.Message(timestamp=time.time(), arbitration_id=frame.arbitration_id,
+                              is_extended_id=frame.is_extended_id,
+                              is_remote_frame=frame.is_remote_frame,
+                              is_error_frame=frame.is_error_frame, dlc=frame.dlc,
+                              data=frame.data, channel=self.channel, is_rx=port != own,
+                              check=False)
+            return msg, False
+
+    # -- life cycle ------------------------------------------------------------------------------
+    def shutdown(self) -> None:
+        """Close the socket (idempotent); the slot is free again."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        self._sock.close()
+
+    @staticmethod
+    def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
+        return []
