@@ -87,8 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_spin_us,
         default=500.0,
         help="lockstep: poll this long for the simulator's answer before sleeping, us "
-        "(0 = never; default 500; off with --can): saves the wake-up latency, costs CPU while "
-        "waiting",
+        "(0 = never; default 500; off with a CAN hub): saves the wake-up latency, costs CPU "
+        "while waiting",
     )
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system ID 1..255 (default 1)")
     p.add_argument("--log-dir", default="logs", help="directory for the tlog (default %(default)s)")

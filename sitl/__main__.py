@@ -107,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the simulator and the flight controller to different CPUs)")
     g.add_argument("--lockstep-spin-us", type=_nonneg_float, default=500.0, metavar="US",
                    help="lockstep: poll this long for the flight controller's answer before "
-                        "sleeping, us (0 = never; default 500; off with --can): saves the "
+                        "sleeping, us (0 = never; default 500; off with a CAN hub): saves the "
                         "wake-up latency, costs CPU while waiting")
     g.add_argument("--lockstep-resend-ms", type=_positive_float, default=50.0, metavar="MS",
                    help="lockstep: resend the current telemetry after this much wall-clock "
