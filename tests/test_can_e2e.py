@@ -116,11 +116,14 @@ def test_demo_flies_on_can_actuators(tmp_path: Path, bus: str) -> None:
     assert stats.unknown_ids.get(291, 0) > 100  # ESC_STATUS at 10 Hz (not in this common.xml)
 
 
-def test_auto_fails_over_and_keeps_flying_on_can_with_mavlink_cut(tmp_path: Path) -> None:
+@pytest.mark.parametrize("bus", ["auto", "hub"])
+def test_auto_fails_over_and_keeps_flying_on_can_with_mavlink_cut(tmp_path: Path,
+                                                                   bus: str) -> None:
     """CAN silenced for 1 s (auto falls back to MAVLink and returns), then the MAVLink motor
-    values cut for the rest of the flight from 9 s (auto stays on CAN): every step settles."""
-    run = launch(tmp_path, "--actuators", "auto", "--cut-can-actuators", "6.0:7.0",
-                 "--cut-mavlink-actuators-at", "9.0")
+    values cut for the rest of the flight from 9 s (auto stays on CAN): every step settles.
+    On the default bus and through the hub."""
+    run = launch(tmp_path, "--can", bus, "--actuators", "auto", "--cut-can-actuators",
+                 "6.0:7.0", "--cut-mavlink-actuators-at", "9.0")
     assert run.code == 0, run.stdout + run.stderr[-3000:]
     assert "every step settled" in run.stdout
     switches = [(a, b) for a, b, _ in run.switches]
