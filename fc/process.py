@@ -187,6 +187,9 @@ class FlightController:
         port = getattr(self.can, "port", None)
         if port is not None:
             bad += port.counters.rx.malformed
+            # the UDP loopback bus drops datagrams that are not frames of a bus member
+            link = getattr(getattr(port, "bus", None), "counters", None)
+            bad += getattr(link, "rx_invalid", 0) + getattr(link, "rx_foreign", 0)
         return int(bad)
 
     def _save_params(self) -> None:

@@ -35,6 +35,7 @@ Reception timestamps are ``time.time()`` when the frame is read.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import select
 import socket
@@ -207,6 +208,11 @@ class UdpLoopbackBus(can.BusABC):
                 raise can.CanInitializationError(
                     f"udploop {host}:{base}: cannot bind port {port}: {exc}") from exc
             sock.setblocking(False)
+            # a 17-byte datagram takes about 1 KB of buffer: the default (212 KB) holds only a
+            # few hundred frames, a burst of ESC traffic in fast lockstep more (best effort:
+            # the kernel caps it at net.core.rmem_max)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
             return sock, port
         raise can.CanInitializationError(
             f"udploop {host}:{base}: all {slots} slots are taken (UDP ports "

@@ -208,11 +208,15 @@ def can_frames(rng: np.random.Generator, n: int):  # type: ignore[no-untyped-def
                                                 is_extended_id=True)
 
 
-@pytest.mark.slow
-def test_can_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
-    import can
+N_JUNK_DATAGRAMS = 20_000  # udploop only: UDP datagrams that are not frames of a bus member
 
-    from protocol.canbus import start_hub
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bus_kind", ["udploop", "hub"])
+def test_can_fuzz_during_lockstep_flight(tmp_path: Path, bus_kind: str) -> None:
+    """On the default bus (udploop) and through the hub. On udploop the fuzz also sends junk
+    datagrams to every port of the bus from outside it (the bus drops and counts them)."""
+    from protocol.canbus import free_udploop_base, open_bus, start_hub
 
     if not (ROOT / "fc" / "can_output.py").exists():
         pytest.skip("fc/can_output.py (the CAN integration) is missing")
@@ -222,43 +226,56 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
                            f"t = 0.5\neuler_deg = [{TARGET_ROLL_DEG}, 0, 0]"],
                           duration_s=3600.0)
     target = qm.from_euler(np.radians(TARGET_ROLL_DEG), 0.0, 0.0)
-    hub = start_hub()
+    hub = start_hub() if bus_kind == "hub" else None
+    base = 0 if hub is not None else free_udploop_base()
+    spec = hub.spec if hub is not None else f"udploop:127.0.0.1:{base}"
     kinds: dict[str, int] = {}
+    junk = drops = 0
     try:
         with processes(tmp_path) as procs:
             procs.start("sim", sim_argv(sim_port, "--tlog", str(tmp_path / "sim.tlog"),
-                                        "--can", hub.spec, "--actuators", "can"))
+                                        "--can", spec, "--actuators", "can"))
             time.sleep(0.3)
             procs.start("fc", fc_argv(sim_port, f"{gcs_port}:0", tmp_path, "--scenario",
-                                      str(scen), "--can", hub.spec))
+                                      str(scen), "--can", spec))
             gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255,
                                              source_component=190, dialect="common")
             time.sleep(3.0)  # linked, armed, settled on the target
             assert procs.procs["fc"].poll() is None, procs.logs()
             before = _recv(gcs, "SYS_STATUS", 5.0)
             assert before is not None and before.errors_comm == 0, procs.logs()
-            bus = can.Bus(hub.spec.split(":", 1)[1], interface="remote")
+            bus = open_bus(spec)
+            outside = Sender()
+            rng = np.random.default_rng(9)
             t0 = time.time()
             try:
-                for i, (kind, frame) in enumerate(can_frames(np.random.default_rng(9),
-                                                             N_FRAMES)):
+                for i, (kind, frame) in enumerate(can_frames(rng, N_FRAMES)):
                     bus.send(frame)
                     kinds[kind] = kinds.get(kind, 0) + 1
+                    if hub is None and i % 5 == 4 and junk < N_JUNK_DATAGRAMS:
+                        data = rng.bytes(int(rng.integers(0, 40)))
+                        for slot in range(8):
+                            outside.send(data, base + slot)
+                        junk += 1
                     if i % 200 == 199:
                         time.sleep(0.002)
             finally:
                 bus.shutdown()
+                outside.close()
             t1 = time.time()
             # a ground station sees the broken framing as errors_comm (every RawCommand with
             # bad framing breaks a transport rule), not the foreign traffic (other IDs, 11-bit,
             # remote frames): at most the spoofed status frames (each one frame and perhaps one
-            # abandoned transfer) come on top
-            floor = min(65535, kinds["raw_command_bad_framing"])
-            ceiling = kinds["raw_command_bad_framing"] + 2 * kinds["spoofed_status"]
+            # abandoned transfer) come on top; on udploop also every junk datagram the FC's
+            # socket received (the kernel may drop some in the flood: counted per port)
+            if hub is None:  # (the fuzzer's own bus is closed: only the FC's and the sim's)
+                drops = sum(udp_drops(base + slot) for slot in range(8))
+            floor = min(65535, kinds["raw_command_bad_framing"] + junk - drops)
+            ceiling = kinds["raw_command_bad_framing"] + 2 * kinds["spoofed_status"] + junk
             after = _recv(gcs, "SYS_STATUS", 30.0, lambda m: m.errors_comm >= floor)
             gcs.close()
-            assert after is not None, "the broken CAN frames are not in errors_comm"
-            assert after.errors_comm <= ceiling, (after.errors_comm, kinds)
+            assert after is not None, f"the broken CAN input is not in errors_comm ({floor})"
+            assert after.errors_comm <= ceiling, (after.errors_comm, kinds, junk)
             time.sleep(0.5)
             assert procs.procs["fc"].poll() is None, "the FC died\n" + procs.logs()
             assert procs.procs["sim"].poll() is None, "the simulator died\n" + procs.logs()
@@ -266,7 +283,8 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
             assert procs.stop("sim") == 0, procs.logs()
             fc_log, sim_log = procs.log("fc"), procs.log("sim")
     finally:
-        hub.stop()
+        if hub is not None:
+            hub.stop()
     assert "Traceback" not in fc_log + sim_log
     sims = sim_summary(sim_log)
     assert sims is not None and sims.periods == sims.applied
@@ -277,13 +295,14 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
                      for r in truth["attitude_quaternion"].astype(float)[hold]])
     wall = truth["timestamp_us"][hold] * 1e-6
     during = (wall >= t0) & (wall <= t1)
-    # Every junk frame is relayed to both processes, so the flight slows down during the fuzz
-    # (how much depends on the machine's load); it must keep going, and go on afterwards.
+    # Every junk frame reaches both processes, so the flight slows down during the fuzz (how
+    # much depends on the bus and the machine's load); it must keep going, and go on afterwards.
     assert during.sum() >= 10, f"the flight stalled during the CAN fuzz ({during.sum()} samples)"
     assert (wall > t1).sum() >= 5, "the flight did not go on after the CAN fuzz"
     assert errs.max() < 2.0, f"max error {errs.max():.3f} deg"
-    record("fuzz_can", {"frames": N_FRAMES, "kinds": kinds, "fuzz_wall_s": t1 - t0,
-                        "errors_comm_after": after.errors_comm,
-                        "max_error_deg": float(errs.max()),
-                        "sim_time_during_fuzz_s": float(np.ptp(t_s[hold][during])),
-                        "periods": sims.periods, "applied": sims.applied})
+    record(f"fuzz_can_{bus_kind}", {
+        "frames": N_FRAMES, "kinds": kinds, "junk_datagrams_per_port": junk,
+        "kernel_drops_on_bus_ports": drops, "fuzz_wall_s": t1 - t0,
+        "errors_comm_after": after.errors_comm, "max_error_deg": float(errs.max()),
+        "sim_time_during_fuzz_s": float(np.ptp(t_s[hold][during])),
+        "periods": sims.periods, "applied": sims.applied})
