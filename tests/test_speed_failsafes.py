@@ -1,8 +1,8 @@
 """Timeouts at any speed factor: a wall-clock ground station against a fast lockstep pair.
 
 In lockstep the simulation runs many times faster than real time. A ground station streaming
-SET_ATTITUDE_TARGET at 5 Hz of its own (wall) clock (0.2 s apart, well within COM_OF_LOSS_T =
-0.5 s) then looks like a stream with gaps of a second or more in simulation time; a
+SET_ATTITUDE_TARGET at 2 Hz of its own (wall) clock (0.5 s apart, well within COM_OF_LOSS_T,
+set to 2 s here) then looks like a stream with gaps of several seconds in simulation time; a
 setpoint-loss timeout counted in simulation time alone would trip (the trap other SITLs fall
 into). Ours needs both clocks to pass the timeout (docs/FLIGHT_CONTROLLER.md).
 """
@@ -22,13 +22,16 @@ from fc.core import FcConfig
 from protocol.tlog import read_tlog
 from tests.sitl_pair import SitlPair
 
-SETPOINT_PERIOD_S = 0.2  # wall clock
-LOSS_TIMEOUT_S = FcConfig().setpoint_timeout_s  # COM_OF_LOSS_T default
+SETPOINT_PERIOD_S = 0.5  # wall clock
+# COM_OF_LOSS_T for this test: a 2 s wall-clock stream gap (a stall of this test process on a
+# busy machine) is far off, while in simulation time the stream's gaps still pass it
+LOSS_TIMEOUT_S = 4 * FcConfig().setpoint_timeout_s
 
 
 @pytest.fixture
 def fast_pair(tmp_path: Path):  # type: ignore[no-untyped-def]
-    p = SitlPair(tmp_path, lockstep=True).start()
+    p = SitlPair(tmp_path, lockstep=True, fc_args=["--param", f"COM_OF_LOSS_T={LOSS_TIMEOUT_S}"])
+    p.start()
     yield p
     p.stop()
 
@@ -71,7 +74,7 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
         assert len(att) > 10
         sim_span = (att[-1].time_boot_ms - att[0].time_boot_ms) / 1000.0
         # the trap is only set when the setpoints are further apart than the timeout in
-        # simulation time, i.e. the pair runs faster than 0.5 / 0.2 = 2.5x real time
+        # simulation time, i.e. the pair runs faster than 2 / 0.5 = 4x real time
         speed = sim_span / 4.0
         assert speed * SETPOINT_PERIOD_S > LOSS_TIMEOUT_S, (
             f"lockstep ran at {speed:.1f}x real time: setpoints were not more than "
@@ -87,7 +90,7 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
 
         # the stream stops: the fallback comes within the timeout of the slower clock (wall)
         t_stop = time.monotonic()
-        seen = drain_until(t_stop + 2.0, stream=False)
+        seen = drain_until(t_stop + LOSS_TIMEOUT_S + 2.0, stream=False)
         falls = [
             m for m in seen if m.get_type() == "HEARTBEAT" and (m.custom_mode >> 16) & 0xFF == 7
         ]
@@ -97,6 +100,11 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
     # the ground station was told (UDP may drop a packet at this rate: check what was sent)
     fast_pair.stop()
     assert fast_pair.tlog is not None
-    data = read_tlog(fast_pair.tlog, message_types=["STATUSTEXT"])
+    data = read_tlog(fast_pair.tlog, message_types=["STATUSTEXT", "SET_ATTITUDE_TARGET"])
     texts = list(data["STATUSTEXT"]["text"]) if "STATUSTEXT" in data else []
     assert sum("Offboard setpoints lost" in t for t in texts) == 1, texts
+    # never before the timeout of the wall clock (the slower one here) after the last setpoint
+    t_trip = next(t for t, x in zip(data["STATUSTEXT"].timestamp_us, texts, strict=True)
+                  if "Offboard setpoints lost" in x)
+    t_last = data["SET_ATTITUDE_TARGET"].timestamp_us.max()
+    assert (t_trip - t_last) * 1e-6 >= LOSS_TIMEOUT_S - 0.01, (t_trip - t_last) * 1e-6
