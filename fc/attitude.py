@@ -268,19 +268,7 @@ class SlerpAttitudeController:
         dx = (by * hz - bz * hy) / jx
         dy = (bz * hx - bx * hz) / jy
         dz = (bx * hy - by * hx) / jz
-        cax, cay, caz, cup, cdn = self._cap_rows
-        t = _INF
-        for i in (0, 1, 2, 3):
-            c = cax[i] * dx + cay[i] * dy + caz[i] * dz
-            if c > 1e-15:
-                c = cup[i] / c
-            elif c < -1e-15:
-                c = -cdn[i] / c
-            else:
-                continue
-            if c < t:
-                t = c
-        return t
+        return self._cap.about(dx, dy, dz)  # once per step axis (memo in _gyro_rate)
 
     def _gyro_rate(self, bx: float, by: float, bz: float) -> float:
         """The gyroscopic rate cap about body step axis ``b``, rad/s: the along-track rate at
