@@ -19,6 +19,7 @@ import pytest
 
 from protocol import canbus
 from protocol import dronecan as dc
+from tests.can_util import recv_all
 
 HAVE_VCAN0 = canbus.vcan0_available()
 NO_VCAN0 = "vcan0 is not available here (no SocketCAN / AF_CAN in this kernel, or no vcan0 link)"
@@ -28,16 +29,6 @@ NO_VCAN0 = "vcan0 is not available here (no SocketCAN / AF_CAN in this kernel, o
 def hub() -> Iterator[canbus.CanHub]:
     with canbus.start_hub() as h:
         yield h
-
-
-def _recv_all(bus: can.BusABC, n: int, timeout_s: float = 3.0) -> list[can.Message]:
-    out: list[can.Message] = []
-    deadline = time.monotonic() + timeout_s
-    while len(out) < n and time.monotonic() < deadline:
-        msg = bus.recv(0.1)
-        if msg is not None:
-            out.append(msg)
-    return out
 
 
 def _ext(can_id: int, data: bytes) -> can.Message:
@@ -136,14 +127,14 @@ def test_hub_clients_see_each_others_frames_but_not_their_own(hub: canbus.CanHub
     echo = canbus.open_bus(hub.spec, receive_own_messages=True)
     try:
         a.send(_ext(0x1004060A, b"\x01\x02\xc0"))
-        got_b = _recv_all(b, 1)
-        got_echo = _recv_all(echo, 1)
+        got_b = recv_all(b, 1)
+        got_echo = recv_all(echo, 1)
         assert [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in got_b + got_echo] \
             == [(0x1004060A, b"\x01\x02\xc0", True)] * 2
         assert a.recv(0.3) is None  # the hub does not echo a sender's frames by default
         echo.send(_ext(0x123, b"\x09"))
-        assert [bytes(m.data) for m in _recv_all(echo, 1)] == [b"\x09"]  # asked for: echoed
-        assert [bytes(m.data) for m in _recv_all(a, 1)] == [b"\x09"]
+        assert [bytes(m.data) for m in recv_all(echo, 1)] == [b"\x09"]  # asked for: echoed
+        assert [bytes(m.data) for m in recv_all(a, 1)] == [b"\x09"]
     finally:
         for bus in (a, b, echo):
             bus.shutdown()
@@ -168,7 +159,7 @@ def test_hub_joins_separate_processes(hub: canbus.CanHub) -> None:
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
         bus.send(_ext(0x1000, b"\x01\x02\x03"))
-        got = _recv_all(bus, 1, timeout_s=10.0)
+        got = recv_all(bus, 1, timeout_s=10.0)
         assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x1001, b"\x03\x02\x01")]
         assert proc.wait(10.0) == 0
     finally:

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from protocol import canbus, canloop
 from protocol import dronecan as dc
+from tests.can_util import recv_all
 
 
 @pytest.fixture
@@ -35,16 +36,6 @@ def _open(opened: list[can.BusABC], base: int, **kw: object) -> canloop.UdpLoopb
     assert isinstance(bus, canloop.UdpLoopbackBus)
     opened.append(bus)
     return bus
-
-
-def _recv_all(bus: can.BusABC, n: int, timeout_s: float = 3.0) -> list[can.Message]:
-    out: list[can.Message] = []
-    deadline = time.monotonic() + timeout_s
-    while len(out) < n and time.monotonic() < deadline:
-        msg = bus.recv(0.1)
-        if msg is not None:
-            out.append(msg)
-    return out
 
 
 def _key(m: can.Message) -> tuple[int, bytes, int, bool, bool, bool]:
@@ -155,7 +146,7 @@ def test_fan_out_among_three_buses_without_self_delivery(buses: list[can.BusABC]
     for bus, msg in sent.items():
         bus.send(msg)
     for bus in (a, b, c):
-        got = _recv_all(bus, 2)
+        got = recv_all(bus, 2)
         others = [_key(m) for sender, m in sent.items() if sender is not bus]
         assert sorted(_key(m) for m in got) == sorted(others)
         assert all(m.is_rx and m.channel == f"127.0.0.1:{base}" for m in got)
@@ -167,7 +158,7 @@ def test_order_is_kept_per_sender(buses: list[can.BusABC], base: int) -> None:
     a, b = _open(buses, base), _open(buses, base)
     for k in range(200):
         a.send(can.Message(arbitration_id=k, data=bytes([k % 256]), is_extended_id=True))
-    assert [m.arbitration_id for m in _recv_all(b, 200)] == list(range(200))
+    assert [m.arbitration_id for m in recv_all(b, 200)] == list(range(200))
 
 
 def test_receive_own_messages(buses: list[can.BusABC], base: int) -> None:
@@ -175,9 +166,9 @@ def test_receive_own_messages(buses: list[can.BusABC], base: int) -> None:
     b = _open(buses, base)
     msg = can.Message(arbitration_id=0x42, data=b"\x09", is_extended_id=True)
     a.send(msg)
-    echo = _recv_all(a, 1)
+    echo = recv_all(a, 1)
     assert [_key(m) for m in echo] == [_key(msg)] and echo[0].is_rx is False
-    assert [_key(m) for m in _recv_all(b, 1)] == [_key(msg)]
+    assert [_key(m) for m in recv_all(b, 1)] == [_key(msg)]
 
 
 def test_recv_zero_does_not_block_and_fileno_is_the_socket(buses: list[can.BusABC],
@@ -206,7 +197,7 @@ def test_bad_datagrams_are_counted_and_dropped(buses: list[can.BusABC], base: in
         outsider.bind(("127.0.0.1", 0))  # not in the range: dropped even when well formed
         outsider.sendto(good, ("127.0.0.1", b.port))
     a.send(can.Message(arbitration_id=0x20, data=b"hi", is_extended_id=True))
-    got = _recv_all(b, 2)
+    got = recv_all(b, 2)
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x10, b"ok"), (0x20, b"hi")]
     assert b.recv(0.2) is None
     counters = b.counters
@@ -241,7 +232,7 @@ def test_filters_apply(buses: list[can.BusABC], base: int) -> None:
     b = _open(buses, base, can_filters=[{"can_id": 0x100, "can_mask": 0x7FF, "extended": False}])
     a.send(can.Message(arbitration_id=0x101, data=b"n", is_extended_id=False))
     a.send(can.Message(arbitration_id=0x100, data=b"y", is_extended_id=False))
-    assert [bytes(m.data) for m in _recv_all(b, 1)] == [b"y"]
+    assert [bytes(m.data) for m in recv_all(b, 1)] == [b"y"]
 
 
 def test_free_base_and_default_spec() -> None:
