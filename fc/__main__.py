@@ -13,10 +13,15 @@ import math
 import sys
 from pathlib import Path
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from fc.params import ParamError
 from fc.scenario import ScenarioError, load_scenario
 from protocol.canbus import bus_has_relay_process
 from protocol.mavlink import Endpoint, LinkError, parse_endpoint
+
+#: --autopilot: the HEARTBEAT's MAV_AUTOPILOT value
+AUTOPILOT_TYPES = {"generic": mavlink.MAV_AUTOPILOT_GENERIC, "px4": mavlink.MAV_AUTOPILOT_PX4}
 
 EXIT_OK = 0
 EXIT_RUNTIME = 1
@@ -91,6 +96,13 @@ def build_parser() -> argparse.ArgumentParser:
         "while waiting",
     )
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system ID 1..255 (default 1)")
+    p.add_argument(
+        "--autopilot",
+        choices=("generic", "px4"),
+        default="generic",
+        help="autopilot type in the HEARTBEAT (default generic; px4 makes MAVProxy show integer "
+        "parameters as integers and name PX4's modes; QGroundControl then uses its PX4 plugin)",
+    )
     p.add_argument("--log-dir", default="logs", help="directory for the tlog (default %(default)s)")
     p.add_argument("--tlog", help="tlog file path (default: a new timestamped file in --log-dir)")
     p.add_argument("--no-tlog", action="store_true", help="do not write a tlog")
@@ -174,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         sim=sim,
         gcs=gcs,
         system_id=args.sysid,
+        autopilot=AUTOPILOT_TYPES[args.autopilot],
         lockstep=args.lockstep,
         tlog_path=tlog_path,
         params_path=params_path,

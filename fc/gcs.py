@@ -162,9 +162,13 @@ class GcsProtocol:
         component_id: int = 1,
         on_params_changed: Callable[[], None] | None = None,
         bad_packet_count: Callable[[], int] | None = None,
+        autopilot: int = mavlink.MAV_AUTOPILOT_GENERIC,
     ) -> None:
         self.core = core
         self.store = store
+        #: HEARTBEAT autopilot: GENERIC (default) or PX4 (MAVProxy then decodes integer
+        #: parameters bytewise and knows PX4's mode names; see docs/FLIGHT_CONTROLLER.md)
+        self.autopilot = autopilot
         self.system_id = system_id
         self.component_id = component_id
         self.on_params_changed = on_params_changed
@@ -440,7 +444,7 @@ class GcsProtocol:
             status = mavlink.MAV_STATE_CRITICAL
         return mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_QUADROTOR,
-            mavlink.MAV_AUTOPILOT_GENERIC,
+            self.autopilot,
             base,
             core.custom_mode,
             status,

@@ -71,6 +71,8 @@ class FcOptions:
     sim: Endpoint
     gcs: list[tuple[Endpoint, list[tuple[str, int]]]]  # (bind endpoint, fixed targets)
     system_id: int = 1
+    #: HEARTBEAT autopilot type (MAV_AUTOPILOT_GENERIC or MAV_AUTOPILOT_PX4)
+    autopilot: int = mavlink.MAV_AUTOPILOT_GENERIC
     lockstep: bool = False
     tlog_path: Path | None = None
     params_path: Path | None = None
@@ -116,6 +118,7 @@ class FlightController:
             options.system_id,
             on_params_changed=self._save_params,
             bad_packet_count=self._bad_packet_count,
+            autopilot=options.autopilot,
         )
         self.sim_link: UdpLink | None = None
         self.gcs_links: list[UdpLink] = []

@@ -177,3 +177,59 @@ def test_mavproxy_lists_and_sets_parameters_and_arms(tmp_path: Path, mavproxy_pa
         pair.stop()
     assert "Armed" in (tmp_path / "fc.log").read_text()
     assert pair.fc is not None and pair.fc.returncode == 0, pair.logs()
+
+
+def test_mavproxy_on_a_px4_heartbeat_shows_integers_and_px4_mode_names(
+    tmp_path: Path, mavproxy_path: Path
+) -> None:
+    """``fc --autopilot px4``: MAVProxy decodes integer parameters bytewise (it does so only for
+    a PX4 heartbeat; with the default GENERIC it shows the int32 bits as a tiny float) and
+    names the PX4 modes."""
+    pair = SitlPair(tmp_path, fc_args=["--autopilot", "px4"])
+    pair.gcs_port = free_udp_port()
+    parm = tmp_path / "fc.parm"
+    mp = MavProxy(mavproxy_path, pair.gcs_port, tmp_path)
+    try:
+        started = wait_for(lambda: mp.seen("Connect") or mp.proc.poll() is not None, 20.0)
+        if not started or mp.proc.poll() is not None:
+            pytest.skip(f"MAVProxy cannot start: {mp.output()[-800:]}")
+        mp.send("set param_ftp false")
+        pair.start()
+        assert wait_for(lambda: mp.seen("online system 1"), 10.0), mp.output() + pair.logs()
+        at = mp.mark()
+        mp.send("param fetch")
+        n_params = len(ParamStore(None))
+        assert wait_for(lambda: mp.seen(f"Received {n_params} parameters", at), 10.0), (
+            mp.output()
+        )
+        mp.send("param set MIX_SAT_MODE 2")
+        assert wait_for(lambda: parm_value(parm, "MIX_SAT_MODE") == 2.0, 10.0), mp.output()
+
+        def shows_integer(name: str, value: int) -> bool:
+            at = mp.mark()
+            mp.send(f"param show {name}")
+            time.sleep(0.2)
+            for line in mp.output().splitlines()[at:]:
+                words = line.split()
+                if name in words[:-1] and words[-1] == str(value):
+                    return True
+            return False
+
+        assert wait_for(lambda: shows_integer("MIX_SAT_MODE", 2), 5.0, step=0.1), mp.output()
+
+        # PX4 mode names: MAVProxy names the mode (its prompt), also after a change.
+        # (Its `mode LOITER` fails in MAVProxy itself for a PX4 vehicle: it hands pymavlink's
+        # px4_map tuple to set_mode; the command below is what it would send.)
+        assert wait_for(lambda: mp.seen("STABILIZED>"), 5.0), mp.output()
+        mp.send("arm throttle")
+        assert wait_for(lambda: "Armed" in (tmp_path / "fc.log").read_text(), 10.0), (
+            mp.output() + pair.logs())
+        at = mp.mark()
+        mp.send("long DO_SET_MODE 29 4 3")  # AUTO / LOITER: the flight controller's HOLD
+        assert wait_for(lambda: "Mode: HOLD" in (tmp_path / "fc.log").read_text(), 10.0), (
+            mp.output() + pair.logs())
+        assert wait_for(lambda: mp.seen("LOITER>", at), 5.0), mp.output()
+    finally:
+        mp.close()
+        pair.stop()
+    assert pair.fc is not None and pair.fc.returncode == 0, pair.logs()

@@ -113,6 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="no scenario: stay up for ground stations until Ctrl-C (real time)",
     )
+    p.add_argument(
+        "--autopilot",
+        choices=("generic", "px4"),
+        default="generic",
+        help="autopilot type in the flight controller's HEARTBEAT (default generic; px4 for "
+        "MAVProxy to show integer parameters as integers)",
+    )
     p.add_argument("--vehicle", help="vehicle TOML file or name (default: the Iris-class)")
     p.add_argument(
         "--free-flight",
@@ -336,6 +343,8 @@ def _run(
         fc_argv += ["--scenario", str(args.scenario)]
     for item in args.param:
         fc_argv += ["--param", item]
+    if args.autopilot != "generic":
+        fc_argv += ["--autopilot", args.autopilot]
     if can_spec != "none":
         fc_argv += ["--can", can_spec, "--can-log", str(tlog.with_suffix(".asc"))]
 
