@@ -110,26 +110,28 @@ def parm_value(path: Path, name: str) -> float | None:
     return values.get(name)
 
 
+def connect_and_fetch(mp: MavProxy, pair: SitlPair) -> None:
+    """Wait for MAVProxy, start the pair, wait until MAVProxy sees the vehicle, then fetch the
+    whole parameter list over PARAM_REQUEST_LIST (skips the test if MAVProxy cannot start)."""
+    started = wait_for(lambda: mp.seen("Connect") or mp.proc.poll() is not None, 20.0)
+    if not started or mp.proc.poll() is not None:
+        pytest.skip(f"MAVProxy cannot start: {mp.output()[-800:]}")
+    mp.send("set param_ftp false")
+    pair.start()
+    assert wait_for(lambda: mp.seen("online system 1"), 10.0), mp.output() + pair.logs()
+    at = mp.mark()
+    mp.send("param fetch")
+    n_params = len(ParamStore(None))
+    assert wait_for(lambda: mp.seen(f"Received {n_params} parameters", at), 10.0), mp.output()
+
+
 def test_mavproxy_lists_and_sets_parameters_and_arms(tmp_path: Path, mavproxy_path: Path) -> None:
     pair = SitlPair(tmp_path)
     pair.gcs_port = free_udp_port()
     parm = tmp_path / "fc.parm"
-    n_params = len(ParamStore(None))
     mp = MavProxy(mavproxy_path, pair.gcs_port, tmp_path)
     try:
-        started = wait_for(lambda: mp.seen("Connect") or mp.proc.poll() is not None, 20.0)
-        if not started or mp.proc.poll() is not None:
-            pytest.skip(f"MAVProxy cannot start: {mp.output()[-800:]}")
-        mp.send("set param_ftp false")
-        pair.start()
-        assert wait_for(lambda: mp.seen("online system 1"), 10.0), mp.output() + pair.logs()
-
-        # the parameter list, over PARAM_REQUEST_LIST
-        at = mp.mark()
-        mp.send("param fetch")
-        assert wait_for(lambda: mp.seen(f"Received {n_params} parameters", at), 10.0), (
-            mp.output()
-        )
+        connect_and_fetch(mp, pair)  # the parameter list, over PARAM_REQUEST_LIST
         at = mp.mark()
         mp.send("param show COM_OF_LOSS_T")
         assert wait_for(lambda: mp.seen("COM_OF_LOSS_T", at), 5.0)
@@ -190,18 +192,7 @@ def test_mavproxy_on_a_px4_heartbeat_shows_integers_and_px4_mode_names(
     parm = tmp_path / "fc.parm"
     mp = MavProxy(mavproxy_path, pair.gcs_port, tmp_path)
     try:
-        started = wait_for(lambda: mp.seen("Connect") or mp.proc.poll() is not None, 20.0)
-        if not started or mp.proc.poll() is not None:
-            pytest.skip(f"MAVProxy cannot start: {mp.output()[-800:]}")
-        mp.send("set param_ftp false")
-        pair.start()
-        assert wait_for(lambda: mp.seen("online system 1"), 10.0), mp.output() + pair.logs()
-        at = mp.mark()
-        mp.send("param fetch")
-        n_params = len(ParamStore(None))
-        assert wait_for(lambda: mp.seen(f"Received {n_params} parameters", at), 10.0), (
-            mp.output()
-        )
+        connect_and_fetch(mp, pair)
         mp.send("param set MIX_SAT_MODE 2")
         assert wait_for(lambda: parm_value(parm, "MIX_SAT_MODE") == 2.0, 10.0), mp.output()
 
