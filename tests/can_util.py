@@ -16,3 +16,16 @@ def recv_all(bus: can.BusABC, n: int, timeout_s: float = 3.0) -> list[can.Messag
         if msg is not None:
             out.append(msg)
     return out
+
+
+class BrokenBus(can.BusABC):
+    """A python-can bus whose every send and receive fails (a link that went down)."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="broken")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("link down")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        raise can.CanOperationError("link down")

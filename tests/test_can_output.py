@@ -26,6 +26,7 @@ from fc.can_output import (
 from protocol import canbus
 from protocol import dronecan as dc
 from protocol.mavlink import MavCodec
+from tests.can_util import BrokenBus
 
 
 def _spec() -> str:
@@ -252,18 +253,8 @@ def test_esc_status_packs_as_common_291(monkeypatch: pytest.MonkeyPatch, tmp_pat
 def test_send_motors_survives_a_broken_bus() -> None:
     import can
 
-    class Broken(can.BusABC):
-        def __init__(self) -> None:
-            super().__init__(channel="broken")
-
-        def send(self, msg: can.Message, timeout: float | None = None) -> None:
-            raise can.CanOperationError("link down")
-
-        def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-            raise can.CanOperationError("link down")
-
     out = CanOutput("virtual:unused")
-    out.port = canbus.DroneCanPort(Broken(), node_id=10)
+    out.port = canbus.DroneCanPort(BrokenBus(), node_id=10)
     out._bus_send = out.port.bus.send
     out._message_cls = can.Message
     for k in range(5):

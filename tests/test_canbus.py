@@ -19,7 +19,7 @@ import pytest
 
 from protocol import canbus
 from protocol import dronecan as dc
-from tests.can_util import recv_all
+from tests.can_util import BrokenBus, recv_all
 
 HAVE_VCAN0 = canbus.vcan0_available()
 NO_VCAN0 = "vcan0 is not available here (no SocketCAN / AF_CAN in this kernel, or no vcan0 link)"
@@ -243,23 +243,13 @@ def test_port_drops_its_own_echo(tmp_path: Path) -> None:
 
 
 def test_port_counts_send_failures() -> None:
-    class Broken(can.BusABC):
-        def __init__(self) -> None:
-            super().__init__(channel="broken")
-
-        def send(self, msg: can.Message, timeout: float | None = None) -> None:
-            raise can.CanOperationError("link down")
-
-        def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-            raise can.CanOperationError("link down")
-
-    port = canbus.DroneCanPort(Broken(), node_id=5)
+    port = canbus.DroneCanPort(BrokenBus(), node_id=5)
     assert port.send(dc.EscStatus(0, 0.0, 0.0, 0.0, 0, 0, 0)) is False
     assert port.poll(0.0) == []
     assert port.counters.tx_errors == 1 and port.counters.tx_frames == 0
     assert port.counters.rx_errors == 1
     with pytest.raises(ValueError):
-        canbus.DroneCanPort(Broken(), node_id=0)
+        canbus.DroneCanPort(BrokenBus(), node_id=0)
 
 
 def test_port_survives_the_hub_going_away() -> None:
