@@ -64,10 +64,17 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
                     seen.append(m)
             return seen
 
+        # arm once the vehicle reports its attitude (the pre-arm check wants telemetry; an arm
+        # sent before it is denied, and the vehicle would then sit level on the stand)
+        assert gcs.recv_match(type="ATTITUDE_QUATERNION", blocking=True, timeout=10) is not None
         gcs.mav.command_long_send(
             1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
         )
-        drain_until(time.monotonic() + 0.5, stream=True)
+        seen = drain_until(time.monotonic() + 0.5, stream=True)
+        acks = [m for m in seen if m.get_type() == "COMMAND_ACK"
+                and m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM]
+        assert acks and acks[-1].result == mavlink.MAV_RESULT_ACCEPTED, (
+            [m.to_dict() for m in seen if m.get_type() in ("COMMAND_ACK", "STATUSTEXT")])
         gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
         seen = drain_until(time.monotonic() + 4.0, stream=True)
         att = [m for m in seen if m.get_type() == "ATTITUDE_QUATERNION"]
