@@ -62,6 +62,9 @@ def flying(tmp: Path, key: bytes | None = None,
         try:
             hb = gcs.recv("HEARTBEAT", 10.0, lambda m: m.get_srcComponent() == 1)
             assert hb is not None, procs.logs()
+            # the vehicle reports its attitude: telemetry flows, so arming is not denied for
+            # the lack of it (the FC announces itself before the simulator answers)
+            assert gcs.recv("ATTITUDE", 10.0) is not None, procs.logs()
             yield procs, gcs, fc_local
         finally:
             gcs.close()
