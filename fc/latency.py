@@ -56,8 +56,12 @@ class LatencyConfig:
     clock-rate check compares the least offsets of blocks this long. ``rate_tol``: the largest
     accepted clock-rate error (fraction); the age is withheld above it (an age bias of up to
     ``rate_tol * window_s``). ``noise_s``: allowance for the error of a block's least offset in
-    the rate check. ``step_s``: a block minimum this much above the previous one is a clock step
-    (restart, stall): the estimate restarts. ``mean_tau_s``: time constant of the mean age.
+    the rate check. ``step_s``: a clock step (the simulator stalled and re-anchored its clock)
+    is ``step_samples`` or more samples in a row older than this, spanning at least half of it
+    in simulation time and arriving over at least half as much wall-clock time (a backlog read
+    at once is old, not a step), or a block minimum this much above the previous one; the least
+    offsets are then re-anchored on the samples after the step, while the clock rate and the
+    link's mean age carry on. ``mean_tau_s``: time constant of the mean age.
     ``uplink_factor``: the command delay is taken as this times the mean age (1: a symmetric
     link). ``lead_s``: a constant added to the horizon. ``max_horizon_s``: cap of the horizon.
     ``min_horizon_s``: below this no prediction is made. ``history_s``: commands are kept this
@@ -69,6 +73,7 @@ class LatencyConfig:
     rate_tol: float = 0.01
     noise_s: float = 0.002
     step_s: float = 0.02
+    step_samples: int = 4
     mean_tau_s: float = 0.3
     uplink_factor: float = 1.0
     lead_s: float = 0.0
@@ -91,6 +96,8 @@ class LatencyConfig:
             raise ValueError("lead_s must be finite")
         if not 0.0 < self.derate_min <= 1.0:
             raise ValueError("derate_min must be in (0, 1]")
+        if not self.step_samples >= 1:
+            raise ValueError("step_samples must be >= 1")
 
 
 def derating(uplink_age: float, config: LatencyConfig) -> float:
@@ -147,6 +154,8 @@ class LinkClock:
         self.age = 0.0
         self._prev: tuple[float, float] | None = None  # (t_wall, age) of the last sample
         self._acc = self._wsum = 0.0
+        self._late: list[tuple[float, float]] = []  # samples in a row older than step_s
+        self._before_late = (0.0, 0.0, 0.0)  # mean-age state before the first of them
         self._last_t_sim_used: float | None = None
         self.period = math.inf  # least simulation-time gap between samples, s
 
@@ -171,6 +180,20 @@ class LinkClock:
         while win[0][0] < horizon:
             win.popleft()
         age = off - win[0][1]
+        if age > cfg.step_s and self.rate_ok:
+            if not self._late:
+                self._before_late = (self._acc, self._wsum, self.mean_age)
+            late = self._late
+            late.append((t_sim, off))
+            # a step, not a backlog: the late samples keep arriving at the pace they were
+            # taken (a flight controller that stalled reads its queue in one burst instead)
+            span_sim = t_sim - late[0][0]
+            span_wall = span_sim + off - late[0][1]
+            if (len(late) >= cfg.step_samples and span_sim >= 0.5 * cfg.step_s
+                    and span_wall >= 0.5 * span_sim):
+                age = self._re_anchor()
+        else:
+            self._late.clear()
         self.age = age
         if not self.rate_ok:
             return None
@@ -202,17 +225,37 @@ class LinkClock:
         a = self.mean_age - 0.5 * self.period if math.isfinite(self.period) else 0.0
         return a if a > 0.0 else 0.0
 
+    def _re_anchor(self) -> float:
+        """A clock step: the simulator stalled and carried on, so every sample from the first
+        late one on is offset by the stall. Rebuild the least offsets from those samples only
+        (the clock rate and the link's mean age carry on) and return the newest one's age."""
+        self.steps += 1
+        win: deque[tuple[float, float]] = deque()
+        for t, off in self._late:
+            while win and win[-1][1] >= off:
+                win.pop()
+            win.append((t, off))
+        self._window = win
+        self._blocks.clear()
+        self._block_start = self._late[0][0]
+        self._block_min = win[0][1]
+        # the stall is no age of the link: forget what the late samples added to the mean
+        self._acc, self._wsum, self.mean_age = self._before_late
+        self._prev = None
+        self._late.clear()
+        return self._window[-1][1] - win[0][1]
+
     def _close_block(self, t_sim: float) -> None:
         cfg = self.config
         blocks = self._blocks
         if math.isfinite(self._block_min):
             if blocks and self._block_min > blocks[-1][1] + cfg.step_s:
-                # a clock step (the simulator stalled and re-anchored, or restarted):
-                # the old least offsets no longer apply
+                # a clock step the per-sample test did not see (loss): the old least offsets
+                # no longer apply; the clock rate and the link are what they were
                 self.steps += 1
                 blocks.clear()
-                self._window.clear()
-                self.rate_ok = False
+                self._window = deque(w for w in self._window if w[0] >= self._block_start)
+                self._prev = None
             blocks.append((self._block_start, self._block_min))
             while len(blocks) > 1 and blocks[0][0] < t_sim - cfg.window_s - cfg.block_s:
                 blocks.popleft()

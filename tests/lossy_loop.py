@@ -82,8 +82,16 @@ def fly(
     latency: LatencyConfig | None = None,
     compute_s: float = 0.0002,
     arm_at_s: float = 0.2,
+    stalls: tuple[tuple[float, float], ...] = (),
+    fc_stalls: tuple[tuple[float, float], ...] = (),
 ) -> LoopResult:
-    """Fly ``steps`` (time s, target) on the stand through the emulated link."""
+    """Fly ``steps`` (time s, target) on the stand through the emulated link.
+
+    ``stalls``: ``(t_sim, duration)`` pairs, s: the simulator process stops for ``duration`` of
+    wall-clock time before the period at ``t_sim`` (no periods, no telemetry) and then carries
+    on from where it was, as a real-time simulator that re-anchors its clock after a stall of
+    the machine does: from then on simulation time runs ``duration`` behind the wall clock.
+    """
     rng = np.random.default_rng(seed)
     store = ParamStore(None)
     core = FlightCore(store.attitude, store.config)
@@ -116,11 +124,23 @@ def fly(
     last: tuple[int, Any] | None = None
     armed_done = False
     n_periods = int(round(duration_s / PERIOD_S))
+    burst: dict[float, float] = {}  # end of an FC stall: wall time of the next queued read
     for k in range(n_periods + 1):
         t_k = k * PERIOD_S
+        w_k = t_k + sum(d for t_s, d in stalls if t_s <= t_k)  # wall clock of this period
         # deliver everything that arrives before this period starts
-        while events and events[0][0] < t_k:
-            t_ev, _, kind, payload = heapq.heappop(events)
+        while events and events[0][0] < w_k:
+            t_ev = events[0][0]
+            wake = next((a + d for a, d in fc_stalls if a <= t_ev < a + d), None)
+            if wake is not None and events[0][2] == TEL:
+                if w_k < wake:
+                    break
+                t_burst = burst.get(wake, wake)
+                burst[wake] = t_burst + compute_s
+                _, _, kind, payload = heapq.heappop(events)
+                t_ev = t_burst
+            else:
+                t_ev, _, kind, payload = heapq.heappop(events)
             if kind == CMD:
                 stamp, controls, mode = payload
                 sim.on_actuator(stamp, controls, mode)
@@ -153,5 +173,5 @@ def fly(
             goal = sched.pop(0)[1]
         res.t.append(t_k)
         res.error_deg.append(math.degrees(qm.angle_between(sim.state.q, goal)))
-        send(t_k, TEL, (tel.time_us // 1000, tuple(tel.q), tuple(tel.rates)))
+        send(w_k, TEL, (tel.time_us // 1000, tuple(tel.q), tuple(tel.rates)))
     return res

@@ -81,6 +81,41 @@ def test_clock_step_and_restart_restart_the_estimate() -> None:
     assert clock.steps == 2 and ages[0] is None
 
 
+def test_a_stalled_simulator_is_re_anchored_without_losing_the_link() -> None:
+    """The simulator stops 0.1 s and carries on: from then on every sample arrives 0.1 s later
+    on the wall clock. The age must not read 0.1 s for long, nor be withheld, nor inflate the
+    link's mean age (all three made the loop ring after a stall on a jittery link)."""
+    rng = np.random.default_rng(5)
+    clock = LinkClock()
+    d = rng.uniform(0.0, 0.02, 1000)
+    _feed(clock, d)
+    uplink_before = clock.uplink_age
+    ages = _feed(clock, d, t0_wall=100.1 + 1000 * P, t0_sim=1000 * P)
+    assert clock.steps == 1 and clock.rate_ok
+    assert all(a is not None for a in ages)
+    cfg = clock.config
+    first_good = next(i for i, a in enumerate(ages) if a is not None and a < cfg.step_s)
+    assert first_good <= 4 * cfg.step_samples  # re-anchored within a few samples
+    settled = np.array(ages[first_good + 50:], dtype=float)
+    assert np.max(np.abs(settled - (d[first_good + 50:] - d.min()))) < 0.003
+    assert abs(clock.uplink_age - uplink_before) < 0.002
+
+
+def test_a_backlog_read_at_once_is_old_not_a_clock_step() -> None:
+    """The flight controller stalls 0.1 s and then reads its queue in one burst: those samples
+    really are old (their age is right), and the fresh ones after them have their usual age."""
+    rng = np.random.default_rng(6)
+    clock = LinkClock()
+    _feed(clock, rng.uniform(0.0, 0.002, 1000))
+    t_sim0, t_wall0 = 1000 * P, 100.0 + 1000 * P + 0.1  # 50 samples queued meanwhile
+    backlog = [clock.observe(t_sim0 + k * P, t_wall0 + k * 1e-5) for k in range(50)]
+    truth = [t_wall0 + k * 1e-5 - (100.0 + t_sim0 + k * P) for k in range(50)]
+    assert clock.steps == 0
+    assert np.max(np.abs(np.array(backlog, dtype=float) - truth)) < 0.003
+    fresh = _feed(clock, np.full(100, 0.001), t0_wall=100.0, t0_sim=t_sim0 + 50 * P)
+    assert clock.steps == 0 and max(a for a in fresh if a is not None) < 0.003
+
+
 def test_uplink_age_grows_with_jitter_and_loss() -> None:
     rng = np.random.default_rng(4)
     clean, lossy = LinkClock(), LinkClock()
@@ -261,3 +296,19 @@ def test_lossy_jittery_emulated_link_every_step_settles(seed: int) -> None:
     plain = fly(JITTERY, STEPS, 6.0, seed=seed, compensate=False)
     # the same link without compensation rings (this is what the module is for)
     assert _ringing(plain.t, plain.error_deg) > _ringing(comp.t, comp.error_deg)
+
+
+def test_a_simulator_stall_does_not_upset_the_hold_on_a_jittery_link() -> None:
+    """Holding 30 deg of roll over the jittery link, the simulator stalls (50, 100, 200 ms) and
+    re-anchors its clock. The hold stays within about the band; before the clock re-anchored
+    (it withheld the age and let the stall inflate the link's mean age) the same runs swung
+    out by up to 17 deg (median 2.9)."""
+    steps = [(0.5, qm.from_axis_angle((1.0, 0.0, 0.0), 30.0 * DEG))]
+    worst = []
+    for stall in (0.05, 0.1, 0.2):
+        for seed in range(6):
+            r = fly(JITTERY, steps, 2.5, seed=seed, stalls=((1.5, stall),))
+            t, e = np.asarray(r.t), np.asarray(r.error_deg)
+            worst.append(float(e[t > 1.5].max()))
+    assert float(np.median(worst)) < 1.5, worst
+    assert max(worst) < 4.0, worst
