@@ -130,6 +130,14 @@ def scale_torque(
     )
 
 
+def _push_least(win: deque[tuple[float, float]], t_sim: float, off: float) -> None:
+    """Append ``(t_sim, off)`` to a sliding-minimum window (offsets rising from the front):
+    drop the samples it makes irrelevant, so ``win[0]`` is the least offset."""
+    while win and win[-1][1] >= off:
+        win.pop()
+    win.append((t_sim, off))
+
+
 class LinkClock:
     """Age of telemetry samples from their simulation time and their wall-clock arrival.
 
@@ -173,9 +181,7 @@ class LinkClock:
         if off < self._block_min:
             self._block_min = off
         win = self._window
-        while win and win[-1][1] >= off:
-            win.pop()
-        win.append((t_sim, off))
+        _push_least(win, t_sim, off)
         horizon = t_sim - cfg.window_s
         while win[0][0] < horizon:
             win.popleft()
@@ -232,9 +238,7 @@ class LinkClock:
         self.steps += 1
         win: deque[tuple[float, float]] = deque()
         for t, off in self._late:
-            while win and win[-1][1] >= off:
-                win.pop()
-            win.append((t, off))
+            _push_least(win, t, off)
         self._window = win
         self._blocks.clear()
         self._block_start = self._late[0][0]
