@@ -247,7 +247,7 @@ class LinkClock:
         self._acc, self._wsum, self.mean_age = self._before_late
         self._prev = None
         self._late.clear()
-        return self._window[-1][1] - win[0][1]
+        return win[-1][1] - win[0][1]
 
     def _close_block(self, t_sim: float) -> None:
         cfg = self.config

@@ -91,6 +91,9 @@ def fly(
     wall-clock time before the period at ``t_sim`` (no periods, no telemetry) and then carries
     on from where it was, as a real-time simulator that re-anchors its clock after a stall of
     the machine does: from then on simulation time runs ``duration`` behind the wall clock.
+    ``fc_stalls``: ``(t_wall, duration)`` pairs, s: the flight controller stops instead; the
+    telemetry that arrives meanwhile waits in its socket and is read in one burst afterwards
+    (``compute_s`` apart).
     """
     rng = np.random.default_rng(seed)
     store = ParamStore(None)

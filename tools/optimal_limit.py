@@ -5,7 +5,7 @@ For each step: the lag-free rate-limited band time (analysis.bounds), the lag-aw
 the SLERP law and the PX4-style baseline flown in the same in-process simulation as
 tools/compare_controllers.py, and what that optimum means for the "30 % faster than the
 baseline" target: the largest time reduction any controller can reach. Prints a markdown table
-(docs/CONTROL.md quotes it). Each optimum takes IPOPT 10 s to a few minutes.
+(docs/CONTROL.md quotes it). Each optimum takes IPOPT 3 to 20 s on this machine.
 
     .venv/bin/python tools/optimal_limit.py --jobs 2
     .venv/bin/python tools/optimal_limit.py --steps roll:135 --collective hover
