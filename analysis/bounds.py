@@ -31,8 +31,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from fc import quaternion as qm
-from fc.quaternion import Quat, Vec3
+from geometry import quaternion as qm
+from geometry.quaternion import Quat, Vec3
 from sitl.vehicle import GRAVITY, Vehicle
 
 __all__ = [

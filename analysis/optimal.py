@@ -29,7 +29,7 @@ rotor speeds exact exponentials at the stage times as in :mod:`sitl.dynamics`):
 - the body rate never above ``rate_max``; the angle never past the target by more than
   ``overshoot_rad``;
 - ``collective = "hover"``: the commanded thrust of the four rotors adds up to the weight
-  at every period, as :class:`fc.mixer.Mixer` keeps it while the torque demand fits (and as
+  at every period, as :class:`fc.control.mixer.Mixer` keeps it while the torque demand fits (and as
   :mod:`analysis.bounds` assumes); ``"free"``: any command in ``[0, 1]`` on each pair (a
   saturating mixer may drop the collective to give more torque);
 - minimise ``T``.

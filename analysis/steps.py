@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from fc import quaternion_batch as qb
+from geometry import quaternion_batch as qb
 
 Array = NDArray[np.float64]
 

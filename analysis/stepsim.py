@@ -4,7 +4,7 @@ test stand (centre of mass pinned, free rotation), collective held at the contro
 estimate. Pure computation (no I/O); used by tools/compare_controllers.py, tools/sweep_gains.py
 and the control-quality tests.
 
-The controller sees its airframe estimates (:class:`fc.params.AttitudeParams`, built from the
+The controller sees its airframe estimates (:class:`fc.params.table.AttitudeParams`, built from the
 vehicle by :func:`params_for_vehicle`); a :class:`Case` can make them wrong on purpose (inertia,
 thrust coefficient) and change the simulated vehicle (motor lag), the sensors (gyro noise and
 bias, drawn from a seeded ``numpy.random.Generator``) or add a constant disturbance torque.
@@ -24,11 +24,11 @@ from numpy.typing import NDArray
 
 from analysis.bounds import StepBound, step_bound
 from analysis.steps import StepMetrics, step_metrics
-from fc.attitude import SlerpAttitudeController
-from fc.mixer import Mixer
-from fc.params import AttitudeParams, hover_thrust_fraction, params_from_mapping
-from fc.px4_attitude import Px4AttitudeController
-from fc.quaternion import Quat, Vec3
+from fc.control.mixer import Mixer
+from fc.control.px4.attitude import Px4AttitudeController
+from fc.control.slerp import SlerpAttitudeController
+from fc.params.table import AttitudeParams, hover_thrust_fraction, params_from_mapping
+from geometry.quaternion import Quat, Vec3
 from sitl.batch import BatchState, BatchVehicles, step_batch
 from sitl.disturbance import Scenario, draw_gyro_bias, measure
 from sitl.dynamics import initial_state, make_stepper

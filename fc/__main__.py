@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from fc.params import ParamError
+from fc.params.table import ParamError
 from fc.scenario import ScenarioError, load_scenario
 from protocol.canbus import bus_has_relay_process
 from protocol.mavlink import Endpoint, LinkError, parse_endpoint
@@ -209,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     can_port = None
     try:
         if args.can != "none":
-            from fc.can_output import CanOutput
+            from fc.link.can_output import CanOutput
 
             can_port = CanOutput(args.can, node_id=args.can_node_id, log_path=args.can_log)
             can_port.open()

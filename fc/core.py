@@ -19,12 +19,12 @@ import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
-from fc import quaternion as qm
-from fc.attitude import SlerpAttitudeController
-from fc.latency import LatencyConfig, LinkDelayCompensator, scale_torque
-from fc.mixer import Mixer, MixerOutput
-from fc.params import AttitudeParams, hover_thrust_fraction
-from fc.px4_attitude import Px4AttitudeController, max_axis_torques
+from fc.control.mixer import Mixer, MixerOutput
+from fc.control.px4.attitude import Px4AttitudeController, max_axis_torques
+from fc.control.slerp import SlerpAttitudeController
+from fc.link.latency import LatencyConfig, LinkDelayCompensator, scale_torque
+from fc.params.table import AttitudeParams, hover_thrust_fraction
+from geometry import quaternion as qm
 
 ZERO3: qm.Vec3 = (0.0, 0.0, 0.0)
 
@@ -143,7 +143,7 @@ class FlightCore:
             self.link_delay.clock = old.clock  # the clock estimate survives a parameter change
 
     def enable_link_delay(self, config: LatencyConfig | None = None) -> None:
-        """Compensate the transport delay of a real-time link (fc/latency.py): the law steers
+        """Compensate the transport delay of a real-time link (fc/link/latency.py): the law steers
         on the state predicted to when the command takes effect. Never in lockstep, where
         there is no transport delay in simulation time. ``t_wall`` must then be a clock that
         runs at the simulator's real-time rate (the process's monotonic clock)."""

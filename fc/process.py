@@ -20,12 +20,12 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from fc import quaternion as qm
 from fc.core import MAV_SEVERITY_WARNING, FlightCore, MainMode
-from fc.gcs import GcsProtocol
-from fc.params import ParamError
-from fc.paramstore import ParamStore
+from fc.link.gcs import GcsProtocol
+from fc.params.store import ParamStore
+from fc.params.table import ParamError
 from fc.scenario import Scenario, ScenarioPlayer
+from geometry import quaternion as qm
 from protocol.mavlink import (
     HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP,
     MAV_MODE_FLAG_SAFETY_ARMED,
@@ -81,7 +81,7 @@ class FcOptions:
     exit_after_scenario: bool = True
     #: lockstep only: poll this long (s) for the simulator's answer before sleeping in epoll
     spin_wait_s: float = 0.0005
-    #: real time only: compensate the link's transport delay (fc/latency.py); never in lockstep
+    #: real time only: compensate the link's transport delay (fc/link/latency.py); never in lockstep
     link_delay_comp: bool = True
     extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
         default_factory=list
@@ -132,7 +132,7 @@ class FlightController:
         self.t_sim = 0.0
         self._next_sim_heartbeat = 0.0
         self.errors: list[str] = []
-        self.can: Any = None  # fc.can_output.CanOutput when a CAN bus is configured
+        self.can: Any = None  # fc.link.can_output.CanOutput when a CAN bus is configured
 
     # -- life cycle ----------------------------------------------------------------------------
     def start(self) -> None:

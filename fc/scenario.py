@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fc import quaternion as qm
+from geometry import quaternion as qm
 
 SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 

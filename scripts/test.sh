@@ -3,6 +3,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh
-.venv/bin/ruff check fc sitl protocol analysis tools tests
+.venv/bin/ruff check geometry fc sitl protocol analysis tools tests
 .venv/bin/mypy
 .venv/bin/python -m pytest -q "$@"

@@ -36,7 +36,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from fc.quaternion import rotate
+from geometry.quaternion import rotate
 from sitl.vehicle import GRAVITY, Vehicle, inverse_inertia
 
 Vec3 = tuple[float, float, float]

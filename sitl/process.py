@@ -254,7 +254,7 @@ class SimulatorCore:
         environment: Environment | None = None,
         initial: State | None = None,
     ) -> None:
-        from fc.quaternion import from_euler
+        from geometry.quaternion import from_euler
 
         self.vehicle = vehicle
         self.config = config

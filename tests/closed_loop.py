@@ -14,11 +14,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from fc import quaternion as qm
-from fc.attitude import SlerpAttitudeController
-from fc.mixer import Mixer, allocation_matrix
-from fc.params import AttitudeParams, hover_thrust_fraction
-from fc.quaternion import Quat, Vec3
+from fc.control.mixer import Mixer, allocation_matrix
+from fc.control.slerp import SlerpAttitudeController
+from fc.params.table import AttitudeParams, hover_thrust_fraction
+from geometry import quaternion as qm
+from geometry.quaternion import Quat, Vec3
 
 
 @dataclass

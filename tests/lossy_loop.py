@@ -2,7 +2,7 @@
 
 A discrete-event model of what `tools/lossy_proxy.py` does between `python -m sitl` (real time)
 and `python -m fc`, with no sockets and no clock: deterministic by seed and much faster than
-real processes, so the link-delay compensation (fc/latency.py) can be checked in a unit test.
+real processes, so the link-delay compensation (fc/link/latency.py) can be checked in a unit test.
 
 - The simulator runs one period every 2 ms of (simulation = wall) time and sends telemetry of
   the new period right after it; it holds the newest-stamped command it has received
@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from fc import quaternion as qm
 from fc.core import FlightCore
-from fc.latency import LatencyConfig
-from fc.paramstore import ParamStore
+from fc.link.latency import LatencyConfig
+from fc.params.store import ParamStore
+from geometry import quaternion as qm
 from sitl.process import SimConfig, SimulatorCore
 from sitl.vehicle import default_vehicle
 

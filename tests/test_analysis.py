@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from analysis.flightlog import FlightLogError, load_flight
 from analysis.steps import step_metrics
-from fc import quaternion as qm
+from geometry import quaternion as qm
 from protocol.tlog import TlogWriter, iter_tlog_packets, read_tlog
 from tests.sitl_pair import SitlPair, wait_for
 

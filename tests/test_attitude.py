@@ -13,10 +13,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fc import quaternion as qm
-from fc.attitude import SlerpAttitudeController, accel_capacity
-from fc.mixer import Mixer
-from fc.params import default_params, hover_thrust_fraction, with_param
+from fc.control.mixer import Mixer
+from fc.control.slerp import SlerpAttitudeController, accel_capacity
+from fc.params.table import default_params, hover_thrust_fraction, with_param
+from geometry import quaternion as qm
 from tests.closed_loop import bang_bang_time, simulate, step_metrics
 
 P = default_params()

@@ -17,7 +17,7 @@ from analysis.bounds import (
     rest_to_rest_band_time,
     step_bound,
 )
-from fc import quaternion as qm
+from geometry import quaternion as qm
 from sitl.dynamics import initial_state, make_stepper
 from sitl.vehicle import GRAVITY, Vehicle, load_vehicle
 

@@ -11,7 +11,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from fc.can_output import CanOutput
+from fc.link.can_output import CanOutput
 from protocol import dronecan as dc
 from sitl.can_escs import ESC_NODE_BASE, ActuatorSelector, CanEscs, EscModel
 from sitl.vehicle import default_vehicle

@@ -1,4 +1,4 @@
-"""fc/can_output.py over python-can's virtual bus: RawCommand frames byte-exact with the codec,
+"""fc/link/can_output.py over python-can's virtual bus: RawCommand frames byte-exact with the codec,
 NodeStatus on simulation time, ESC health events on both clocks, ESC_STATUS packing."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from fc.can_output import (
+from fc.link.can_output import (
     ESC_OFFLINE_S,
     ESC_STATUS_RATE_HZ,
     MAV_SEVERITY_CRITICAL,

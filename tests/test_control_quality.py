@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from analysis.stepsim import CASES, StepJob, fly_batch, params_for_vehicle
-from fc import quaternion as qm
+from geometry import quaternion as qm
 from sitl.vehicle import load_vehicle
 
 DEG = math.pi / 180.0

@@ -392,7 +392,7 @@ def test_step_rejects_bad_dt_and_quaternion_stays_unit() -> None:
 
 
 def test_rotate_matches_quaternion_sandwich() -> None:
-    from fc import quaternion as qm
+    from geometry import quaternion as qm
 
     q = qm.normalize((0.3, -0.5, 0.2, 0.7))
     vb = (0.4, -1.2, 2.0)
@@ -459,7 +459,7 @@ def test_sensor_noise_statistics_and_bias() -> None:
         assert abs(sum(c * c for c in qm_) - 1.0) < 1e-12
         ws.append(wm)
         # body-frame error rotation conj(q0) * qm: angle per axis ~ N(0, std)
-        from fc import quaternion as qm
+        from geometry import quaternion as qm
 
         e = qm.mul(qm.conj(q0), qm_)
         angles.append([2 * c for c in e[1:]])

@@ -1,4 +1,4 @@
-"""The flight core (fc/core.py), the parameter store and its files (fc/paramstore.py) and
+"""The flight core (fc/core.py), the parameter store and its files (fc/params/store.py) and
 scenarios (fc/scenario.py), with no socket: times are given, files live in tmp_path."""
 
 from __future__ import annotations
@@ -12,10 +12,9 @@ from pathlib import Path
 import pytest
 from pymavlink import mavparm
 
-from fc import quaternion as qm
 from fc.core import AUTO_LOITER, FcConfig, FlightCore, MainMode
-from fc.params import ParamError
-from fc.paramstore import ParamStore, read_parm, write_parm
+from fc.params.store import ParamStore, read_parm, write_parm
+from fc.params.table import ParamError
 from fc.scenario import (
     SCENARIOS_DIR,
     ScenarioError,
@@ -23,6 +22,7 @@ from fc.scenario import (
     load_scenario,
     parse_scenario,
 )
+from geometry import quaternion as qm
 
 ROOT = Path(__file__).resolve().parent.parent
 LEVEL = qm.IDENTITY
@@ -291,7 +291,7 @@ def test_mavproxy_parm_format_both_ways(tmp_path: Path) -> None:
 WRITER = r"""
 import os, sys, time
 from pathlib import Path
-from fc.paramstore import write_parm
+from fc.params.store import write_parm
 path = Path(sys.argv[1])
 write_parm(path, {f"P{i:07d}": 1.0 for i in range(200_000)})
 print("saved", flush=True)

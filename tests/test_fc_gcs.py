@@ -1,4 +1,4 @@
-"""The ground-station protocol (fc/gcs.py) with no socket: messages go through the real MAVLink
+"""The ground-station protocol (fc/link/gcs.py) with no socket: messages go through the real MAVLink
 codec as bytes (a ground station's packer, the flight controller's decoder) and back."""
 
 from __future__ import annotations
@@ -10,9 +10,8 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from fc import quaternion as qm
 from fc.core import AUTO_LOITER, FlightCore, MainMode
-from fc.gcs import (
+from fc.link.gcs import (
     CAPABILITIES,
     DEFAULT_INTERVALS_US,
     GcsProtocol,
@@ -20,7 +19,8 @@ from fc.gcs import (
     encode_param_value,
     float32_decimal,
 )
-from fc.paramstore import ParamStore
+from fc.params.store import ParamStore
+from geometry import quaternion as qm
 from protocol.mavlink import MavCodec
 
 GCS_SYS, GCS_COMP = 255, 190

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from fc.paramstore import ParamStore, read_parm
+from fc.params.store import ParamStore, read_parm
 from tests.sitl_pair import ROOT, SitlPair, free_udp_port, wait_for
 
 MODULES = "link,signing,param,cmdlong,mode,arm"

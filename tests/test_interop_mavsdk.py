@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from fc import quaternion as qm
+from geometry import quaternion as qm
 from tests.sitl_pair import SitlPair, free_udp_port, wait_for
 
 try:

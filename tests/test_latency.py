@@ -1,5 +1,5 @@
-"""Link-delay compensation (fc/latency.py): the age estimate, the predictor against a brute-force
-integration, the derating, and closed loops over an emulated lossy, jittery link
+"""Link-delay compensation (fc/link/latency.py): the age estimate, the predictor against a
+brute-force integration, the derating, and closed loops over an emulated lossy, jittery link
 (tests/lossy_loop.py: the real simulator core and flight core, no sockets)."""
 
 from __future__ import annotations
@@ -9,17 +9,17 @@ import math
 import numpy as np
 import pytest
 
-from fc import quaternion as qm
 from fc.core import FlightCore
-from fc.latency import (
+from fc.link.latency import (
     CommandPredictor,
     LatencyConfig,
     LinkClock,
     derating,
     scale_torque,
 )
-from fc.paramstore import ParamStore
+from fc.params.store import ParamStore
 from fc.process import FcOptions, FlightController
+from geometry import quaternion as qm
 from protocol.mavlink import parse_endpoint
 from tests.lossy_loop import LinkFaults, fly
 

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fc.mixer import FEASIBLE_TOL_N, Mixer, MixerOutput
-from fc.params import AttitudeParams, default_params, hover_thrust_fraction, with_param
+from fc.control.mixer import FEASIBLE_TOL_N, Mixer, MixerOutput
+from fc.params.table import AttitudeParams, default_params, hover_thrust_fraction, with_param
 
 P = default_params()
 HOVER = hover_thrust_fraction(P)

@@ -18,7 +18,7 @@ from analysis.optimal import (
     time_optimal_step,
 )
 from analysis.stepsim import fly_step, params_for_vehicle
-from fc import quaternion as qm
+from geometry import quaternion as qm
 from sitl.dynamics import initial_state, make_stepper
 from sitl.vehicle import GRAVITY, load_vehicle
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fc import params as fp
-from fc.params import (
+from fc.params import table as fp
+from fc.params.table import (
     ATTITUDE_PARAMS,
     GRAVITY,
     AttitudeParams,
@@ -25,7 +25,7 @@ from fc.params import (
     with_param,
 )
 
-DEFAULT_TOML = Path(__file__).resolve().parents[1] / "fc" / "default_params.toml"
+DEFAULT_TOML = Path(__file__).resolve().parents[1] / "fc" / "params" / "default_params.toml"
 
 
 def test_table_covers_every_field_once_with_mavlink_names():

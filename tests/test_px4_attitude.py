@@ -1,5 +1,5 @@
-"""The PX4-style cascade (fc/px4_attitude.py): PX4's structure, limits and closed-loop flight
-(tests/closed_loop.py: rigid body, rotor lag, the real mixer in the loop)."""
+"""The PX4-style cascade (fc/control/px4/attitude.py): PX4's structure, limits and
+closed-loop flight (tests/closed_loop.py: rigid body, rotor lag, the real mixer in the loop)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ from typing import Any
 
 import pytest
 
-from fc import quaternion as qm
-from fc.attitude import accel_capacity
+from fc.control.px4.attitude import Px4AttitudeController, max_axis_torques
+from fc.control.slerp import accel_capacity
 from fc.core import FlightCore
-from fc.params import default_params, with_param
-from fc.px4_attitude import Px4AttitudeController, max_axis_torques
+from fc.params.table import default_params, with_param
+from geometry import quaternion as qm
 from tests.closed_loop import simulate
 
 P = with_param(default_params(), "ATT_CONTROLLER", 1)

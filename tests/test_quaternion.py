@@ -1,4 +1,4 @@
-"""Property tests for fc.quaternion: algebra, the seed's kinematics, slerp, conversions."""
+"""Property tests for geometry.quaternion: algebra, the seed's kinematics, slerp, conversions."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fc import quaternion as qm
+from geometry import quaternion as qm
 
 settings.register_profile("fc", max_examples=150, deadline=None)
 settings.load_profile("fc")

@@ -1,4 +1,4 @@
-"""fc.quaternion_batch: row-by-row agreement with fc.quaternion and with scipy's Slerp."""
+"""geometry.quaternion_batch: row-by-row agreement with geometry.quaternion and scipy's Slerp."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation, Slerp
 
-from fc import quaternion as qm
-from fc import quaternion_batch as qb
+from geometry import quaternion as qm
+from geometry import quaternion_batch as qb
 
 # componentwise agreement with the tuple code: the same formulas, so only the last few ulps of
 # numpy's vectorised sin/cos/atan2 against libm's may differ

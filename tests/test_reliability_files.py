@@ -20,7 +20,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from fc.paramstore import FC_PARAMS, ParamStore, read_parm  # noqa: E402
+from fc.params.store import FC_PARAMS, ParamStore, read_parm  # noqa: E402
 from tests.reliability_util import Gcs, free_ports, record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -139,7 +139,7 @@ def test_parameter_file_survives_sigkill_during_a_param_set_storm(tmp_path: Path
     rng = np.random.default_rng(8)
     spec = next(s for s in FC_PARAMS if s.name == "COM_OF_LOSS_T")
     # the FC's own table size (PARAM_VALUE param_count): the table may differ from this
-    # process's import while colleagues edit fc/params.py
+    # process's import while colleagues edit fc/params/table.py
     n_params = len(ParamStore(None))
     kills = 0
     sets_sent = 0
@@ -175,7 +175,7 @@ def test_parameter_file_survives_sigkill_during_a_param_set_storm(tmp_path: Path
         assert problems == [], f"round {round_}: {problems}"
         assert len(values) == n_params, f"round {round_}: {len(values)} of {n_params} parameters"
         res = subprocess.run([sys.executable, "-c", "import sys; from pathlib import Path; "
-                              "from fc.paramstore import ParamStore; "
+                              "from fc.params.store import ParamStore; "
                               "sys.exit(len(ParamStore(Path(sys.argv[1])).load()))", str(parm)],
                              cwd=str(ROOT), timeout=30)
         assert res.returncode == 0, f"round {round_}: the file does not load cleanly"

@@ -26,7 +26,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from fc import quaternion as qm  # noqa: E402
+from geometry import quaternion as qm  # noqa: E402
 from protocol.tlog import read_tlog  # noqa: E402
 from tests.fuzz_frames import datagrams  # noqa: E402
 from tests.reliability_util import (  # noqa: E402
@@ -219,7 +219,7 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path, bus_kind: str) -> None:
     from protocol.canbus import free_udploop_base, open_bus, start_hub
 
     if not (ROOT / "fc" / "can_output.py").exists():
-        pytest.skip("fc/can_output.py (the CAN integration) is missing")
+        pytest.skip("fc/link/can_output.py (the CAN integration) is missing")
     sim_port, gcs_port = free_ports(2)
     scen = write_scenario(tmp_path / "hold.toml",
                           ["t = 0.2\narm = true",

@@ -28,7 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from analysis.flightlog import load_flight  # noqa: E402
 from analysis.steps import step_metrics  # noqa: E402
-from fc import quaternion as qm  # noqa: E402
+from geometry import quaternion as qm  # noqa: E402
 from protocol.tlog import read_tlog  # noqa: E402
 from tests.reliability_util import (  # noqa: E402
     Gcs,
@@ -72,7 +72,7 @@ LOSSY = {
     "20 ms jitter": ["--jitter-ms", "20"],
 }
 #: loss (or duplication) together with 20 ms of jitter: without the FC's link-delay
-#: compensation (fc/latency.py) the loop rang (bursts up to ~20 deg) and steps did not settle
+#: compensation (fc/link/latency.py) the loop rang (bursts up to ~20 deg) and steps did not settle
 LOSSY_AND_JITTER = {
     "10% loss, 5% dup, 5% reorder, 20 ms jitter": ["--loss", "10", "--dup", "5", "--reorder",
                                                    "5", "--jitter-ms", "20"],

@@ -26,7 +26,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from fc import quaternion as qm  # noqa: E402
+from geometry import quaternion as qm  # noqa: E402
 from protocol.tlog import read_tlog  # noqa: E402
 from tests.reliability_util import (  # noqa: E402
     Gcs,

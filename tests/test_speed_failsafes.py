@@ -17,8 +17,8 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from fc import quaternion as qm
 from fc.core import FcConfig
+from geometry import quaternion as qm
 from protocol.tlog import read_tlog
 from tests.sitl_pair import SitlPair
 

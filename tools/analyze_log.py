@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
         _err(f"error: --vehicle: {exc}")
         return EXIT_USAGE
     if args.rate_max_dps is None:
-        from fc.params import default_params
+        from fc.params.table import default_params
 
         rate_max = math.radians(default_params().rate_max_dps)
     elif args.rate_max_dps < 0 or math.isnan(args.rate_max_dps):

@@ -20,7 +20,7 @@ d. lockstep real-time factor of the two real processes (``python -m sitl --locks
    CPU seconds (user + system of both processes; robust on a loaded machine) / real time (1.0);
 e. tlog read throughput of ``protocol.tlog.read_tlog`` / pymavlink's ``recv_match`` loop
    (``tools/bench_tlog.py``);
-f. batched slerp over 1,000,000 quaternion pairs (``fc.quaternion_batch.slerp``) /
+f. batched slerp over 1,000,000 quaternion pairs (``geometry.quaternion_batch.slerp``) /
    ``scipy.spatial.transform.Slerp`` on the same pairs (values checked to agree to 1e-12, as
    rotations).
 
@@ -488,7 +488,7 @@ def bench_slerp(quick: bool, pairs: int = SLERP_PAIRS) -> Figure:
     try:
         from scipy.spatial.transform import Rotation, Slerp
 
-        from fc import quaternion_batch as qb
+        from geometry import quaternion_batch as qb
 
         rng = np.random.default_rng(1)
         a = rng.normal(size=(pairs, 4))

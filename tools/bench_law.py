@@ -4,9 +4,9 @@ Usage: .venv/bin/python tools/bench_law.py [--steps N] [--rounds R] [--quick]
 
 Times many consecutive steps with ``time.perf_counter_ns`` and reports the median per-step cost
 over R rounds, next to baselines measured in the same run (a bare Python function-call loop and
-one ``fc.quaternion.mul``), so the ratio is comparable across machines. The states cycle through
-a precomputed set of attitudes/rates (small and large errors, a saturating step), so both the
-mixer's fast path and its desaturation path are exercised.
+one ``geometry.quaternion.mul``), so the ratio is comparable across machines. The states cycle
+through a precomputed set of attitudes/rates (small and large errors, a saturating step), so both
+the mixer's fast path and its desaturation path are exercised.
 """
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fc import quaternion as qm  # noqa: E402
-from fc.attitude import SlerpAttitudeController  # noqa: E402
-from fc.mixer import Mixer  # noqa: E402
-from fc.params import default_params, hover_thrust_fraction  # noqa: E402
+from fc.control.mixer import Mixer  # noqa: E402
+from fc.control.slerp import SlerpAttitudeController  # noqa: E402
+from fc.params.table import default_params, hover_thrust_fraction  # noqa: E402
+from geometry import quaternion as qm  # noqa: E402
 
 
 def _states(n: int, big: bool) -> list[tuple[qm.Quat, qm.Vec3, qm.Quat]]:
@@ -145,7 +145,7 @@ def main() -> int:
         ("law update only", law_only),
         ("mixer mix only (fast path)", mix_only),
         ("baseline: bare Python call loop (4 args)", call_loop),
-        ("baseline: one fc.quaternion.mul", mul_loop),
+        ("baseline: one geometry.quaternion.mul", mul_loop),
     ]
     costs = _time_per_step([fn for _, fn in named], steps, rounds)
     rows = [(name, us, best) for (name, _), (us, best) in zip(named, costs, strict=True)]
@@ -175,8 +175,8 @@ def main() -> int:
 def _settling_table() -> None:
     """Rest-to-rest steps flown in tests/closed_loop.py (rotor lag, mixer in the loop):
     settling to 2 deg vs the bang-bang bound (hover-collective torque, rate limit)."""
-    from fc.attitude import accel_capacity
-    from fc.params import with_param
+    from fc.control.slerp import accel_capacity
+    from fc.params.table import with_param
     from tests.closed_loop import bang_bang_time, simulate, step_metrics
 
     print("| step | ATT_RATE_MAX | settle to 2 deg | bang-bang bound | ratio | overshoot "

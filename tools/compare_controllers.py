@@ -33,8 +33,8 @@ from analysis.stepsim import (  # noqa: E402
     fly_batch,
     params_for_vehicle,  # noqa: E402
 )
-from fc import quaternion as qm  # noqa: E402
-from fc.quaternion import Quat  # noqa: E402
+from geometry import quaternion as qm  # noqa: E402
+from geometry.quaternion import Quat  # noqa: E402
 from sitl.vehicle import load_vehicle  # noqa: E402
 
 DEG = math.pi / 180.0

@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 from analysis.bounds import step_bound  # noqa: E402
 from analysis.optimal import OptimalStepError, time_optimal_step  # noqa: E402
 from analysis.stepsim import fly_step, params_for_vehicle  # noqa: E402
-from fc import quaternion as qm  # noqa: E402
+from geometry import quaternion as qm  # noqa: E402
 from sitl.vehicle import VehicleError, load_vehicle  # noqa: E402
 
 DEG = math.pi / 180.0

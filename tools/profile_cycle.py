@@ -17,14 +17,14 @@ own time (pstats ``tottime``) to a part and divides by the number of control cyc
 ``control steps``):
 
 - decode: pymavlink parse/decode/unpack, ``protocol.mavlink`` decode and ``FastUnpacker``;
-- law: ``fc.attitude``; mixer: ``fc.mixer``;
+- law: ``fc.control.slerp``; mixer: ``fc.control.mixer``;
 - encode: pymavlink pack/encode/send, ``FastPacker.pack``, ``MavCodec.encode``;
 - socket: sendto/recvfrom/recv_into/send, ``UdpLink`` I/O;
 - physics: ``sitl.dynamics``, ``sitl.disturbance``, ``sitl.batch``, ``sitl.vehicle``;
 - tlog: ``protocol.tlog``;
 - other: everything else (the processes' loops, state machines, GCS streams, logging).
 
-Shared helpers (builtins such as ``struct.pack``/``math``/``file.write``, ``fc.quaternion``,
+Shared helpers (builtins such as ``struct.pack``/``math``/``file.write``, ``geometry.quaternion``,
 pymavlink's CRC and message constructors) have no part of their own: their time is split among
 their callers' parts in proportion to the time spent under each caller. Two more lines are
 shown but kept out of the cycle total: ``wait`` (select/poll/epoll: blocked until the other
@@ -120,11 +120,11 @@ def part_of(key: Key) -> str | None:
         if name in ("recv_all", "recv_one", "send"):
             return "socket"
         return None
-    if path.endswith("fc/attitude.py"):
+    if path.endswith("fc/control/slerp.py"):
         return "law"
-    if path.endswith("fc/mixer.py"):
+    if path.endswith("fc/control/mixer.py"):
         return "mixer"
-    if path.endswith("fc/quaternion.py"):
+    if path.endswith("geometry/quaternion.py"):
         return None
     if re.search(r"sitl/(dynamics|disturbance|batch|vehicle)\.py$", path):
         return "physics"

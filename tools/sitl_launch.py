@@ -432,7 +432,7 @@ def report(
 ) -> int:
     """Analyse the run's tlog (steps, metrics, time-optimal bounds) and print the table."""
     from analysis.report import analyze, format_report, to_json_obj
-    from fc.params import default_params
+    from fc.params.table import default_params
     from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
 
     rate_max_dps = default_params().rate_max_dps

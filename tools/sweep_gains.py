@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from analysis.stepsim import CASES, Case, StepJob, fly_batch, params_for_vehicle  # noqa: E402
-from fc import quaternion as qm  # noqa: E402
+from geometry import quaternion as qm  # noqa: E402
 from sitl.vehicle import load_vehicle  # noqa: E402
 
 DEG = math.pi / 180.0

@@ -104,9 +104,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from fc.mixer import allocation_inverse
-from fc.params import AttitudeParams, hover_thrust_fraction, max_total_thrust
-from fc.quaternion import Quat, Vec3, canonical
+from fc.control.mixer import allocation_inverse
+from fc.params.table import AttitudeParams, hover_thrust_fraction, max_total_thrust
+from geometry.quaternion import Quat, Vec3, canonical
 
 __all__ = ["AttitudeOutput", "SlerpAttitudeController", "accel_capacity"]
 

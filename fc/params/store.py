@@ -1,6 +1,6 @@
 """All of the flight controller's parameters behind one name table, with persistence.
 
-Two typed tables are joined: the attitude law's (`fc.params.ATTITUDE_PARAMS`, gains, limits,
+Two typed tables are joined: the attitude law's (`fc.params.table.ATTITUDE_PARAMS`, gains, limits,
 airframe estimates) and the process's own (`FC_PARAMS`: timeouts, pre-arm limits). Values
 persist in MAVProxy's ``.parm`` format (``NAME VALUE`` per line, ``#`` comments), written
 atomically (temporary file, fsync, rename), so a crash mid-save leaves the old file intact.
@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fc.core import FcConfig
-from fc.params import (
+from fc.params.table import (
     ATTITUDE_PARAMS,
     AttitudeParams,
     ParamError,

@@ -3,7 +3,7 @@ socket, I/O).
 
 Structure of PX4's ``mc_att_control`` (``AttitudeControl.cpp``) and ``mc_rate_control``
 (``RateControl.cpp``), with PX4's parameter names (``MC_*``, fields ``px4_*`` of
-:class:`fc.params.AttitudeParams`):
+:class:`fc.params.table.AttitudeParams`):
 
 1. Attitude (P on the canonical error quaternion, tilt prioritized over yaw):
    ``qd_red = Quat(e_z, e_z_d) * q`` is the reduced target (the current attitude tilted so its
@@ -34,10 +34,10 @@ from __future__ import annotations
 
 import math
 
-from fc import quaternion as qm
-from fc.attitude import AttitudeOutput, accel_capacity
-from fc.params import AttitudeParams
-from fc.quaternion import Quat, Vec3, canonical
+from fc.control.slerp import AttitudeOutput, accel_capacity
+from fc.params.table import AttitudeParams
+from geometry import quaternion as qm
+from geometry.quaternion import Quat, Vec3, canonical
 
 __all__ = ["Px4AttitudeController", "max_axis_torques"]
 
@@ -139,7 +139,7 @@ class _LowPass2p:
 class Px4AttitudeController:
     """PX4-style attitude P + rate PID cascade; see the module docstring.
 
-    Same interface as :class:`fc.attitude.SlerpAttitudeController`: :meth:`update`,
+    Same interface as :class:`fc.control.slerp.SlerpAttitudeController`: :meth:`update`,
     :meth:`reset`, :meth:`set_saturated`, :attr:`integral_torque`. State: the rate integrator,
     the previous gyro sample and the D-term filter (all cleared by :meth:`reset`).
     """

@@ -281,7 +281,7 @@ class AttitudeParams:
     # mixer
     mixer_sat_mode: int = 0
     controller: int = 0
-    # PX4-style cascade (ATT_CONTROLLER = 1, fc/px4_attitude.py): PX4's published defaults
+    # PX4-style cascade (ATT_CONTROLLER = 1, fc/control/px4/attitude.py): PX4's published defaults
     px4_roll_p: float = 6.5
     px4_pitch_p: float = 6.5
     px4_yaw_p: float = 2.8

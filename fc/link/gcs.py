@@ -25,10 +25,10 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from fc import quaternion as qm
 from fc.core import MAV_SEVERITY_WARNING, FlightCore, MainMode
-from fc.params import ParamError
-from fc.paramstore import ParamStore
+from fc.params.store import ParamStore
+from fc.params.table import ParamError
+from geometry import quaternion as qm
 
 log = logging.getLogger(__name__)
 

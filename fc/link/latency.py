@@ -35,7 +35,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from fc.quaternion import Quat, Vec3, from_rotation_vector, mul, normalize
+from geometry.quaternion import Quat, Vec3, from_rotation_vector, mul, normalize
 
 __all__ = [
     "CommandPredictor",

@@ -1,13 +1,13 @@
 """Unit-quaternion algebra vectorised over many quaternions (numpy), for analysis and benchmarks.
 
-The same conventions and formulas as :mod:`fc.quaternion` (which works on plain tuples and is
+The same conventions and formulas as :mod:`geometry.quaternion` (which works on plain tuples and is
 what the control law uses): Hamilton product, scalar first ``(w, x, y, z)``, ``q`` maps body to
 world, ``a * b`` applies ``b`` first, angles in radians. Every function takes arrays of shape
 ``(..., 4)`` (usually ``(N, 4)``, one quaternion per row) and broadcasts like numpy does, so a
 single ``(4,)`` quaternion can be combined with a batch.
 
 The difference ``q_ab = q_b * conj(q_a)`` and :func:`slerp` take the shortest path (``w >= 0``,
-with the same tie-break at exactly 180 degrees as :func:`fc.quaternion.canonical`).
+with the same tie-break at exactly 180 degrees as :func:`geometry.quaternion.canonical`).
 
 scipy's :class:`scipy.spatial.transform.Rotation` stores quaternions scalar last
 ``(x, y, z, w)``; :func:`to_scipy_xyzw` and :func:`from_scipy_xyzw` are the one place where that
@@ -24,9 +24,9 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 
-# the same threshold as fc.quaternion.normalize (a smaller norm has no meaningful direction)
+# the same threshold as geometry.quaternion.normalize (a smaller norm has no meaningful direction)
 _MIN_NORM = 1e-12
-# below this vector norm the difference is the identity (as fc.quaternion.axis_half_angle)
+# below this vector norm the difference is the identity (as geometry.quaternion.axis_half_angle)
 _ZERO_AXIS = 1e-15
 # rows per block in long batches: a block's temporaries stay in cache (and out of fresh mmaps)
 _BLOCK = 16384
@@ -98,7 +98,7 @@ def canonical(q: npt.ArrayLike) -> FloatArray:
     """The representative of ``{q, -q}`` with ``w >= 0`` for every row.
 
     At ``w == 0`` the first non-zero vector component is made positive, exactly as
-    :func:`fc.quaternion.canonical`, so ``canonical(q) == canonical(-q)``.
+    :func:`geometry.quaternion.canonical`, so ``canonical(q) == canonical(-q)``.
     """
     a = _as_quat(q)
     w, x, y, z = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
@@ -120,7 +120,7 @@ def axis_half_angle(q_ab: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Split shortest-path differences into unit world axes ``v`` (``(..., 3)``) and half
     angles ``theta`` in [0, pi/2] (``(...)``), ``q_ab = (cos theta, sin theta * v)``.
 
-    At zero rotation ``v`` is ``(0, 0, 0)`` and ``theta`` is 0, as in :mod:`fc.quaternion`.
+    At zero rotation ``v`` is ``(0, 0, 0)`` and ``theta`` is 0, as in :mod:`geometry.quaternion`.
     """
     c = canonical(q_ab)
     vec = c[..., 1:]

@@ -1,7 +1,7 @@
 """Quad-X mixer: collective thrust and body torques to four normalized motor commands (pure).
 
 Motor order and sense are PX4's quad X: 1 front-right CCW, 2 rear-left CCW, 3 front-left CW,
-4 rear-right CW (positions from :class:`fc.params.AttitudeParams`, body FRD, m).
+4 rear-right CW (positions from :class:`fc.params.table.AttitudeParams`, body FRD, m).
 
 Stated motor model, inverted here: rotor thrust ``T = k_f * omega^2`` (N) along body ``-z``;
 ``omega = omega_idle + (omega_max - omega_idle) * u`` for the command ``u`` in [0, 1]; reaction
@@ -31,8 +31,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from fc.params import ROTOR_SPIN, AttitudeParams, ParamError, max_total_thrust
-from fc.quaternion import Vec3
+from fc.params.table import ROTOR_SPIN, AttitudeParams, ParamError, max_total_thrust
+from geometry.quaternion import Vec3
 
 __all__ = ["Mixer", "MixerOutput", "allocation_inverse"]
 

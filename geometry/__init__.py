@@ -1,0 +1,1 @@
+"""Quaternion math that both processes use (Hamilton, scalar first, body to world)."""
