@@ -113,9 +113,58 @@ def _cols(x: Any, sl: slice, n: int) -> Any:
     return x
 
 
-def _shared(a: F64) -> Param:
+def _shared(a: F64, share: bool = True) -> Param:
     """``a`` (``(N,)``) as one float when every vehicle has the same value, else ``a`` itself."""
-    return float(a[0]) if bool(np.all(a == a[0])) else a
+    return float(a[0]) if share and bool(np.all(a == a[0])) else a
+
+
+def _exp_rows(x: F64) -> F64:
+    """``exp`` of each value by the C library's ``exp``, as :mod:`sitl.dynamics` computes it.
+
+    numpy's ``exp`` picks a SIMD implementation by CPU, which may differ in the last bit.
+    """
+    return np.array([math.exp(v) for v in np.asarray(x, dtype=np.float64).ravel()]).reshape(
+        np.shape(x)
+    )
+
+
+class _RowMap:
+    """``out = M @ x`` over rows of vehicles, as a fixed sequence of elementwise operations.
+
+    A BLAS ``matmul`` sums each column in an order that depends on the number of columns (its
+    kernels treat the last columns of a block another way, with or without FMA), so a vehicle's
+    result would change in the last bit with the batch it shares a call with: with the thread
+    split, a campaign's chunk size, the CPU. Here each output row is its nonzero terms in
+    ascending column order, each product and sum rounded once (IEEE), whatever ``N`` is.
+    ``x`` is ``(m, ...)``, ``out`` ``(k, ...)`` (rows on the first axis, not aliasing ``x``),
+    ``tmp`` shaped like one row.
+    """
+
+    __slots__ = ("rows",)
+
+    def __init__(self, M: F64) -> None:
+        M = np.asarray(M, dtype=np.float64)
+        self.rows = tuple(
+            tuple((j, float(M[i, j])) for j in range(M.shape[1]) if M[i, j] != 0.0)
+            for i in range(M.shape[0])
+        )
+
+    def apply(self, x: F64, out: F64, tmp: F64) -> None:
+        for i, terms in enumerate(self.rows):
+            o = out[i]
+            if not terms:
+                o[...] = 0.0
+                continue
+            j0, c0 = terms[0]
+            np.multiply(x[j0], c0, out=o)
+            for j, c in terms[1:]:
+                if c == 1.0:
+                    o += x[j]
+                elif c == -1.0:
+                    o -= x[j]
+                else:
+                    np.multiply(x[j], c, out=tmp)
+                    o += tmp
 
 
 @dataclass(frozen=True)
@@ -134,9 +183,9 @@ class _DtConstants:
     delta: F64  # (4,) or (4, N); delta[3] == 0
     beta_sum: Param
     delta_sum: Param
-    coef: F64 | None  # (2, 4) = -[beta; delta] when the drag is shared (for one matmul)
-    lag: F64 | None  # (2, 3) [[eh_up, eh_dn, 1], [ef_up, ef_dn, 1]] when tau is shared
-    rk4: F64  # (1, 4): RK4 weights h/6, h/3, h/3, h/6
+    coef: _RowMap | None  # (2, 4) = -[beta; delta] when the drag is shared
+    lag: _RowMap | None  # (2, 3) [[eh_up, eh_dn, 1], [ef_up, ef_dn, 1]] when tau is shared
+    rk4: _RowMap  # (1, 4): RK4 weights h/6, h/3, h/3, h/6
 
 
 def _linear_rk4(c: Param, h: float) -> tuple[F64, F64]:
@@ -168,17 +217,19 @@ def _rate_map(J: F64, Jinv: F64, ca: float) -> F64:
     """``(3, 9)`` ``M`` with ``w_dot - J^-1 tau = M @ (wx^2, wy^2, wz^2, wx wy, wx wz, wy wz, w)``.
 
     That is ``-J^-1 (w x J w) - ca J^-1 w``: the gyroscopic term is a quadratic form in ``w``.
+    Summed in plain Python floats in a fixed order (no BLAS), so every machine gets the same bits.
     """
-    eps = np.zeros((3, 3, 3))
-    eps[0, 1, 2] = eps[1, 2, 0] = eps[2, 0, 1] = 1.0
-    eps[0, 2, 1] = eps[2, 1, 0] = eps[1, 0, 2] = -1.0
-    # (w x J w)_i = sum_jl C[i, j, l] w_j w_l with C[i, j, l] = sum_k eps[i, j, k] J[k, l]
-    C = np.einsum("ijk,kl->ijl", eps, J)
+    Jl = [[float(J[i, j]) for j in range(3)] for i in range(3)]
+    Il = [[float(Jinv[i, j]) for j in range(3)] for i in range(3)]
+    # (w x J w)_i = sum_jl C[i][j][l] w_j w_l with C[i][j][l] = eps[i, j, k] J[k][l]
+    perm = {(0, 1, 2): 1.0, (1, 2, 0): 1.0, (2, 0, 1): 1.0,
+            (0, 2, 1): -1.0, (2, 1, 0): -1.0, (1, 0, 2): -1.0}
+    C = [[[sum(perm.get((i, j, k), 0.0) * Jl[k][l] for k in range(3)) for l in range(3)]
+          for j in range(3)] for i in range(3)]
     pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-    Cs = np.array(
-        [[C[i, j, l] + (C[i, l, j] if j != l else 0.0) for j, l in pairs] for i in range(3)]
-    )
-    return np.ascontiguousarray(np.hstack((-Jinv @ Cs, -ca * Jinv)))
+    Cs = [[C[i][j][l] + (C[i][l][j] if j != l else 0.0) for j, l in pairs] for i in range(3)]
+    quad = [[-sum(Il[i][k] * Cs[k][p] for k in range(3)) for p in range(6)] for i in range(3)]
+    return np.array([quad[i] + [-ca * Il[i][j] for j in range(3)] for i in range(3)])
 
 
 def _qdot_map() -> F64:
@@ -202,14 +253,16 @@ def _qdot_map() -> F64:
     return B
 
 
-_QDOT = _qdot_map()
+_QDOT = _RowMap(_qdot_map())
 # R(q) e_z (unnormalized q, as sitl.dynamics) from (ww, xx, yy, zz, xz, yz, wy, wx)
-_THRUST_DIR = np.array(
-    [
-        [0.0, 0.0, 0.0, 0.0, 2.0, 0.0, 2.0, 0.0],
-        [0.0, 0.0, 0.0, 0.0, 0.0, 2.0, 0.0, -2.0],
-        [1.0, -1.0, -1.0, 1.0, 0.0, 0.0, 0.0, 0.0],
-    ]
+_THRUST_DIR = _RowMap(
+    np.array(
+        [
+            [0.0, 0.0, 0.0, 0.0, 2.0, 0.0, 2.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 2.0, 0.0, -2.0],
+            [1.0, -1.0, -1.0, 1.0, 0.0, 0.0, 0.0, 0.0],
+        ]
+    )
 )
 
 
@@ -233,8 +286,10 @@ class _Work:
         self.kk = e((28, n))  # the four stage derivatives, each (w_dot, q_dot)
         self.td = e((4, 3, n))  # thrust acceleration T R(q) e_z at the four stages (sign +)
         self.vp = e((2, 3 * n))
+        self.t1 = e(n)
         self.t3 = e((3, n))
         self.t4 = e((4, n))
+        self.t7 = e(7 * n)
         self.big = e((3, 4, n))  # per-vehicle rotor layout path
 
 
@@ -312,7 +367,14 @@ class BatchVehicles:
     thread, so steps with the same parameters in different threads do not share them.
     """
 
-    def __init__(self, vehicles: Sequence[Vehicle]) -> None:
+    def __init__(self, vehicles: Sequence[Vehicle], share: bool = True) -> None:
+        """``share``: a parameter equal in every vehicle is held as one float (and a shared
+        rotor layout or inertia as one small matrix), which is faster. The shared roads round
+        differently from the per-vehicle ones, so with ``share`` a vehicle's last bits can
+        depend on which other vehicles are in its batch (a batch of one shares everything).
+        ``share=False`` keeps every vehicle on the per-vehicle road: its result then depends
+        only on its own inputs, whatever batch or chunk it flies in (what campaigns need).
+        """
         if not vehicles:
             raise ValueError("need at least one vehicle")
         for v in vehicles:
@@ -351,33 +413,35 @@ class BatchVehicles:
         self._dt_cache: dict[float, tuple[F64, F64, F64, F64]] = {}
 
         # ---- what the batch shares (one float or one small matrix instead of N columns) ----
-        self._kf_m_s = _shared(self.kf_m)
-        self._cl_m_s = _shared(self.cl_m)
-        self._inv_m_s = _shared(self.inv_m)
-        self._ca_s = _shared(self.ca)
-        self._idle_s = _shared(self.idle)
-        self._span_s = _shared(self.span)
-        self._tau_up_s = _shared(self.tau_up)
-        self._tau_dn_s = _shared(self.tau_down)
+        self._kf_m_s = _shared(self.kf_m, share)
+        self._cl_m_s = _shared(self.cl_m, share)
+        self._inv_m_s = _shared(self.inv_m, share)
+        self._ca_s = _shared(self.ca, share)
+        self._idle_s = _shared(self.idle, share)
+        self._span_s = _shared(self.span, share)
+        self._tau_up_s = _shared(self.tau_up, share)
+        self._tau_dn_s = _shared(self.tau_down, share)
         self._damp = bool(np.any(self.ca != 0.0))
         self._drag = bool(np.any(self.cl_m != 0.0))
         # Rotor layout shared: rows (thrust per kg [or 1 per rotor], torque x, y, z) x 4 rotors.
-        self._mix: F64 | None = None
-        if all(bool(np.all(a == a[:, :1])) for a in (self.ax, self.ay, self.az)):
+        self._mix: _RowMap | None = None
+        if share and all(bool(np.all(a == a[:, :1])) for a in (self.ax, self.ay, self.az)):
             k = self._kf_m_s if isinstance(self._kf_m_s, float) else 1.0
-            self._mix = np.array(
-                [[k] * 4, self.ax[:, 0], self.ay[:, 0], self.az[:, 0]], dtype=np.float64
+            self._mix = _RowMap(
+                np.array([[k] * 4, self.ax[:, 0], self.ay[:, 0], self.az[:, 0]], dtype=np.float64)
             )
         # Inertia and angular drag shared: J^-1 (3, 3) and the rate-derivative map (3, 9).
-        self._Im: F64 | None = None
-        self._Mw: F64 | None = None
+        self._Im: _RowMap | None = None
+        self._Mw: _RowMap | None = None
         if (
-            bool(np.all(self.J == self.J[:, :, :1]))
+            share
+            and bool(np.all(self.J == self.J[:, :, :1]))
             and bool(np.all(self.I == self.I[:, :, :1]))
             and isinstance(self._ca_s, float)
         ):
-            self._Im = np.ascontiguousarray(self.I[:, :, 0])
-            self._Mw = _rate_map(self.J[:, :, 0], self._Im, self._ca_s)
+            Im = np.ascontiguousarray(self.I[:, :, 0])
+            self._Im = _RowMap(Im)
+            self._Mw = _RowMap(_rate_map(self.J[:, :, 0], Im, self._ca_s))
         self._consts: dict[float, _DtConstants] = {}
         self._part_cache: dict[int, list[tuple[slice, BatchVehicles]]] = {}
         self._krows: dict[float, F64] = {}  # constants of the compiled kernel, per dt
@@ -394,24 +458,24 @@ class BatchVehicles:
         self._local = threading.local()
 
     @classmethod
-    def from_vehicles(cls, vehicles: Sequence[Vehicle]) -> BatchVehicles:
-        """Parameters for ``vehicles`` (one per batch slot)."""
-        return cls(vehicles)
+    def from_vehicles(cls, vehicles: Sequence[Vehicle], share: bool = True) -> BatchVehicles:
+        """Parameters for ``vehicles`` (one per batch slot); ``share`` as in the constructor."""
+        return cls(vehicles, share)
 
     @classmethod
-    def replicate(cls, vehicle: Vehicle, n: int) -> BatchVehicles:
+    def replicate(cls, vehicle: Vehicle, n: int, share: bool = True) -> BatchVehicles:
         """``n`` copies of one vehicle."""
-        return cls([vehicle] * n)
+        return cls([vehicle] * n, share)
 
     def lag_factors(self, dt: float) -> tuple[F64, F64, F64, F64]:
         """``exp(-dt/2/tau)`` and ``exp(-dt/tau)`` for up and down: (eh_up, ef_up, eh_dn, ef_dn)."""
         c = self._dt_cache.get(dt)
         if c is None:
             c = (
-                np.exp(-0.5 * dt / self.tau_up),
-                np.exp(-dt / self.tau_up),
-                np.exp(-0.5 * dt / self.tau_down),
-                np.exp(-dt / self.tau_down),
+                _exp_rows(-0.5 * dt / self.tau_up),
+                _exp_rows(-dt / self.tau_up),
+                _exp_rows(-0.5 * dt / self.tau_down),
+                _exp_rows(-dt / self.tau_down),
             )
             self._dt_cache[dt] = c
         return c
@@ -425,7 +489,7 @@ class BatchVehicles:
         def lag(tau: Param, f: float) -> Param:
             if isinstance(tau, float):
                 return math.exp(-f * dt / tau)  # as sitl.dynamics computes it
-            return np.exp(-f * dt / tau)
+            return _exp_rows(-f * dt / tau)
 
         vn, dp = _linear_rk4(self._cl_m_s, dt)
         shared = isinstance(self._cl_m_s, float)
@@ -445,13 +509,13 @@ class BatchVehicles:
             delta=delta,
             beta_sum=one(beta.sum(axis=0)),
             delta_sum=one(delta.sum(axis=0)),
-            coef=-np.stack((beta, delta)) if shared else None,
+            coef=_RowMap(-np.stack((beta, delta))) if shared else None,
             lag=None,
-            rk4=np.array([[dt / 6.0, dt / 3.0, dt / 3.0, dt / 6.0]]),
+            rk4=_RowMap(np.array([[dt / 6.0, dt / 3.0, dt / 3.0, dt / 6.0]])),
         )
         if isinstance(c.eh_up, float) and isinstance(c.eh_dn, float):
             lag_m = np.array([[c.eh_up, c.eh_dn, 1.0], [c.ef_up, c.ef_dn, 1.0]])
-            c = dataclasses.replace(c, lag=lag_m)
+            c = dataclasses.replace(c, lag=_RowMap(lag_m))
         self._consts[dt] = c
         return c
 
@@ -594,6 +658,7 @@ def step_batch(
     external_torque_body: ArrayLike | None = None,
     wind_world: ArrayLike | None = None,
     threads: int | None = None,
+    kernel: str = "auto",
 ) -> BatchState:
     """Advance all N vehicles by ``dt`` s; the model of :func:`sitl.dynamics.step`.
 
@@ -612,13 +677,20 @@ def step_batch(
             block per usable CPU, each of at least :data:`MIN_THREAD_COLUMNS` vehicles; on the
             numpy path, one block (see :func:`_thread_count`). The result does not depend on
             it, bit for bit (every column is computed by the same operations in the same order).
+        kernel: ``"auto"`` (the compiled kernel when numba is installed and N >=
+            :data:`NUMBA_MIN_N`, else the numpy path), ``"numpy"`` or ``"compiled"``. The two
+            roads agree to about 1e-12, not bit for bit: work split into chunks of different
+            sizes gives identical results only on one road, so campaigns name it.
 
     Returns:
         The new state (a new array; ``state`` is not modified).
 
     Raises:
-        ValueError: on a non-positive ``dt`` or mismatched shapes.
+        ValueError: on a non-positive ``dt``, mismatched shapes, an unknown ``kernel``, or
+            ``kernel="compiled"`` without numba.
     """
+    if kernel not in ("auto", "numpy", "compiled"):
+        raise ValueError(f"kernel must be 'auto', 'numpy' or 'compiled', got {kernel!r}")
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
     n = params.n
@@ -644,7 +716,11 @@ def step_batch(
     else:
         st = None
 
-    kern = _numba_kernel() if n >= NUMBA_MIN_N else None
+    kern = None
+    if kernel == "compiled" or (kernel == "auto" and n >= NUMBA_MIN_N):
+        kern = _numba_kernel()
+        if kern is None and kernel == "compiled":
+            raise ValueError("kernel='compiled' needs numba (pip install -e '.[fast]')")
     if kern is not None:
         out, on_ground = _step_compiled(
             kern, params, state, u, F, TQ, WD, armed, st, all_stand, h, threads
@@ -727,7 +803,7 @@ def _step_cols(
     np.minimum(en[1], 0.0, out=en[0])
     en[1] -= en[0]
     if c.lag is not None:  # om = target + (speed - target) * factor, for both times at once
-        np.matmul(c.lag, en.reshape(3, 4 * n), out=om.reshape(2, 4 * n))
+        c.lag.apply(en, om, t4)
     else:
         for r, (fu, fd) in enumerate(((c.eh_up, c.eh_dn), (c.ef_up, c.ef_dn))):
             np.multiply(en[0], fu, out=om[r])
@@ -741,7 +817,7 @@ def _step_cols(
     np.multiply(o, o, out=sq[0])
     np.multiply(om, om, out=sq[1:3])
     if params._mix is not None:
-        np.matmul(params._mix, sq, out=wr)
+        params._mix.apply(sq.swapaxes(0, 1), wr.swapaxes(0, 1), t3)
         if not isinstance(params._kf_m_s, float):
             wr[:, 0] *= params.kf_m
     else:
@@ -755,7 +831,7 @@ def _step_cols(
     Mw = params._Mw
     if Mw is not None:
         assert params._Im is not None
-        np.matmul(params._Im, wr[:, 1:4], out=w.itau)
+        params._Im.apply(wr[:, 1:4].swapaxes(0, 1), w.itau.swapaxes(0, 1), t3)
     translate = not all_stand
 
     # ---- rotation RK4 on (q, w), with the stage thrust vectors for the translation ----
@@ -778,22 +854,22 @@ def _step_cols(
         np.multiply(W[1:3], W[0], out=pr[15:17])
         np.multiply(W[1], W[2], out=pr[17])
         if Mw is not None:
-            np.matmul(Mw, pr[12:21], out=k[0:3])
+            Mw.apply(pr[12:21], k[0:3], w.t1)
             k[0:3] += w.itau[ts]
         else:
             _rate_dot_general(params, W, wr[ts, 1:4], k[0:3], t3, t4)
-        np.matmul(_QDOT, pr[0:12], out=k[3:7])
+        _QDOT.apply(pr[0:12], k[3:7], w.t1)
         if translate:
             np.multiply(Q, Q, out=qq[0:4])
             np.multiply(Q[1:3], Q[3], out=qq[4:6])  # xz, yz
             np.multiply(Q[2:0:-1], Q[0], out=qq[6:8])  # wy, wx
-            np.matmul(_THRUST_DIR, qq, out=td[s])
+            _THRUST_DIR.apply(qq, td[s], w.t1)
             td[s] *= wr[ts, 0]
         if s < 3:
             np.multiply(k, h if s == 2 else h2, out=xs)
             xs += base
     inc = w.inc
-    np.matmul(c.rk4, kk.reshape(4, 7 * n), out=inc.reshape(1, 7 * n))
+    c.rk4.apply(kk.reshape(4, 7 * n), inc.reshape(1, 7 * n), w.t7)
     np.add(y[_Q], inc[3:7], out=out[_Q])
     np.add(y[_W], inc[0:3], out=out[_W])
     qn = out[_Q]
@@ -809,7 +885,7 @@ def _step_cols(
         vp = w.vp
         tdf = w.td.reshape(4, 3 * n)
         if c.coef is not None:
-            np.matmul(c.coef, tdf, out=vp)
+            c.coef.apply(tdf, vp, w.t3.reshape(3 * n))
         else:
             for r, cf in enumerate((c.beta, c.delta)):
                 np.multiply(tdf[0].reshape(3, n), cf[0], out=vp[r].reshape(3, n))

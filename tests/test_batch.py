@@ -157,8 +157,21 @@ def _need_kernel() -> None:
         pytest.skip("the compiled kernel needs numba (extra 'fast')")
 
 
-def _mixed_run(n: int, steps: int, threads: int, seed: int = 5, shared: bool = False):
-    """A batch with own parameters (or one shared vehicle), ground, stand, disturbances."""
+def _mixed_run(
+    n: int,
+    steps: int,
+    threads: int,
+    seed: int = 5,
+    shared: bool = False,
+    cols: slice = slice(None),
+    share: bool = True,
+    kernel: str = "auto",
+):
+    """A batch with own parameters (or one shared vehicle), ground, stand, disturbances.
+
+    Every input is drawn for all ``n`` vehicles; ``cols`` flies only those columns of it, so a
+    chunk of the batch sees exactly the inputs it has in the whole.
+    """
     rng = np.random.default_rng(seed)
     vehicles = [default_vehicle()] * n if shared else _fleet(rng, n)
     states = []
@@ -179,22 +192,23 @@ def _mixed_run(n: int, steps: int, threads: int, seed: int = 5, shared: bool = F
     force = rng.normal(0, 0.5, (n, 3))
     torque = rng.normal(0, 0.01, (n, 3))
     wind = rng.normal(0, 3, (n, 3))
-    params = BatchVehicles.from_vehicles(vehicles)
-    b = BatchState.from_states(states)
+    params = BatchVehicles.from_vehicles(vehicles[cols], share=share)
+    b = BatchState.from_states(states[cols])
     hovers = np.array([hover_command(v) for v in vehicles])
     for _ in range(steps):
         cmds = np.clip(hovers[:, None] + rng.normal(0, 0.3, (n, 4)), 0, 1)
         b = step_batch(
             params,
             b,
-            cmds,
+            cmds[cols],
             DT,
-            armed=armed,
-            stand=stand,
-            external_force_world=force,
-            external_torque_body=torque,
-            wind_world=wind,
+            armed=armed[cols],
+            stand=stand[cols],
+            external_force_world=force[cols],
+            external_torque_body=torque[cols],
+            wind_world=wind[cols],
             threads=threads,
+            kernel=kernel,
         )
     return b
 
@@ -214,6 +228,40 @@ def test_thread_split_gives_identical_results(
         split = _mixed_run(n, 60, threads=k, shared=shared)
         assert np.array_equal(split.y, one.y)  # bit for bit, not merely close
         assert np.array_equal(split.on_ground, one.on_ground)
+
+
+@pytest.mark.parametrize("kernel", ["numpy", "compiled"])
+@pytest.mark.parametrize("shared", [False, True])
+def test_chunks_of_a_batch_give_identical_results(kernel: str, shared: bool) -> None:
+    """A campaign splits its vehicles into chunks of any size, a chunk of one included: with
+    ``share=False`` and a named kernel, no bit may depend on the chunk."""
+    if kernel == "compiled":
+        _need_kernel()
+    n = 301
+    whole = _mixed_run(n, 60, threads=1, shared=shared, share=False, kernel=kernel)
+    parts = [slice(0, 1), slice(1, 38), slice(38, 203), slice(203, n)]
+    ys = [
+        _mixed_run(n, 60, threads=1, shared=shared, cols=c, share=False, kernel=kernel).y
+        for c in parts
+    ]
+    assert np.array_equal(np.concatenate(ys, axis=1), whole.y)
+
+
+def test_shared_roads_agree_with_per_vehicle_roads() -> None:
+    """``share`` only changes rounding: the shared floats and matrices give the same flight."""
+    n = 301
+    for shared in (False, True):
+        fast = _mixed_run(n, 60, threads=1, shared=shared, kernel="numpy")
+        plain = _mixed_run(n, 60, threads=1, shared=shared, share=False, kernel="numpy")
+        np.testing.assert_allclose(fast.y, plain.y, rtol=0, atol=1e-9)
+
+
+def test_unknown_kernel_is_refused() -> None:
+    v = default_vehicle()
+    params = BatchVehicles.replicate(v, 2)
+    state = BatchState.from_states([initial_state(v)] * 2)
+    with pytest.raises(ValueError, match="kernel"):
+        step_batch(params, state, np.full(4, 0.5), DT, kernel="gpu")
 
 
 def test_compiled_kernel_matches_numpy_path(monkeypatch: pytest.MonkeyPatch) -> None:
