@@ -27,4 +27,5 @@ echo "lock: the demo's subset, within the same versions..."
 "$work/run/bin/python" -m pip install -q -c requirements/test.lock pip setuptools wheel
 "$work/run/bin/python" -m pip install -q -c requirements/test.lock .
 { header "requirements/run.lock (what the demo needs)"; freeze "$work/run"; } > requirements/run.lock
+rm -rf build  # setuptools builds the non-editable installs above in the tree
 echo "lock: wrote requirements/run.lock ($(grep -vc '^#' requirements/run.lock) packages) and requirements/test.lock ($(grep -vc '^#' requirements/test.lock))"

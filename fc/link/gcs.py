@@ -4,7 +4,7 @@ No sockets here: `GcsProtocol.handle()` takes a decoded message and returns the 
 back (to the sender, or to every ground station), and `GcsProtocol.streams()` returns the
 periodic telemetry that is due. The process (fc/process.py) moves the bytes.
 
-Notes on what ground stations send (see ../shared/INTEROP.md):
+Notes on what ground stations send (see docs/INTEROP.md):
 
 - SET_ATTITUDE_TARGET may carry the MAVLink 2 ``thrust_body`` extension (MAVSDK sends it);
   the installed common.xml lacks it and pymavlink drops the extra payload bytes, so it is
