@@ -218,8 +218,6 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path, bus_kind: str) -> None:
     datagrams to every port of the bus from outside it (the bus drops and counts them)."""
     from protocol.canbus import free_udploop_base, open_bus, start_hub
 
-    if not (ROOT / "fc" / "can_output.py").exists():
-        pytest.skip("fc/link/can_output.py (the CAN integration) is missing")
     sim_port, gcs_port = free_ports(2)
     scen = write_scenario(tmp_path / "hold.toml",
                           ["t = 0.2\narm = true",
