@@ -64,8 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--sim",
-        default="udpout:127.0.0.1:4560",
-        help="simulator link, a pymavlink UDP connection string (default %(default)s)",
+        default=None,
+        help="simulator link, a pymavlink UDP connection string (default "
+        "udpout:127.0.0.1:4560+N, N = --instance)",
     )
     p.add_argument(
         "--gcs",
@@ -95,7 +96,25 @@ def build_parser() -> argparse.ArgumentParser:
         "(0 = never; default 500; off with a CAN hub): saves the wake-up latency, costs CPU "
         "while waiting",
     )
-    p.add_argument("--sysid", type=int, default=1, help="MAVLink system ID 1..255 (default 1)")
+    p.add_argument("--sysid", type=int, default=None,
+                   help="MAVLink system ID 1..255 (default 1 + --instance)")
+    p.add_argument(
+        "-i", "--instance", type=int, default=0, metavar="N",
+        help="instance N as PX4 SITL numbers them: system ID 1+N, simulator 4560+N, ground "
+        "station 14550 from 18570+N, offboard API 14540+N from 14580+N (default 0); explicit "
+        "--sim, --gcs and --sysid win",
+    )
+    p.add_argument(
+        "--vehicle", metavar="FILE|NAME",
+        help="vehicle TOML (or a name in sitl/vehicles), the one the simulator flies: the "
+        "airframe estimates (VEH_*, MOT_*) come from it, over the parameter file; --param "
+        "still overrides (default: the table's Iris-class values)",
+    )
+    p.add_argument(
+        "--start-armed", action="store_true",
+        help="a start in the air: arm at the first telemetry and hold (HOLD: level, heading "
+        "and altitude)",
+    )
     p.add_argument(
         "--autopilot",
         choices=("generic", "px4"),
@@ -159,15 +178,36 @@ def main(argv: list[str] | None = None) -> int:
     from fc.process import FcOptions, FlightController, install_signal_handlers, load_signing_key
     from protocol.tlog import new_log_path
 
+    n = args.instance
+    if not 0 <= n <= 254:
+        print(f"fc: --instance must be 0..254, got {n}", file=sys.stderr)
+        return EXIT_USAGE
+    sysid = args.sysid if args.sysid is not None else 1 + n
     try:
-        sim = parse_endpoint(args.sim)
-        gcs = [_gcs_spec(g) for g in (args.gcs or ["14550:18570", "14540:14580"])]
+        sim = parse_endpoint(args.sim or f"udpout:127.0.0.1:{4560 + n}")
+        gcs = [_gcs_spec(g) for g in (args.gcs or [f"14550:{18570 + n}",
+                                                    f"{14540 + n}:{14580 + n}"])]
     except (LinkError, argparse.ArgumentTypeError) as exc:
         print(f"fc: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    if not 1 <= args.sysid <= 255:
+    if not 1 <= sysid <= 255:
         print("fc: --sysid must be 1..255", file=sys.stderr)
         return EXIT_USAGE
+    overrides: dict[str, float] = {}
+    for item in args.param:
+        problem = parse_param_item(item, overrides)
+        if problem:
+            print(f"fc: {problem}", file=sys.stderr)
+            return EXIT_USAGE
+    vehicle = None
+    if args.vehicle is not None:
+        from fc.airframe import AirframeError, read_airframe
+
+        try:
+            vehicle = read_airframe(args.vehicle)
+        except AirframeError as exc:
+            print(f"fc: --vehicle: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     scenario = None
     signing_key = None
     try:
@@ -185,7 +225,10 @@ def main(argv: list[str] | None = None) -> int:
     opts = FcOptions(
         sim=sim,
         gcs=gcs,
-        system_id=args.sysid,
+        system_id=sysid,
+        vehicle=vehicle,
+        param_overrides=overrides,
+        start_armed=args.start_armed,
         autopilot=AUTOPILOT_TYPES[args.autopilot],
         lockstep=args.lockstep,
         tlog_path=tlog_path,
@@ -197,15 +240,6 @@ def main(argv: list[str] | None = None) -> int:
         spin_wait_s=0.0 if bus_has_relay_process(args.can) else args.lockstep_spin_us / 1e6,
     )
     fc = FlightController(opts)
-    for item in args.param:
-        name, sep, value = item.partition("=")
-        try:
-            if not sep:
-                raise ParamError(f"--param {item!r}: expected NAME=VALUE")
-            fc.store.set(name.strip().upper(), float(value))
-        except (ParamError, ValueError) as exc:
-            print(f"fc: {exc}", file=sys.stderr)
-            return EXIT_USAGE
     can_port = None
     try:
         if args.can != "none":
@@ -218,8 +252,11 @@ def main(argv: list[str] | None = None) -> int:
         fc.start()
     except (LinkError, ParamError, OSError, ValueError) as exc:
         print(f"fc: {exc}", file=sys.stderr)
+        fc.close()
         if can_port is not None:
             can_port.close()
+        if tlog_path is not None and not args.tlog:
+            _remove_empty(tlog_path)  # no tlog from a start that failed
         return EXIT_RUNTIME
     install_signal_handlers(fc)
     try:
@@ -236,6 +273,35 @@ def main(argv: list[str] | None = None) -> int:
         file=sys.stderr,
     )
     return code
+
+
+def parse_param_item(item: str, into: dict[str, float]) -> str | None:
+    """``NAME=VALUE`` checked against the flight controller's own parameter table (the same
+    message the process gives); adds it to ``into``, or returns the problem."""
+    from fc.params.store import ParamStore
+
+    name, sep, value = item.partition("=")
+    if not sep:
+        return f"--param {item!r}: expected NAME=VALUE"
+    key = name.strip().upper()
+    try:
+        number = float(value)
+    except ValueError:
+        return f"--param {item!r}: {value.strip()!r} is not a number"
+    try:
+        ParamStore(None).set(key, number)
+    except ParamError as exc:
+        return f"--param {item!r}: {exc}"
+    into[key] = number
+    return None
+
+
+def _remove_empty(path: Path) -> None:
+    """Remove the log of a start that failed (it holds at most the flight's record)."""
+    try:
+        path.unlink()
+    except OSError:
+        pass
 
 
 if __name__ == "__main__":

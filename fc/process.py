@@ -20,11 +20,13 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from fc.core import MAV_SEVERITY_WARNING, FlightCore, MainMode
+from fc.airframe import VehicleRecord
+from fc.core import MAV_SEVERITY_WARNING, FlightCore, MainMode, Vertical
 from fc.link.gcs import GcsProtocol
 from fc.params.store import ParamStore
 from fc.params.table import ParamError
 from fc.scenario import Scenario, ScenarioPlayer
+from fc.start import apply_start_values, record_messages, start_in_the_air
 from geometry import quaternion as qm
 from protocol.mavlink import (
     HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP,
@@ -86,6 +88,12 @@ class FcOptions:
     extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
         default_factory=list
     )
+    #: the vehicle file's airframe estimates (fc/airframe.py), applied over the parameter file
+    vehicle: VehicleRecord | None = None
+    #: parameters set on purpose (--param): applied last, over the vehicle and the file
+    param_overrides: dict[str, float] = field(default_factory=dict)
+    #: arm at the first telemetry and hold (a start in the air, sitl --altitude)
+    start_armed: bool = False
 
 
 class FlightController:
@@ -149,6 +157,9 @@ class FlightController:
             raise ParamError(
                 f"invalid parameter file, fix or remove it: {'; '.join(problems[:3])}{more}"
             )
+        problems = apply_start_values(self.store, self.opt.vehicle, self.opt.param_overrides)
+        if problems:
+            raise ParamError("; ".join(problems))
         self.core.set_params(self.store.attitude)
         self.core.set_config(self.store.config)
         self.poller = select.epoll()
@@ -164,6 +175,8 @@ class FlightController:
 
             self.tlog = TlogWriter(self.opt.tlog_path)
             self.tlog.open()
+            for m in record_messages(self.gcs, self.opt.vehicle):
+                self._log(self.codec_gcs.encode(m))
         self.running = True
 
     def close(self) -> None:
@@ -233,8 +246,10 @@ class FlightController:
             f = fast[2]
             self._on_attitude(f[0], (f[1], f[2], f[3], f[4]), (f[5], f[6], f[7]), t_wall)
             return
-        if self._truth_unpacker.unpack(data) is not None:
-            self._log(data)  # ground truth: for the log only, the law never sees it
+        truth = self._truth_unpacker.unpack(data)
+        if truth is not None:
+            self._log(data)  # ground truth: the log and the altitude modes; the law never sees it
+            self._on_truth(truth[2])
             return
         for msg in self.codec_sim.decode(data):
             self._log(msg.get_msgbuf())
@@ -245,6 +260,20 @@ class FlightController:
                     (msg.rollspeed, msg.pitchspeed, msg.yawspeed),
                     t_wall,
                 )
+            elif msg.get_type() == "HIL_STATE_QUATERNION":
+                self._on_truth(tuple(
+                    [msg.time_usec, *msg.attitude_quaternion, msg.rollspeed, msg.pitchspeed,
+                     msg.yawspeed, msg.lat, msg.lon, msg.alt, msg.vx, msg.vy, msg.vz]
+                ))
+
+    def _on_truth(self, f: tuple[Any, ...]) -> None:
+        """HIL_STATE_QUATERNION's fields in wire order: the altitude (AMSL, mm) and velocity
+        (NED, cm/s) for the vertical modes (fc/core.py; the barometer will replace it)."""
+        alt, vn, ve, vd = f[10], f[11], f[12], f[13]
+        self.core.on_vertical(Vertical(
+            t_sim=f[0] * 1e-6, alt_amsl=alt * 1e-3, climb_rate=-vd * 0.01, lat_e7=f[8],
+            lon_e7=f[9], vel_ned=(vn * 0.01, ve * 0.01, vd * 0.01),
+        ))
 
     def _on_attitude(
         self, t_ms: int, q_raw: tuple[float, ...], w: tuple[float, float, float], t_wall: float
@@ -272,6 +301,8 @@ class FlightController:
             return
         t_sim = t_ms * 1e-3
         self.t_sim = t_sim
+        if self.opt.start_armed and self.steps == 0:
+            start_in_the_air(self.core, t_wall)
         if self.player is not None:
             self._play(t_sim, t_wall)
         step = self.core.on_attitude(t_sim, q, w, t_wall)
@@ -336,7 +367,8 @@ class FlightController:
         if self.core.events:
             for ev in self.core.take_events():
                 log.info("%s", ev.text)
-                self._gcs_broadcast(self.gcs.statustext(ev.severity, ev.text))
+                for m in self.gcs.statustexts(ev.severity, ev.text):
+                    self._gcs_broadcast(m)
 
     # -- ground stations -----------------------------------------------------------------------
     def _on_gcs_datagram(

@@ -25,7 +25,14 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from fc.core import MAV_SEVERITY_WARNING, FlightCore, MainMode
+from fc.core import (
+    AUTO_LAND,
+    AUTO_TAKEOFF,
+    MAV_SEVERITY_WARNING,
+    FlightCore,
+    MainMode,
+    Sticks,
+)
 from fc.params.store import ParamStore
 from fc.params.table import ParamError
 from geometry import quaternion as qm
@@ -60,6 +67,9 @@ DEFAULT_INTERVALS_US = {
     mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 100_000,
     # what the law asked for (normalized torques and thrust); 2000 us = every control step
     mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET: 20_000,
+    # altitude AMSL and above home (the simulator's, see docs/FLIGHT_CONTROLLER.md): what a
+    # ground station needs for MAV_CMD_NAV_TAKEOFF's AMSL param7; sent once there is one
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 200_000,
 }
 WALL_CLOCK_STREAMS = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT,
@@ -72,8 +82,36 @@ KNOWN_UNAVAILABLE = {
     mavlink.MAVLINK_MSG_ID_HOME_POSITION,
     mavlink.MAVLINK_MSG_ID_ATTITUDE,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
 }
 UINT16_MAX = 65535
+INT16_MAX = 32767  # MANUAL_CONTROL: this axis is not used
+
+# MAVLink FTP (FILE_TRANSFER_PROTOCOL payload): header offsets, the NAK opcode, error codes
+FTP_OP_NAK = 129
+FTP_ERR_FAIL = 1
+FTP_ERR_UNKNOWN_COMMAND = 7
+FTP_ERR_FILE_NOT_FOUND = 10
+FTP_OP_OPEN_FILE_RO = 4
+FTP_OP_LIST_DIRECTORY = 3
+FTP_OP_TERMINATE_SESSION = 1
+FTP_OP_RESET_SESSIONS = 2
+FTP_PAYLOAD_LEN = 251
+
+# SYS_STATUS: what exists here. No geofence: its health bit is set (no fence, so no breach;
+# MAVProxy says "fence breach" for a health bit that is clear) and never present or enabled.
+SENSORS_PRESENT = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+)
+SENSORS_ALTITUDE = (
+    mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+)
+SENSORS_RC = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+HEALTHY_ABSENT = mavlink.MAV_SYS_STATUS_GEOFENCE
+STATUSTEXT_CHUNK = 50  # characters per STATUSTEXT
 
 _INT_TYPES = {
     # MAV_PARAM_TYPE -> struct format of the value in the low bytes of the little-endian word
@@ -125,6 +163,10 @@ def decode_param_value(value: float, param_type: int, is_int: bool) -> float:
     if is_int and fmt is not None:
         return float(struct.unpack(fmt, struct.pack("<f", value))[0])
     return float32_decimal(float(value))
+
+
+def _i16(x: float) -> int:
+    return max(-32768, min(32767, int(round(x))))
 
 
 def param_id_text(raw: Any) -> str:
@@ -182,6 +224,7 @@ class GcsProtocol:
         self._last_state: tuple[bool, int, int] | None = None  # HEARTBEAT at once on change
         # the last setpoint received outside OFFBOARD: flown once OFFBOARD is entered
         self._pending: tuple[qm.Quat, float | None, qm.Vec3] | None = None
+        self._statustext_id = 0
 
     # -- helpers -------------------------------------------------------------------------------
     def _for_us(self, msg: Msg) -> bool:
@@ -195,7 +238,29 @@ class GcsProtocol:
         )
 
     def statustext(self, severity: int, text: str) -> Msg:
-        return mavlink.MAVLink_statustext_message(severity, text[:50].encode("ascii", "replace"))
+        """One STATUSTEXT; a text longer than 50 characters is the first chunk of
+        `statustexts` (use that to send it whole)."""
+        return self.statustexts(severity, text)[0]
+
+    def statustexts(self, severity: int, text: str) -> list[Msg]:
+        """STATUSTEXT, split the MAVLink 2 way when longer than 50 characters: every chunk
+        carries the same nonzero ``id`` and its ``chunk_seq`` (0, 1, ...); a chunk shorter
+        than 50 characters (NUL-padded) ends the text, so a text of a multiple of 50
+        characters gets an empty last chunk. A text that fits is one message with id 0."""
+        raw = text.encode("ascii", "replace")
+        if len(raw) <= STATUSTEXT_CHUNK:
+            return [mavlink.MAVLink_statustext_message(severity, raw, 0, 0)]
+        self._statustext_id = self._statustext_id % UINT16_MAX + 1
+        chunks = [raw[i:i + STATUSTEXT_CHUNK] for i in range(0, len(raw), STATUSTEXT_CHUNK)]
+        if len(chunks[-1]) == STATUSTEXT_CHUNK:
+            chunks.append(b"")
+        return [
+            mavlink.MAVLink_statustext_message(severity, c, self._statustext_id, i & 0xFF)
+            for i, c in enumerate(chunks)
+        ]
+
+    def _texts(self, severity: int, text: str, to_sender: bool) -> list[tuple[Msg, bool]]:
+        return [(m, to_sender) for m in self.statustexts(severity, text)]
 
     def param_value(self, name: str) -> Msg | None:
         entry = self.store.entry(name)
@@ -231,7 +296,7 @@ class GcsProtocol:
                 ok, reason = self.core.arm(t_wall, force=(p[1] == 21196.0))
                 if not ok:
                     result = mavlink.MAV_RESULT_DENIED
-                    out.append((self.statustext(mavlink.MAV_SEVERITY_CRITICAL, reason), False))
+                    out += self._texts(mavlink.MAV_SEVERITY_CRITICAL, reason, False)
             elif p[0] == 0.0:
                 self.core.disarm()
             else:
@@ -240,7 +305,7 @@ class GcsProtocol:
             base = int(p[0]) if math.isfinite(p[0]) else 0
             if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 result = mavlink.MAV_RESULT_DENIED
-                out.append((self.statustext(MAV_SEVERITY_WARNING, "Only custom modes"), True))
+                out += self._texts(MAV_SEVERITY_WARNING, "Only custom modes", True)
             else:
                 main = int(p[1]) if math.isfinite(p[1]) else -1
                 sub = int(p[2]) if math.isfinite(p[2]) else -1
@@ -259,7 +324,7 @@ class GcsProtocol:
                     ok, reason = core.set_mode(main, sub)
                 if not ok:
                     result = mavlink.MAV_RESULT_DENIED
-                    out.append((self.statustext(MAV_SEVERITY_WARNING, reason), True))
+                    out += self._texts(MAV_SEVERITY_WARNING, reason, True)
                 elif main == MainMode.OFFBOARD and was != MainMode.OFFBOARD:
                     # fly the setpoint streamed before the switch; the stream must keep coming
                     if self._pending is not None:
@@ -268,6 +333,16 @@ class GcsProtocol:
                     self._pending = None
                     self.core.last_setpoint_sim = max(self.core.last_setpoint_sim, t_sim)
                     self.core.last_setpoint_wall = max(self.core.last_setpoint_wall, t_wall)
+        elif cmd in (mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND):
+            if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+                # param7: AMSL altitude as PX4 reads it (COMMAND_INT carries it in z)
+                p7 = msg.param7 if msg.get_type() == "COMMAND_LONG" else msg.z
+                ok, reason = self.core.takeoff(float(p7))
+            else:
+                ok, reason = self.core.land()
+            if not ok:
+                result = mavlink.MAV_RESULT_DENIED
+                out += self._texts(MAV_SEVERITY_WARNING, reason, True)
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
             interval = p[1]
@@ -320,7 +395,7 @@ class GcsProtocol:
                 q = qm.validate_unit(tuple(msg.q), tolerance=0.05)
             except ValueError as exc:
                 self.counters.refused_setpoints += 1
-                return [(self.statustext(MAV_SEVERITY_WARNING, f"Setpoint refused: {exc}"), True)]
+                return self._texts(MAV_SEVERITY_WARNING, f"Setpoint refused: {exc}", True)
         thrust: float | None = core.target.thrust
         if not mask & ATT_IGNORE_THRUST:
             t = msg.thrust
@@ -350,6 +425,63 @@ class GcsProtocol:
             return []
         core.set_target(q, thrust, (ff[0], ff[1], ff[2]), t_sim=t_sim, t_wall=t_wall)
         return []
+
+    def _on_manual_control(self, msg: Msg, t_sim: float, t_wall: float) -> list[tuple[Msg, bool]]:
+        """MANUAL_CONTROL as PX4 reads it: x pitch, y roll, r yaw in [-1000, 1000], z thrust in
+        [0, 1000]; INT16_MAX marks an unused axis (roll, pitch, yaw: centred). A value out of
+        range or an unused thrust axis is refused and counted."""
+        if msg.target not in (0, self.system_id):
+            self.counters.foreign_target += 1
+            return []
+        axes = []
+        for v in (msg.x, msg.y, msg.r):
+            axes.append(0.0 if v == INT16_MAX else v / 1000.0)
+        z = msg.z
+        if z == INT16_MAX or not 0 <= z <= 1000 or not all(-1.0 <= a <= 1.0 for a in axes):
+            self.counters.refused_setpoints += 1
+            self.counters.by_kind["MANUAL_CONTROL"] = (
+                self.counters.by_kind.get("MANUAL_CONTROL", 0) + 1
+            )
+            return []
+        pitch, roll, yaw = axes
+        self.core.on_manual_control(
+            Sticks(roll=roll, pitch=pitch, thrust=z / 1000.0, yaw=yaw), t_sim=t_sim, t_wall=t_wall
+        )
+        return []
+
+    def _on_file_transfer(self, msg: Msg, t_sim: float, t_wall: float) -> list[tuple[Msg, bool]]:
+        """MAVLink FTP is not implemented: every request gets a NAK at once (as PX4 answers
+        what it cannot do), so a ground station falls back to PARAM_REQUEST_LIST instead of
+        waiting for its timeout (MAVProxy: about 12 s). The NAK echoes the sequence number
+        plus one, the session and the request's opcode; its one data byte is the error:
+        FileNotFound for opening or listing, UnknownCommand for anything else."""
+        if msg.target_system not in (0, self.system_id) or msg.target_component not in (
+            0, self.component_id
+        ):
+            self.counters.foreign_target += 1
+            return []
+        req = bytes(msg.payload)
+        if len(req) < 12:
+            return []
+        seq = req[0] | (req[1] << 8)
+        session, opcode = req[2], req[3]
+        if opcode in (FTP_OP_OPEN_FILE_RO, FTP_OP_LIST_DIRECTORY):
+            err = FTP_ERR_FILE_NOT_FOUND
+        elif opcode in (FTP_OP_TERMINATE_SESSION, FTP_OP_RESET_SESSIONS):
+            err = FTP_ERR_FAIL  # no session was ever opened
+        else:
+            err = FTP_ERR_UNKNOWN_COMMAND
+        reply = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_OP_NAK, 1, opcode,
+                            0, 0, 0) + bytes([err])
+        payload = list(reply + bytes(FTP_PAYLOAD_LEN - len(reply)))
+        return [
+            (
+                mavlink.MAVLink_file_transfer_protocol_message(
+                    0, msg.get_srcSystem(), msg.get_srcComponent(), payload
+                ),
+                True,
+            )
+        ]
 
     def _on_param_request_list(
         self, msg: Msg, t_sim: float, t_wall: float
@@ -388,14 +520,14 @@ class GcsProtocol:
         spec = self.store.spec(name)
         if spec is None:
             self.counters.refused_params += 1
-            return [(self.statustext(MAV_SEVERITY_WARNING, f"Unknown parameter {name}"), True)]
+            return self._texts(MAV_SEVERITY_WARNING, f"Unknown parameter {name}", True)
         value = decode_param_value(msg.param_value, msg.param_type, spec.is_int)
         out: list[tuple[Msg, bool]] = []
         try:
             self.store.set(name, value)
         except ParamError as exc:
             self.counters.refused_params += 1
-            out.append((self.statustext(MAV_SEVERITY_WARNING, f"Refused {exc}"), True))
+            out += self._texts(MAV_SEVERITY_WARNING, f"Refused {exc}", True)
         else:
             self.core.set_params(self.store.attitude)
             self.core.set_config(self.store.config)
@@ -439,6 +571,8 @@ class GcsProtocol:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         if core.main_mode == MainMode.OFFBOARD:
             base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        elif core.main_mode == MainMode.AUTO:
+            base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
         status = mavlink.MAV_STATE_ACTIVE if core.armed else mavlink.MAV_STATE_STANDBY
         if core.telemetry_lost and core.last_telemetry_wall is not None:
             status = mavlink.MAV_STATE_CRITICAL
@@ -462,19 +596,24 @@ class GcsProtocol:
                 CAPABILITIES, 0x01000000, 0, 0, 0, bytes(8), bytes(8), bytes(8), 0, 0, 1
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
-            sensors = (
-                mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
-                | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-                | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-                | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-            )
-            health = sensors if not core.telemetry_lost else 0
+            present = SENSORS_PRESENT
+            if core.vertical is not None:
+                present |= SENSORS_ALTITUDE
+            if core.sticks is not None:
+                present |= SENSORS_RC
+            enabled = present
+            health = present if not core.telemetry_lost else 0
+            if core.sticks_lost:
+                health &= ~SENSORS_RC
+            health |= HEALTHY_ABSENT
             errors = self.bad_packet_count()
             c = self.counters
             refused = c.refused_setpoints + c.refused_params + c.foreign_target
+            # no battery is modelled: voltage UINT16_MAX, current and remaining -1 (MAVLink's
+            # "not sent"), no BATTERY_STATUS and no battery sensor bit
             return mavlink.MAVLink_sys_status_message(
-                sensors,
-                sensors,
+                present,
+                enabled,
                 health,
                 0,
                 UINT16_MAX,  # voltage_battery: not sent
@@ -487,10 +626,23 @@ class GcsProtocol:
                 0,
                 0,
             )
+        if msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            v = core.vertical
+            if v is None:
+                return None
+            home = core.home_alt_amsl if core.home_alt_amsl is not None else v.alt_amsl
+            yaw = qm.to_euler(q)[2] if (q := core.last_q) is not None else 0.0
+            hdg = int(round(math.degrees(yaw) % 360.0 * 100)) % 36000
+            vn, ve, vd = v.vel_ned
+            return mavlink.MAVLink_global_position_int_message(
+                t_ms, v.lat_e7, v.lon_e7, int(round(v.alt_amsl * 1000)),
+                int(round((v.alt_amsl - home) * 1000)),
+                _i16(vn * 100), _i16(ve * 100), _i16(vd * 100), hdg,
+            )
         if msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             # no VTOL; no land detector (an attitude-only vehicle does not know its height)
             return mavlink.MAVLink_extended_sys_state_message(
-                mavlink.MAV_VTOL_STATE_UNDEFINED, mavlink.MAV_LANDED_STATE_UNDEFINED
+                mavlink.MAV_VTOL_STATE_UNDEFINED, self._landed_state()
             )
         q = core.last_q
         if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE:
@@ -530,6 +682,19 @@ class GcsProtocol:
                 int(t_sim * 1e6) & 0xFFFFFFFF, 0, pwm[0], pwm[1], pwm[2], pwm[3], 0, 0, 0, 0
             )
         return None
+
+    def _landed_state(self) -> int:
+        """MAV_LANDED_STATE: undefined without an altitude (the test stand cannot tell)."""
+        core = self.core
+        if core.vertical is None:
+            return int(mavlink.MAV_LANDED_STATE_UNDEFINED)
+        if not core.armed:
+            return int(mavlink.MAV_LANDED_STATE_ON_GROUND)
+        if core.main_mode == MainMode.AUTO and core.sub_mode == AUTO_TAKEOFF:
+            return int(mavlink.MAV_LANDED_STATE_TAKEOFF)
+        if core.main_mode == MainMode.AUTO and core.sub_mode == AUTO_LAND:
+            return int(mavlink.MAV_LANDED_STATE_LANDING)
+        return int(mavlink.MAV_LANDED_STATE_IN_AIR)
 
     def streams(self, t_sim: float, t_wall: float) -> list[Msg]:
         """The periodic messages due now: HEARTBEAT/SYS_STATUS on the wall clock, the rest on
@@ -576,4 +741,6 @@ _HANDLERS: dict[str, Callable[[GcsProtocol, Msg, float, float], list[tuple[Msg, 
     "PARAM_SET": GcsProtocol._on_param_set,
     "MISSION_REQUEST_LIST": GcsProtocol._on_mission_request_list,
     "PING": GcsProtocol._on_ping,
+    "MANUAL_CONTROL": GcsProtocol._on_manual_control,
+    "FILE_TRANSFER_PROTOCOL": GcsProtocol._on_file_transfer,
 }
