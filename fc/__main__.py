@@ -118,9 +118,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--autopilot",
         choices=("generic", "px4"),
-        default="generic",
-        help="autopilot type in the HEARTBEAT (default generic; px4 makes MAVProxy show integer "
-        "parameters as integers and name PX4's modes; QGroundControl then uses its PX4 plugin)",
+        default="px4",
+        help="autopilot type in the HEARTBEAT (default px4: MAVProxy then shows integer "
+        "parameters as integers and names PX4's modes, QGroundControl uses its PX4 plugin; "
+        "generic: both show only numbers for the modes; docs/FLIGHT_CONTROLLER.md)",
     )
     p.add_argument("--log-dir", default="logs", help="directory for the tlog (default %(default)s)")
     p.add_argument("--tlog", help="tlog file path (default: a new timestamped file in --log-dir)")

@@ -26,7 +26,7 @@ from fc.link.gcs import GcsProtocol
 from fc.params.store import ParamStore
 from fc.params.table import ParamError
 from fc.scenario import Scenario, ScenarioPlayer
-from fc.start import apply_start_values, record_messages, start_in_the_air
+from fc.start import apply_start_values, record_messages, start_in_the_air, step_not_flown
 from geometry import quaternion as qm
 from protocol.mavlink import (
     HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP,
@@ -353,6 +353,14 @@ class FlightController:
             if ev.disarm:
                 self.core.disarm()
             if ev.q is not None or ev.thrust is not None:
+                why = step_not_flown(self.core)
+                if why is not None:
+                    # said now, in the log too: the launcher's report fails the run on it
+                    text = f"Scenario step at {ev.t:.2f} s not flown: {why}"
+                    self.errors.append(text)
+                    log.error("scenario: %s", text)
+                    for m in self.gcs.statustexts(MAV_SEVERITY_WARNING, text):
+                        self._gcs_broadcast(m)
                 if self.core.main_mode == MainMode.OFFBOARD:
                     self.core.set_mode(MainMode.STABILIZED)
                 q = ev.q if ev.q is not None else self.core.target.q

@@ -11,12 +11,14 @@ time and in lockstep at any speed. Format::
                                # (omitted: hover thrust compensated for tilt)
 
     [[event]]
-    t = 0.5                    # s of simulation time from the first telemetry
+    t = 0.5                    # s of simulation time from the first telemetry; events in
+                               # time order (an event before the one above is refused)
     arm = true
 
     [[event]]
     t = 1.0
-    euler_deg = [30, 0, 0]     # roll, pitch, yaw (deg, ZYX); or q = [w, x, y, z]
+    euler_deg = [30, 0, 0]     # roll, pitch, yaw (deg, ZYX: roll and yaw in [-180, 180],
+                               # pitch in [-90, 90]); or q = [w, x, y, z]
     thrust = 0.52              # optional, fraction of max total thrust; omitted = hover
 
     [[event]]
@@ -111,6 +113,13 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
             raise ScenarioError(f"{where}: give euler_deg or q, not both")
         if "euler_deg" in ev:
             r, p, y = _vector(ev["euler_deg"], 3, f"{where} euler_deg")
+            for label, v, lim in (("roll", r, 180.0), ("pitch", p, 90.0), ("yaw", y, 180.0)):
+                if not -lim <= v <= lim:
+                    raise ScenarioError(
+                        f"{where}: euler_deg {label} {v:g} is out of range; must be in "
+                        f"[{-lim:g}, {lim:g}] deg (ZYX Euler angles; give q = [w, x, y, z] "
+                        f"for any attitude)"
+                    )
             q = qm.from_euler(math.radians(r), math.radians(p), math.radians(y))
         elif "q" in ev:
             try:
@@ -130,8 +139,12 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
             raise ScenarioError(f"{where}: cannot arm and disarm at once")
         if q is None and thrust is None and not arm and not disarm:
             raise ScenarioError(f"{where}: does nothing (no target, thrust, arm or disarm)")
+        if events and t < events[-1].t:
+            raise ScenarioError(
+                f"{where}: t = {t:g} s comes before event {i} (t = {events[-1].t:g} s); "
+                f"events must be in time order"
+            )
         events.append(ScenarioEvent(t=t, q=q, thrust=thrust, arm=arm, disarm=disarm))
-    events.sort(key=lambda e: e.t)
     settle = _number(data.get("settle_s", 2.0), f"{source}: settle_s")
     if settle < 0:
         raise ScenarioError(f"{source}: settle_s must be >= 0, got {settle}")

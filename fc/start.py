@@ -72,3 +72,16 @@ def start_in_the_air(core: FlightCore, t_wall: float) -> None:
     core.level_target()
     core._say(MAV_SEVERITY_INFO, "Started in the air: armed, Mode: HOLD")
 
+
+
+def step_not_flown(core: FlightCore) -> str | None:
+    """Why a scenario's attitude step would not be flown now (None: it will be): disarmed,
+    sticks in command (STABILIZED/ALTCTL with MANUAL_CONTROL), or TAKEOFF/LAND (level)."""
+    if not core.armed:
+        return "disarmed"
+    if core.main_mode in (MainMode.STABILIZED, MainMode.ALTCTL) and core.sticks is not None \
+            and not core.sticks_lost:
+        return f"the sticks fly {core.mode_name()}"
+    if core.main_mode == MainMode.AUTO and core.sub_mode != AUTO_LOITER:
+        return f"mode {core.mode_name()}"
+    return None

@@ -94,10 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     g = p.add_argument_group("link and clock")
-    g.add_argument("--link", default="udpin:127.0.0.1:4560", metavar="CONN",
+    g.add_argument("--link", default=None, metavar="CONN",
                    help="udpin:HOST:PORT (bind and answer the FC) or udpout:HOST:PORT (send to "
                         "the FC, announcing with a 1 Hz HEARTBEAT until it answers); "
-                        "default %(default)s")
+                        "default udpin:127.0.0.1:4560+N (N = --instance)")
+    g.add_argument("-i", "--instance", type=int, default=0, metavar="N",
+                   help="instance N as PX4 SITL numbers them: port 4560+N, serving the flight "
+                        "controller of system 1+N (default 0)")
     g.add_argument("--lockstep", action="store_true",
                    help="advance one control period per HIL_ACTUATOR_CONTROLS whose time_usec "
                         "matches the current telemetry time (on the millisecond); default: "
@@ -198,8 +201,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from sitl.process import ConfigError, SimConfig, SimulatorCore, SimulatorProcess
     from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
 
+    if not 0 <= args.instance <= 254:
+        return _fail(f"--instance must be 0..254, got {args.instance}")
     try:
-        endpoint = parse_endpoint(args.link)
+        endpoint = parse_endpoint(args.link or f"udpin:127.0.0.1:{4560 + args.instance}")
     except LinkError as exc:
         return _fail(f"--link: {exc}")
     try:
@@ -253,6 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             ),
             duration_s=args.duration,
             tlog=tlog,
+            fc_identity=(1 + args.instance, 1),
         )
     except (ConfigError, ValueError) as exc:
         return _fail(str(exc))
@@ -297,7 +303,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     log.info(
         "%s on %s (bound %s:%d), %s, vehicle %s, %s, physics %d Hz, telemetry %d Hz",
         "listening" if endpoint.mode == "in" else "talking to the FC",
-        args.link, host, port,
+        args.link or f"udpin:127.0.0.1:{4560 + args.instance}", host, port,
         "lockstep" if config.lockstep else f"real time x{args.speed:g}",
         vehicle.name, "test stand" if config.stand else "free flight",
         config.physics_rate_hz, config.rate_hz,

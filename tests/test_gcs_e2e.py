@@ -61,7 +61,7 @@ def test_ground_station_flies_the_vehicle(pair: SitlPair) -> None:
         # seen as a PX4-style quadrotor, component 1
         assert hb.get_srcComponent() == 1
         assert hb.type == mavlink.MAV_TYPE_QUADROTOR
-        assert hb.autopilot == mavlink.MAV_AUTOPILOT_GENERIC
+        assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4  # the default (FLIGHT_CONTROLLER.md)
         assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
         # parameters: list, read, set (in range accepted, out of range refused with old value)

@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 from analysis.flightlog import FlightLogError, load_flight  # noqa: E402
 from fc.scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
 from protocol.tlog import TlogError, new_log_path  # noqa: E402
+from tools.log_limits import LogLimits, enforce  # noqa: E402
 from tools.procs import free_udp_port  # noqa: E402
 
 EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTED = (
@@ -116,21 +117,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--autopilot",
         choices=("generic", "px4"),
-        default="generic",
-        help="autopilot type in the flight controller's HEARTBEAT (default generic; px4 for "
-        "MAVProxy to show integer parameters as integers)",
+        default="px4",
+        help="autopilot type in the flight controller's HEARTBEAT (default px4, what "
+        "MAVProxy and QGroundControl name the modes for; generic shows numbers)",
     )
     p.add_argument("--vehicle", help="vehicle TOML file or name (default: the Iris-class)")
     p.add_argument(
         "--free-flight",
         action="store_true",
-        help="fly free instead of on the attitude test stand (starts at --altitude)",
+        help="fly free instead of on the attitude test stand: a scenario starts at --altitude "
+        "(default 50 m); with --gcs it starts on the ground, for a ground station to arm and "
+        "take off",
     )
     p.add_argument(
         "--altitude",
         type=float,
-        default=50.0,
-        help="free-flight start height, m (default %(default)s)",
+        default=None,
+        help="free-flight start height, m (default 50 with a scenario, 0 = on the ground with "
+        "--gcs); a start in the air with --gcs is armed and holds (HOLD)",
+    )
+    p.add_argument(
+        "-i",
+        "--instance",
+        type=int,
+        default=None,
+        metavar="N",
+        help="instance N as PX4 SITL numbers them: system ID 1+N, simulator port 4560+N, "
+        "ground station 14550 from 18570+N, offboard API 14540+N from 14580+N, its own log "
+        "(default: 0 with --gcs; a scenario run uses free ports unless given)",
+    )
+    p.add_argument(
+        "--log-max-runs",
+        type=int,
+        default=100,
+        metavar="N",
+        help="keep at most N runs in --log-dir, the oldest deleted first, as PX4's "
+        "SDLOG_DIRS_MAX (0 = no count limit; default %(default)s)",
+    )
+    p.add_argument(
+        "--log-max-mb",
+        type=float,
+        default=1000.0,
+        metavar="MB",
+        help="keep the runs in --log-dir under this many MB, oldest deleted first (0 = no size "
+        "limit; default %(default)g); as PX4, old runs also go while the disk has under "
+        "300 MB free",
     )
     clock = p.add_mutually_exclusive_group()
     clock.add_argument(
@@ -228,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sitl_launch: {exc}", file=sys.stderr)
             return EXIT_USAGE
     # the simulator's files too, so that a bad one is one message now, not a failed link later
+    from fc.__main__ import parse_param_item
+    from fc.airframe import AirframeError, read_airframe
     from sitl.disturbance import ScenarioError as DisturbanceError
     from sitl.disturbance import load_scenario as load_disturbance
     from sitl.vehicle import VehicleError, load_vehicle
@@ -235,9 +268,32 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.vehicle:
             load_vehicle(args.vehicle)
+            read_airframe(args.vehicle)  # what the flight controller will read of it
         if args.disturbance:
             load_disturbance(str(args.disturbance))
-    except (VehicleError, DisturbanceError, OSError) as exc:
+    except (VehicleError, AirframeError, DisturbanceError, OSError) as exc:
+        print(f"sitl_launch: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    # the flight controller's own table and message, before anything starts
+    overrides: dict[str, float] = {}
+    for item in args.param:
+        problem = parse_param_item(item, overrides)
+        if problem:
+            print(f"sitl_launch: {problem}", file=sys.stderr)
+            return EXIT_USAGE
+    if args.instance is not None and not 0 <= args.instance <= 254:
+        print(f"sitl_launch: --instance must be 0..254, got {args.instance}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.altitude is not None and not (math.isfinite(args.altitude) and args.altitude >= 0):
+        print(f"sitl_launch: --altitude must be >= 0 m, got {args.altitude}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.altitude is not None and not args.free_flight:
+        print("sitl_launch: --altitude needs --free-flight (the test stand pins the vehicle)",
+              file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        limits = LogLimits(args.log_max_runs, args.log_max_mb)
+    except ValueError as exc:
         print(f"sitl_launch: {exc}", file=sys.stderr)
         return EXIT_USAGE
     lockstep = (
@@ -246,16 +302,25 @@ def main(argv: list[str] | None = None) -> int:
     if args.speed <= 0:
         print("sitl_launch: --speed must be > 0", file=sys.stderr)
         return EXIT_USAGE
-    sim_port = args.sim_port or (4560 if args.gcs else free_udp_port())
-    # PX4 SITL's fixed local ports only when people connect; a scenario run must not collide
-    # with another run (or a test) on the same machine.
-    default_gcs = ["14550:18570", "14540:14580"] if args.gcs else ["14550:0", "14540:0"]
+    # PX4 SITL's fixed ports only when people connect (or an instance is asked for); a
+    # scenario run must not collide with another run (or a test) on the same machine.
+    n = args.instance if args.instance is not None else (0 if args.gcs else None)
+    sim_port = args.sim_port or (4560 + n if n is not None else free_udp_port())
+    default_gcs = (
+        [f"14550:{18570 + n}", f"{14540 + n}:{14580 + n}"] if n is not None
+        else ["14550:0", "14540:0"]
+    )
     gcs_ports = args.gcs_port or default_gcs
     try:
-        tlog = new_log_path(args.log_dir, "fc")
+        args.log_dir.mkdir(parents=True, exist_ok=True)
+        for old in enforce(args.log_dir, limits):
+            print(f"sitl_launch: deleted old log {old.name} (--log-max-runs "
+                  f"{limits.max_runs}, --log-max-mb {limits.max_mb:g})", file=sys.stderr)
+        tlog = new_log_path(args.log_dir, "fc" if not n else f"fc_i{n}")
     except OSError as exc:
         print(f"sitl_launch: cannot create the log directory: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    args.instance_n = n
 
     if args.can == "none" and args.actuators != "mavlink":
         print(f"sitl_launch: --actuators {args.actuators} needs CAN (--can auto or a spec)",
@@ -286,6 +351,13 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if hub is not None:
             hub.stop()  # on every exit path, exceptions and Ctrl-C included
+        if getattr(args, "failed_start", True):
+            # no log from a start that failed (nothing flew)
+            for f in (tlog, tlog.with_suffix(".asc")):
+                try:
+                    f.unlink()
+                except OSError:
+                    pass
 
 
 def _run(
@@ -307,12 +379,18 @@ def _run(
             sim_argv += ["--cpu", "0"]
     else:
         sim_argv += ["--speed", str(args.speed)]
+    altitude = args.altitude
     if args.free_flight:
-        sim_argv += ["--altitude", str(args.altitude)]
+        if altitude is None:
+            altitude = 0.0 if args.gcs else 50.0
+        sim_argv += ["--altitude", str(altitude)]
     else:
         sim_argv.append("--stand")
     if args.vehicle:
         sim_argv += ["--vehicle", args.vehicle]
+    n = args.instance_n
+    if n:
+        sim_argv += ["--instance", str(n)]
     if args.disturbance:
         sim_argv += ["--scenario", str(args.disturbance)]
     if can_spec != "none":
@@ -335,6 +413,13 @@ def _run(
     ]
     for g in gcs_ports:
         fc_argv += ["--gcs", g]
+    if n:
+        fc_argv += ["--instance", str(n)]
+    if args.vehicle:
+        # the same vehicle file: the flight controller's airframe estimates come from it
+        fc_argv += ["--vehicle", args.vehicle]
+    if args.gcs and args.free_flight and altitude:
+        fc_argv.append("--start-armed")  # a start in the air is explicit, and armed
     if lockstep:
         fc_argv.append("--lockstep")
         if len(os.sched_getaffinity(0)) >= 2 and not args.no_pin:
@@ -343,8 +428,7 @@ def _run(
         fc_argv += ["--scenario", str(args.scenario)]
     for item in args.param:
         fc_argv += ["--param", item]
-    if args.autopilot != "generic":
-        fc_argv += ["--autopilot", args.autopilot]
+    fc_argv += ["--autopilot", args.autopilot]
     if can_spec != "none":
         fc_argv += ["--can", can_spec, "--can-log", str(tlog.with_suffix(".asc"))]
 
@@ -380,6 +464,7 @@ def _run(
                 )
                 _dump(sim, fc)
                 return EXIT_CHILD
+        args.failed_start = False
         if args.gcs:
             print(
                 f"sitl_launch: linked; simulator on 127.0.0.1:{sim_port}, flight controller "
@@ -430,41 +515,77 @@ def _dump(*children: Child) -> None:
 def report(
     tlog: Path, name: str, wall_s: float, as_json: bool, vehicle: str | None, params: list[str]
 ) -> int:
-    """Analyse the run's tlog (steps, metrics, time-optimal bounds) and print the table."""
+    """Analyse the run's tlog (steps, metrics, time-optimal bounds) and print the table.
+
+    The bound is the recorded vehicle's (the flight's record at the head of the tlog, with its
+    ATT_RATE_MAX); a step the vehicle did not fly (disarmed, or a mode that does not fly the
+    scenario's targets) is reported as not flown and fails the run."""
+    from analysis.flight_record import RecordError, read_flight_record, vehicle_for
     from analysis.report import analyze, format_report, to_json_obj
     from fc.params.table import default_params
     from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
 
-    rate_max_dps = default_params().rate_max_dps
-    for item in params:
-        key, _, value = item.partition("=")
-        if key.strip().upper() == "ATT_RATE_MAX":
-            rate_max_dps = float(value)
     try:
         flight = load_flight(tlog)
-        veh = load_vehicle(vehicle) if vehicle else default_vehicle()
-    except (TlogError, FlightLogError, VehicleError) as exc:
+        record = read_flight_record(tlog)
+        if record.vehicle is not None:
+            veh = load_vehicle(vehicle_for(record.vehicle))
+        else:
+            veh = load_vehicle(vehicle) if vehicle else default_vehicle()
+    except (TlogError, FlightLogError, VehicleError, RecordError) as exc:
         print(f"sitl_launch: cannot analyse {tlog}: {exc}", file=sys.stderr)
         return EXIT_NOT_SETTLED
+    rate_max_dps = record.params.get("ATT_RATE_MAX", default_params().rate_max_dps)
     result = analyze(flight, name, vehicle=veh, rate_max_rad_s=math.radians(rate_max_dps))
     steps = result.steps
+    # the flight controller's own word first; the motors' armed flag for older logs
+    not_flown = record.not_flown or _steps_not_flown(flight, [s.t_start_s for s in steps])
     sim_s = float(flight.t[-1] - flight.t[0]) if len(flight.t) else 0.0
-    settled = all(s.settling_time_s is not None for s in steps) and len(steps) > 0
+    settled = (
+        all(s.settling_time_s is not None for s in steps) and len(steps) > 0 and not not_flown
+    )
     if as_json:
         obj = to_json_obj(
             [result], scenario=name, tlog=str(tlog), sim_time_s=sim_s, wall_time_s=wall_s,
             settled=settled,
         )
+        obj["vehicle"] = veh.name
+        obj["not_flown"] = not_flown
         print(json.dumps(obj, indent=1))
     else:
         print(
             f"{name}: {len(steps)} steps, {sim_s:.1f} s simulated in {wall_s:.1f} s wall "
-            f"({sim_s / max(wall_s, 1e-9):.1f}x real time, including start-up)\n"
+            f"({sim_s / max(wall_s, 1e-9):.1f}x real time, including start-up); "
+            f"vehicle {veh.name}\n"
         )
         print(format_report([result]))
         print(f"\ntlog: {tlog}")
+        for text in not_flown:
+            print(f"NOT FLOWN: {text}")
         print("every step settled within 2 degrees" if settled else "NOT every step settled")
     return EXIT_OK if settled else EXIT_NOT_SETTLED
+
+
+def _steps_not_flown(flight: object, t_starts: list[float]) -> list[str]:
+    """Steps that began while the motors were disarmed (HIL_ACTUATOR_CONTROLS' armed flag at
+    the step's start): commanded, but nothing flew them."""
+    import numpy as np
+
+    t_m = getattr(flight, "t_motors", None)
+    data = getattr(flight, "data", None)
+    hil = data.get("HIL_ACTUATOR_CONTROLS") if data is not None else None
+    if t_m is None or hil is None or not len(hil):
+        return []
+    t = hil["time_usec"].astype(float) * 1e-6
+    armed = (hil["mode"].astype(np.int64) & 128) != 0
+    order = np.argsort(t, kind="stable")
+    t, armed = t[order], armed[order]
+    out = []
+    for i, t0 in enumerate(t_starts):
+        k = int(np.searchsorted(t, t0 + 1e-6))
+        if k >= len(t) or not armed[min(k, len(t) - 1)]:
+            out.append(f"step {i + 1} at {t0:.2f} s: not flown (disarmed)")
+    return out
 
 
 if __name__ == "__main__":
