@@ -358,13 +358,16 @@ def test_player_releases_events_in_time_order_once() -> None:
         {
             "settle_s": 1.0,
             "event": [
-                {"t": 1.0, "euler_deg": [0, 0, 90]},
                 {"t": 0.0, "arm": True},
+                {"t": 1.0, "euler_deg": [0, 0, 90]},
                 {"t": 2.0, "disarm": True},
             ],
         }
     )
     assert [e.t for e in sc.events] == [0.0, 1.0, 2.0]
+    # out of order is refused, not sorted (issue 17)
+    with pytest.raises(ScenarioError, match="must be in time order"):
+        parse_scenario({"event": [{"t": 1.0, "arm": True}, {"t": 0.0, "disarm": True}]})
     assert sc.duration_s == 3.0
     yaw = qm.to_euler(sc.events[1].q)[2]  # type: ignore[arg-type]
     assert yaw == pytest.approx(math.pi / 2)

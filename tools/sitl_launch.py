@@ -418,8 +418,10 @@ def _run(
     if args.vehicle:
         # the same vehicle file: the flight controller's airframe estimates come from it
         fc_argv += ["--vehicle", args.vehicle]
-    if args.gcs and args.free_flight and altitude:
-        fc_argv.append("--start-armed")  # a start in the air is explicit, and armed
+    if args.free_flight and altitude:
+        # a start in the air is armed at once and holds (HOLD: level, heading and altitude;
+        # a scenario's steps are flown in it), so it never falls before anyone arms it
+        fc_argv.append("--start-armed")
     if lockstep:
         fc_argv.append("--lockstep")
         if len(os.sched_getaffinity(0)) >= 2 and not args.no_pin:
