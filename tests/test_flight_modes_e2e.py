@@ -132,10 +132,12 @@ def test_takeoff_altitude_hold_sticks_and_landing(free_flight) -> None:  # type:
         ack = gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
                           home_amsl + 10.0)
         assert ack == mavlink.MAV_RESULT_ACCEPTED
+        wall0, sim0 = time.monotonic(), gcs.t_sim
         gcs.until("TAKEOFF", lambda: gcs.mode() == (AUTO, AUTO_TAKEOFF))
         gcs.until("take-off complete (HOLD)", lambda: gcs.mode() == (AUTO, AUTO_LOITER),
                   wall_s=60.0)
         gcs.until("'Takeoff complete'", lambda: any("Takeoff complete" in t for t in gcs.texts))
+        print(f"take-off to 10 m: {gcs.t_sim - sim0:.2f} s simulated")
 
         # ALTCTL on centred sticks holds the altitude for 10 s
         gcs.sticks = (0, 0, 500, 0)
@@ -147,6 +149,7 @@ def test_takeoff_altitude_hold_sticks_and_landing(free_flight) -> None:  # type:
         alts = window(gcs.alt, t0, t0 + 10.0)
         assert len(alts) > 20, alts
         worst = max(abs(a - 10.0) for a in alts)
+        print(f"ALTCTL hold, 10 s: worst {worst:.3f} m from 10 m ({len(alts)} samples)")
         assert worst < 0.5, f"ALTCTL held 10 m within {worst:.2f} m"
 
         # STABILIZED: a 20 deg roll stick (0.571 of MPC_MAN_TILT_MAX 35), thrust straight
@@ -162,18 +165,24 @@ def test_takeoff_altitude_hold_sticks_and_landing(free_flight) -> None:  # type:
         gcs.wait_sim(2.0)
         held = window(gcs.roll, t1 + 1.0, t1 + 2.0)
         assert held and max(abs(r - 35.0 * y / 1000) for r in held) < 2.0, held
+        print(f"roll stick {y}: roll {min(held):.2f}..{max(held):.2f} deg "
+              f"(asked {35.0 * y / 1000:.2f})")
         gcs.sticks = (0, 0, z, 0)  # released
         t2 = gcs.t_sim
         gcs.wait_sim(2.0)
         level = window(gcs.roll, t2 + 1.0, t2 + 2.0)
         assert level and max(abs(r) for r in level) < 2.0, level
+        print(f"released: roll within {max(abs(r) for r in level):.2f} deg of level")
 
         # land: descend, touch down, disarmed by the land detector
+        t_land = gcs.t_sim
         assert gcs.command(mavlink.MAV_CMD_NAV_LAND) == mavlink.MAV_RESULT_ACCEPTED
         gcs.until("disarmed by landing", lambda: not gcs.armed(), wall_s=60.0)
         gcs.until("'Disarmed by landing'",
                   lambda: any("Disarmed by landing" in t for t in gcs.texts))
         assert abs(gcs.last["GLOBAL_POSITION_INT"].vz) < 30  # cm/s: at rest
+        print(f"landed and disarmed {gcs.t_sim - t_land:.2f} s after NAV_LAND; whole flight "
+              f"{gcs.t_sim - sim0:.1f} s simulated in {time.monotonic() - wall0:.1f} s wall")
     except AssertionError:
         print(pair.logs())
         raise

@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write one self-contained HTML report (table and embedded plots)")
     p.add_argument("--vehicle", metavar="FILE",
                    help="vehicle TOML (or a name in sitl/vehicles) for the time-optimal bound "
-                        "(default: the Iris-class default vehicle)")
+                        "(default: the vehicle the log records, else the Iris-class one)")
     p.add_argument("--rate-max-dps", type=float, default=None, metavar="DPS",
                    help="body-rate limit for the bound, deg/s (default: the flight "
                         "controller's ATT_RATE_MAX default; 0 = no limit)")
@@ -199,8 +199,23 @@ def run(args: argparse.Namespace) -> int:
             code = max(code, EXIT_ANALYSIS)
             continue
         bar.done()
+        veh, rmax = vehicle, rate_max
+        if args.vehicle is None or args.rate_max_dps is None:
+            # the flight's record (fc/start.py): the vehicle that flew and its ATT_RATE_MAX
+            from analysis.flight_record import RecordError, read_flight_record, vehicle_for
+
+            record = read_flight_record(path)
+            try:
+                if args.vehicle is None and record.vehicle is not None:
+                    veh = _load_vehicle(str(vehicle_for(record.vehicle)))
+            except (RecordError, VehicleError) as exc:
+                _err(f"cannot analyse {path}: {exc}")
+                code = max(code, EXIT_ANALYSIS)
+                continue
+            if args.rate_max_dps is None and "ATT_RATE_MAX" in record.params:
+                rmax = math.radians(record.params["ATT_RATE_MAX"])
         analyses.append(
-            analyze(flight, label, vehicle=vehicle, rate_max_rad_s=rate_max,
+            analyze(flight, label, vehicle=veh, rate_max_rad_s=rmax,
                     min_step_deg=args.min_step_deg)
         )
     can_logs = []
