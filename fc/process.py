@@ -260,6 +260,8 @@ class FlightController:
                     (msg.rollspeed, msg.pitchspeed, msg.yawspeed),
                     t_wall,
                 )
+            elif msg.get_type() == "BATTERY_STATUS":
+                self.gcs.battery = msg  # the simulator's pack: SYS_STATUS and BATTERY_STATUS
             elif msg.get_type() == "HIL_STATE_QUATERNION":
                 self._on_truth(tuple(
                     [msg.time_usec, *msg.attitude_quaternion, msg.rollspeed, msg.pitchspeed,

@@ -37,6 +37,7 @@ from protocol.mavlink import (
     mavlink,
 )
 from sitl import dynamics
+from sitl.battery import BatteryModel, BatteryReading, battery_status
 from sitl.disturbance import Disturbances, load_scenario
 from sitl.dynamics import State
 from sitl.vehicle import GRAVITY, Vehicle
@@ -182,6 +183,7 @@ class Telemetry(NamedTuple):
     rates: Vec3  # measured body rates, rad/s FRD
     truth: Truth | None  # present every truth_divider periods
     heartbeat: bool  # a HEARTBEAT is due with this period (1 Hz of simulation time)
+    battery: BatteryReading | None = None  # with the HEARTBEAT, when the vehicle has one
 
 
 @dataclass
@@ -286,6 +288,11 @@ class SimulatorCore:
         self._esc_stopped = True
         self._v_prev: Vec3 = self.state.velocity
         self._tel: Telemetry | None = None
+        #: the vehicle's battery (sitl/battery.py), drawn once per period; None: no battery
+        self.battery = (
+            BatteryModel(vehicle.battery, vehicle.mass * GRAVITY)
+            if vehicle.battery is not None else None
+        )
         #: Optional source selection (sitl/can_escs.py ActuatorSelector.select): called with
         #: (t_us, MAVLink command, MAVLink armed, sim time of the last MAVLink command or None)
         #: and returns the (commands, armed) the rotors get; it applies its own ESC timeout.
@@ -399,6 +406,11 @@ class SimulatorCore:
         self.stats.physics_steps += n
         self.period_index += 1
         self._tel = None
+        if self.battery is not None:
+            w = state.rotor_speed
+            k_f = self.vehicle.k_f
+            self.battery.step(k_f * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2] + w[3] * w[3]),
+                              self._period_s)
 
     # -- output ------------------------------------------------------------------------------
     def telemetry(self) -> Telemetry:
@@ -420,7 +432,8 @@ class SimulatorCore:
         if k % self._truth_div == 0:
             truth = self._truth(s)
         hb = k == 0 or t_us // 1_000_000 != self.time_us_at(k - 1) // 1_000_000
-        return Telemetry(t_us, q, rates, truth, hb)
+        bat = self.battery.reading() if hb and self.battery is not None else None
+        return Telemetry(t_us, q, rates, truth, hb, bat)
 
     def _truth(self, s: State) -> Truth:
         v = s.velocity
@@ -459,8 +472,9 @@ class TelemetryEncoder:
         codec: the simulator's codec (identity system 1, component 51).
     """
 
-    def __init__(self, codec: MavCodec) -> None:
+    def __init__(self, codec: MavCodec, cells: int = 0) -> None:
         self.codec = codec
+        self._cells = cells  # battery cells in series (BATTERY_STATUS voltages)
         self._mav = codec.mav
         # Byte-identical to pymavlink's msg.pack (tested), about 4x cheaper.
         self._aq = FastPacker(codec, mavlink.MAVLink_attitude_quaternion_message).pack
@@ -530,6 +544,8 @@ class TelemetryEncoder:
             out.append(self.truth(tel.truth, tel.time_us))
         if heartbeat and tel.heartbeat:
             out.append(self.heartbeat())
+            if tel.battery is not None:
+                out.append(self._pack(battery_status(tel.battery, self._cells)))
         return out
 
 
@@ -606,7 +622,8 @@ class SimulatorProcess:
         self.fc_identity = fc_identity
         self.codec = MavCodec(SIM_SYSTEM_ID, SIM_COMPONENT_ID)
         self._actuators = FastUnpacker(self.codec, mavlink.MAVLink_hil_actuator_controls_message)
-        self.encoder = TelemetryEncoder(self.codec)
+        bat = core.vehicle.battery
+        self.encoder = TelemetryEncoder(self.codec, bat.cells if bat is not None else 0)
         self.stats = ProcessStats()
         self.link: UdpLink | None = None
         self.peer: Address | None = None

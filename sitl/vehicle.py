@@ -27,6 +27,9 @@ TOML layout (``sitl/vehicles/iris.toml`` is the reference)::
     [[rotor]]                       # four of these, PX4 order
     position = [0.13, 0.22, 0.0]    # m, FRD
     direction = "ccw"               # "ccw" / "cw" (or +1 / -1)
+    [battery]                       # optional (sitl/battery.py): without it, no battery
+    cells = 3
+    ...
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from sitl.battery import Battery, BatteryError, battery_from_dict
 
 GRAVITY = 9.80665
 """Standard gravity, m/s^2 (acts along +z NED)."""
@@ -88,6 +93,8 @@ class Vehicle:
     tau_down: float
     drag_linear: float = 0.0
     drag_angular: float = 0.0
+    #: the pack (sitl/battery.py), or None: no battery simulated, reported absent
+    battery: Battery | None = None
 
     def __post_init__(self) -> None:
         _validate(self, "<Vehicle>")
@@ -179,7 +186,13 @@ def vehicle_from_dict(
     def err(field: str, msg: str) -> VehicleError:
         return VehicleError(f"{source}: field '{field}': {msg}")
 
-    _check_keys(data, {"name", "mass", "inertia", "motor", "drag", "rotor"}, "", err)
+    _check_keys(data, {"name", "mass", "inertia", "motor", "drag", "rotor", "battery"}, "", err)
+    battery = None
+    if "battery" in data:
+        try:
+            battery = battery_from_dict(data["battery"])
+        except BatteryError as exc:
+            raise VehicleError(f"{source}: {exc}") from None
     name = data.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise err("name", "must be a non-empty string")
@@ -256,6 +269,7 @@ def vehicle_from_dict(
         tau_down=_number(motor, "tau_down", "motor.", err),
         drag_linear=_number(drag, "linear", "drag.", err, default=0.0),
         drag_angular=_number(drag, "angular", "drag.", err, default=0.0),
+        battery=battery,
     )
     # Map dataclass field names back to TOML field names for the validator's messages.
     toml_names = {

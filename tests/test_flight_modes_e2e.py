@@ -127,6 +127,10 @@ def test_takeoff_altitude_hold_sticks_and_landing(free_flight) -> None:  # type:
         gp = gcs.last["GLOBAL_POSITION_INT"]
         home_amsl = (gp.alt - gp.relative_alt) * 1e-3
         assert abs(gp.relative_alt) < 100, "starts on the ground"
+        # the simulator's battery, full, as SYS_STATUS and BATTERY_STATUS show it
+        gcs.until("BATTERY_STATUS", lambda: "BATTERY_STATUS" in gcs.last)
+        full = gcs.last["BATTERY_STATUS"].battery_remaining
+        assert full == 100
         assert gcs.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
         # PX4's param7 is AMSL: home + 10 m
         ack = gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
@@ -181,6 +185,13 @@ def test_takeoff_altitude_hold_sticks_and_landing(free_flight) -> None:  # type:
         gcs.until("'Disarmed by landing'",
                   lambda: any("Disarmed by landing" in t for t in gcs.texts))
         assert abs(gcs.last["GLOBAL_POSITION_INT"].vz) < 30  # cm/s: at rest
+        bat, ss = gcs.last["BATTERY_STATUS"], gcs.last["SYS_STATUS"]
+        cells = [v for v in bat.voltages if v != 65535]
+        assert ss.voltage_battery == sum(cells) and ss.battery_remaining == bat.battery_remaining
+        assert ss.onboard_control_sensors_present & mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+        assert bat.current_consumed > 0 and bat.battery_remaining < full
+        print(f"battery: {bat.current_consumed} mAh used, {bat.battery_remaining} % left, "
+              f"{ss.voltage_battery / 1000:.2f} V")
         print(f"landed and disarmed {gcs.t_sim - t_land:.2f} s after NAV_LAND; whole flight "
               f"{gcs.t_sim - sim0:.1f} s simulated in {time.monotonic() - wall0:.1f} s wall")
     except AssertionError:

@@ -233,3 +233,29 @@ def test_altitude_loop_climbs_at_the_limit_and_holds_against_a_wrong_hover_estim
         vz += GRAVITY * (thrust / true_hover - 1.0) * dt
         alt += vz * dt
     assert alt == pytest.approx(goal, abs=0.02) and abs(vz) < 0.01
+
+
+def test_battery_draws_its_hover_current_and_its_voltage_sags_with_the_charge() -> None:
+    from sitl.battery import BatteryModel, battery_status
+    from sitl.vehicle import load_vehicle
+
+    v = load_vehicle("iris")
+    b = v.battery
+    assert b is not None
+    m = BatteryModel(b, v.mass * GRAVITY)
+    full = m.voltage()
+    for _ in range(600):
+        m.step(v.mass * GRAVITY, 1.0)  # ten minutes of hover
+    r = m.reading()
+    assert r.current_a == pytest.approx(b.idle_current_a + b.hover_current_a)
+    assert r.consumed_mah == pytest.approx(r.current_a * 600 / 3.6)
+    assert r.remaining == pytest.approx(1 - r.consumed_mah / b.capacity_mah)
+    assert r.voltage_v == pytest.approx(
+        b.cells * (b.v_cell_empty + (b.v_cell_full - b.v_cell_empty) * r.remaining)
+        - r.current_a * b.resistance_ohm)
+    assert r.voltage_v < full
+    m.step(2 * v.mass * GRAVITY, 1.0)  # twice the thrust: 2^1.5 the hover current
+    assert m.current_a == pytest.approx(b.idle_current_a + b.hover_current_a * 2 ** 1.5)
+    msg = battery_status(r, b.cells)
+    assert sum(msg.voltages[: b.cells]) == pytest.approx(1000 * r.voltage_v, abs=b.cells)
+    assert msg.voltages[b.cells] == 65535 and msg.battery_remaining == round(100 * r.remaining)

@@ -301,16 +301,22 @@ def test_fast_packer_is_byte_identical_to_pymavlink() -> None:
 def test_telemetry_encoder_round_trips_through_pymavlink() -> None:
     core = lockstep_core(truth_divider=1)
     core.state = hover_state(12.5)
-    enc = TelemetryEncoder(MavCodec(1, 51))
+    bat = core.vehicle.battery
+    assert bat is not None  # the default vehicle has one (sitl/battery.py)
+    enc = TelemetryEncoder(MavCodec(1, 51), bat.cells)
     rx = MavCodec(1, 1)
     msgs = [m for p in enc.encode(core.telemetry()) for m in rx.decode(p)]
     assert [m.get_type() for m in msgs] == [
         "ATTITUDE_QUATERNION",
         "HIL_STATE_QUATERNION",
         "HEARTBEAT",
+        "BATTERY_STATUS",  # with the HEARTBEAT
     ]
     assert rx.stats.packets_bad == 0
-    aq, hs, hb = msgs
+    aq, hs, hb, bs = msgs
+    assert bs.battery_remaining == 100 and bs.voltages[bat.cells] == 65535
+    assert sum(bs.voltages[: bat.cells]) == pytest.approx(
+        1000 * bat.cells * bat.v_cell_full, rel=0.01)
     assert (aq.q1, aq.q2, aq.q3, aq.q4) == (1.0, 0.0, 0.0, 0.0)
     assert aq.get_srcSystem() == 1 and aq.get_srcComponent() == 51
     assert hs.alt == pytest.approx((488.0 + 12.5) * 1000, abs=1)

@@ -70,10 +70,13 @@ DEFAULT_INTERVALS_US = {
     # altitude AMSL and above home (the simulator's, see docs/FLIGHT_CONTROLLER.md): what a
     # ground station needs for MAV_CMD_NAV_TAKEOFF's AMSL param7; sent once there is one
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 200_000,
+    # the simulator's battery (sitl/battery.py), once it has sent one
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1_000_000,
 }
 WALL_CLOCK_STREAMS = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT,
     mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
 }
 # Messages MAV_CMD_REQUEST_MESSAGE may name that we know but cannot always send: DENIED then.
@@ -83,6 +86,7 @@ KNOWN_UNAVAILABLE = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE,
     mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
 }
 UINT16_MAX = 65535
 INT16_MAX = 32767  # MANUAL_CONTROL: this axis is not used
@@ -111,6 +115,7 @@ SENSORS_ALTITUDE = (
 )
 SENSORS_RC = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
 HEALTHY_ABSENT = mavlink.MAV_SYS_STATUS_GEOFENCE
+SENSOR_BATTERY = mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
 STATUSTEXT_CHUNK = 50  # characters per STATUSTEXT
 
 _INT_TYPES = {
@@ -225,6 +230,8 @@ class GcsProtocol:
         # the last setpoint received outside OFFBOARD: flown once OFFBOARD is entered
         self._pending: tuple[qm.Quat, float | None, qm.Vec3] | None = None
         self._statustext_id = 0
+        #: the simulator's last BATTERY_STATUS (None: no battery, reported absent)
+        self.battery: Msg | None = None
 
     # -- helpers -------------------------------------------------------------------------------
     def _for_us(self, msg: Msg) -> bool:
@@ -609,16 +616,26 @@ class GcsProtocol:
             errors = self.bad_packet_count()
             c = self.counters
             refused = c.refused_setpoints + c.refused_params + c.foreign_target
-            # no battery is modelled: voltage UINT16_MAX, current and remaining -1 (MAVLink's
-            # "not sent"), no BATTERY_STATUS and no battery sensor bit
+            # without a battery: voltage UINT16_MAX, current and remaining -1 (MAVLink's "not
+            # sent"), no BATTERY_STATUS and no battery sensor bit
+            volt, amps, pct = UINT16_MAX, -1, -1
+            bat = self.battery
+            if bat is not None:
+                present |= SENSOR_BATTERY
+                enabled |= SENSOR_BATTERY
+                if bat.charge_state < mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL:
+                    health |= SENSOR_BATTERY
+                cells = [v for v in bat.voltages if v != UINT16_MAX]
+                volt = min(UINT16_MAX - 1, sum(cells))
+                amps, pct = bat.current_battery, bat.battery_remaining
             return mavlink.MAVLink_sys_status_message(
                 present,
                 enabled,
                 health,
                 0,
-                UINT16_MAX,  # voltage_battery: not sent
-                -1,  # current_battery: not sent
-                -1,  # battery_remaining: not sent
+                volt,
+                amps,
+                pct,
                 0,
                 min(errors, UINT16_MAX),
                 min(refused, UINT16_MAX),
@@ -626,6 +643,8 @@ class GcsProtocol:
                 0,
                 0,
             )
+        if msg_id == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
+            return self.battery  # as the simulator measured it (None: no battery)
         if msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             v = core.vertical
             if v is None:
