@@ -1,0 +1,286 @@
+"""The vectorised control loop against the scalar law and mixer, and the campaign's pieces that
+need no engine: spec validation, per-run sampling, chunk invariance, online metrics."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from analysis.campaign import (
+    SpecError,
+    StepMetricsAccumulator,
+    fly_chunk,
+    parse_spec,
+    run_values,
+)
+from analysis.stepsim import params_for_vehicle
+from analysis.steps import step_metrics
+from fc.control.mixer import Mixer
+from fc.control.slerp import SlerpAttitudeController
+from fc.control.vector import VectorMixer, VectorSlerp
+from fc.params.table import hover_thrust_fraction
+from sitl.batch import BatchState, BatchVehicles, step_batch
+from sitl.dynamics import initial_state
+from sitl.vehicle import load_vehicle
+
+DT, DT_PHYS = 0.002, 0.001
+
+
+def _sample(n: int, seed: int, base_name: str):
+    """``n`` perturbed airframes (the FC keeps the nominal estimates), random steps up to 180
+    degrees, some parameter variety (rate limit, learning off, saturation mode)."""
+    rng = np.random.default_rng(seed)
+    base = load_vehicle(base_name)
+    vs, ps, goals = [], [], []
+    for i in range(n):
+        s = (rng.uniform(0.6, 1.4), rng.uniform(0.6, 1.4), rng.uniform(0.6, 1.4))
+        J = tuple(tuple(base.inertia[r][c] * math.sqrt(s[r] * s[c]) for c in range(3))
+                  for r in range(3))
+        ts = rng.uniform(0.5, 2.0)
+        vs.append(dataclasses.replace(base, inertia=J, tau_up=base.tau_up * ts,
+                                      tau_down=base.tau_down * ts,
+                                      k_f=base.k_f * rng.normal(1.0, 0.05)))
+        over = {"ATT_RATE_MAX": float(rng.choice([360.0, 720.0, 1400.0])),
+                "MIX_SAT_MODE": float(i % 4)}
+        if i % 5 == 0:
+            over["ATT_ACC_ADAPT"] = 1.0
+        ps.append(params_for_vehicle(base, overrides=over))
+        ax = rng.normal(size=3)
+        ax /= np.linalg.norm(ax)
+        a = math.radians(180.0 if i == 1 else rng.uniform(10.0, 180.0))
+        goals.append((math.cos(a / 2), *(math.sin(a / 2) * ax)))
+    return base, vs, ps, goals
+
+
+def _start(vs, ps):
+    states = []
+    for v, p in zip(vs, ps, strict=True):
+        m = Mixer(p).mix(hover_thrust_fraction(p), (0.0, 0.0, 0.0)).motors
+        states.append(initial_state(v, (0.0, 0.0, -10.0), (1.0, 0.0, 0.0, 0.0),
+                                    rotor_speed=[v.rotor_speed_for(u) for u in m],
+                                    on_ground=False))
+    return BatchState.from_states(states)
+
+
+def _fly(road: str, vs, ps, goals, steps: int):
+    """Fly on ``road`` ("scalar", "numpy" or "compiled") with the same physics; returns the
+    attitude series (steps, 4, N), the rates and the motor commands."""
+    n = len(vs)
+    bv = BatchVehicles(vs, share=False)
+    bs = _start(vs, ps)
+    G = np.array(goals).T
+    hov = np.array([hover_thrust_fraction(p) for p in ps])
+    if road == "scalar":
+        ctl = [SlerpAttitudeController(p) for p in ps]
+        mx = [Mixer(p) for p in ps]
+    elif road == "numpy":
+        law, vmix = VectorSlerp(ps), VectorMixer(ps)
+    else:
+        from fc.control.vector_compiled import CompiledLawMixer
+
+        lm = CompiledLawMixer(ps)
+    qs, ws, ms = np.empty((steps, 4, n)), np.empty((steps, 3, n)), np.empty((steps, 4, n))
+    for k in range(steps):
+        y = bs.y
+        qs[k], ws[k] = y[6:10], y[10:13]
+        if road == "scalar":
+            m = np.empty((4, n))
+            for i in range(n):
+                o = ctl[i].update(tuple(y[6:10, i]), tuple(y[10:13, i]), goals[i], DT)
+                mo = mx[i].mix(float(hov[i]), o.torque)
+                ctl[i].set_saturated(mo.saturated, mo.torque)
+                m[:, i] = mo.motors
+        elif road == "numpy":
+            tq = law.update(y[6:10], y[10:13], G, DT)
+            m, ach, sat = vmix.mix(hov, tq)
+            law.set_saturated(sat, ach)
+        else:
+            m = lm.step(y[6:10], y[10:13], G, hov, DT)
+        ms[k] = m
+        for _ in range(2):
+            bs = step_batch(bv, bs, m.T, DT_PHYS, stand=True, kernel="numpy")
+    return qs, ws, ms
+
+
+def _settling(qs, goals):
+    t = np.arange(qs.shape[0]) * DT
+    out = []
+    for i, g in enumerate(goals):
+        m = step_metrics(t, qs[:, :, i], np.array([0.0]), np.array([g]),
+                         include_initial=True)[0]
+        out.append(math.inf if m.settling_time_s is None else m.settling_time_s)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def flights():
+    """Iris and racer samples flown by the scalar classes and by the numpy road."""
+    res = {}
+    for name, seed in (("iris", 1), ("racer", 2)):
+        base, vs, ps, goals = _sample(10, seed, name)
+        res[name] = (vs, ps, goals, _fly("scalar", vs, ps, goals, 400),
+                     _fly("numpy", vs, ps, goals, 400))
+    return res
+
+
+@pytest.mark.parametrize("name", ["iris", "racer"])
+def test_numpy_road_matches_scalar_law(flights, name):
+    vs, ps, goals, (qa, _, ma), (qb, _, mb) = flights[name]
+    # attitudes within 1e-9 rad (the angle between two close unit quaternions of the same
+    # sign is 4 asin(|qa - qb| / 2), about 2 |qa - qb|)
+    sign = np.where(np.sum(qa * qb, axis=1) < 0.0, -1.0, 1.0)[:, None, :]
+    gap = np.linalg.norm(qa - sign * qb, axis=1)
+    assert float(np.max(4.0 * np.arcsin(np.minimum(gap / 2.0, 1.0)))) < 1e-9
+    sa, sb = _settling(qa, goals), _settling(qb, goals)
+    assert np.all(np.isfinite(sa) == np.isfinite(sb))
+    fin = np.isfinite(sa)
+    assert fin.sum() >= 5  # the sample flies real steps (most settle within 0.8 s)
+    assert np.all(np.abs(sa[fin] - sb[fin]) < 1e-3)
+    # the sample exercised the saturated mixer (motors at a limit) and big steps
+    assert np.any((ma <= 1e-9) | (ma >= 1.0 - 1e-9))
+
+
+def test_compiled_road_is_bit_identical_to_numpy_road(flights):
+    pytest.importorskip("numba")
+    vs, ps, goals, _, (qb, wb, mb) = flights["racer"]
+    qc, wc, mc = _fly("compiled", vs, ps, goals, 400)
+    assert np.array_equal(mb, mc)
+    assert np.array_equal(qb, qc)
+
+
+def test_vector_law_refuses_bad_quaternions_naming_the_vehicle():
+    base, vs, ps, goals = _sample(3, 5, "iris")
+    law = VectorSlerp(ps)
+    q = np.array([[1.0, 0.0, 0.0, 0.0]] * 3).T
+    q[:, 2] = 0.0
+    with pytest.raises(ValueError, match="vehicle 2"):
+        law.update(q, np.zeros((3, 3)), np.array(goals).T, DT)
+    with pytest.raises(ValueError, match="not there yet"):
+        VectorSlerp([params_for_vehicle(base, overrides={"ATT_CONTROLLER": 1})])
+
+
+# ------------------------------------------------------------------------------- metrics
+
+
+def test_online_metrics_equal_step_metrics():
+    base, vs, ps, goals = _sample(8, 3, "iris")
+    goals[0] = (math.cos(math.radians(176) / 2), 0.0, math.sin(math.radians(176) / 2), 0.0)
+    qs, ws, _ = _fly("numpy", vs, ps, goals, 300)
+    acc = StepMetricsAccumulator(qs[0].copy(), np.array(goals).T, DT)
+    for k in range(qs.shape[0]):
+        acc.sample(qs[k], ws[k])
+    r = acc.result()
+    t = np.arange(qs.shape[0]) * DT
+    for i, g in enumerate(goals):
+        m = step_metrics(t, qs[:, :, i], np.array([0.0]), np.array([g]), w=ws[:, :, i],
+                         include_initial=True)[0]
+        assert bool(r["settled"][i]) == (m.settling_time_s is not None)
+        if m.settling_time_s is not None:
+            assert r["settling_time_s"][i] == pytest.approx(m.settling_time_s, abs=1e-9)
+        assert r["overshoot_deg"][i] == pytest.approx(m.overshoot_deg, abs=1e-7)
+        assert r["great_circle_deviation_deg"][i] == pytest.approx(
+            m.max_great_circle_deviation_deg, abs=1e-6)
+        assert r["peak_rate_dps"][i] == pytest.approx(m.peak_rate_dps, rel=1e-12)
+        assert r["final_error_deg"][i] == pytest.approx(m.final_error_deg, abs=1e-9)
+        assert r["step_deg"][i] == pytest.approx(m.step_deg, abs=1e-9)
+    assert 0 < int(np.sum(r["settled"])) < 8 or np.all(r["settled"])
+
+
+# ------------------------------------------------------------------------------- the spec
+
+SPEC = {
+    "campaign": {"runs": 9, "seed": 11, "duration_s": 0.3, "kernel": "numpy"},
+    "vehicle": {"base": "iris", "inertia_scale": {"dist": "uniform", "low": 0.7, "high": 1.3},
+                "tau_scale": {"dist": "loguniform", "low": 0.5, "high": 2.0},
+                "kf_scale": {"dist": "normal", "mean": 1.0, "std": 0.05},
+                "com_offset_x_m": {"dist": "normal", "mean": 0.0, "std": 0.01},
+                "weak_motor": "random",
+                "weak_motor_scale": {"dist": "uniform", "low": 0.8, "high": 1.0}},
+    "disturbance": {"gyro_noise_std_dps": 0.5,
+                    "torque_y_nm": {"dist": "normal", "mean": 0.0, "std": 0.05}},
+    "step": {"axis": "random", "angle_deg": {"dist": "uniform", "low": 10, "high": 180}},
+    "params": {"ATT_RATE_MAX": [360, 720]},
+}
+
+
+def _with(path: str, value):
+    import copy
+
+    d = copy.deepcopy(SPEC)
+    t, _, k = path.partition(".")
+    if value is None:
+        del d[t][k]
+    else:
+        d.setdefault(t, {})[k] = value
+    return d
+
+
+@pytest.mark.parametrize(
+    "path,value,words",
+    [
+        ("vehicle.mass_scal", 1.0, ["[vehicle] mass_scal", "unknown key"]),
+        ("vehicle.tau_scale", {"dist": "gauss", "mean": 1, "std": 0.1},
+         ["[vehicle] tau_scale.dist", "gauss"]),
+        ("vehicle.tau_scale", {"dist": "loguniform", "low": 0.0, "high": 2.0},
+         ["tau_scale.low", "loguniform"]),
+        ("vehicle.inertia_scale", {"dist": "uniform", "low": 1.3, "high": 0.7},
+         ["inertia_scale", "low"]),
+        ("vehicle.kf_scale", {"dist": "normal", "mean": 1.0}, ["kf_scale.std", "missing"]),
+        ("vehicle.mass_scale", -1.0, ["mass_scale", "outside"]),
+        ("step.angle_deg", {"dist": "uniform", "low": 10, "high": 270}, ["angle_deg", "180"]),
+        ("step.axis", "sideways", ["[step] axis"]),
+        ("campaign.runs", 0, ["[campaign] runs"]),
+        ("campaign.controller", "px4", ["controller", "not yet"]),
+        ("campaign.dt_phys_s", 0.0015, ["dt_phys_s"]),
+        ("params.ATT_RATE_MAX", [360, 99999], ["ATT_RATE_MAX"]),
+        ("params.NOPE", 1.0, ["NOPE"]),
+        ("campaign.duration", 3.0, ["[campaign] duration", "unknown key"]),
+    ],
+)
+def test_bad_specs_are_refused_naming_the_key(path, value, words):
+    with pytest.raises(SpecError) as e:
+        parse_spec(_with(path, value), "spec.toml")
+    msg = str(e.value)
+    assert msg.startswith("spec.toml: ")
+    for w in words:
+        assert w in msg
+
+
+def test_run_values_depend_on_seed_and_run_only():
+    a = parse_spec(SPEC)
+    b = parse_spec(_with("campaign.runs", 5000))
+    c = parse_spec(_with("campaign.seed", 12))
+    for i in (0, 3, 8):
+        va = run_values(a, i)
+        assert va == run_values(b, i)
+        assert va != run_values(c, i)
+        assert set(va) >= set(a.sampled_fields) | {"axis_x", "axis_y", "axis_z", "weak_motor"}
+    assert run_values(a, 0) != run_values(a, 1)
+
+
+def test_grid_and_columns():
+    s = parse_spec(SPEC)
+    out = fly_chunk(s, 0, 2)
+    assert list(out["run"]) == [0, 0, 1, 1] and list(out["point"]) == [0, 1, 0, 1]
+    assert list(out["ATT_RATE_MAX"]) == [360.0, 720.0, 360.0, 720.0]
+    for f in s.sampled_fields:  # the same airframe for both grid points
+        assert out[f][0] == out[f][1]
+    assert np.allclose(out["step_angle_deg"], out["angle_deg"])
+
+
+@pytest.mark.parametrize("kernel", ["numpy", "compiled"])
+def test_chunks_of_any_size_give_identical_rows(kernel):
+    if kernel == "compiled":
+        pytest.importorskip("numba")
+    s = parse_spec(SPEC)
+    whole = fly_chunk(s, 0, 9, kernel=kernel)
+    parts = [fly_chunk(s, a, b, kernel=kernel) for a, b in ((0, 1), (1, 5), (5, 9))]
+    for k, v in whole.items():
+        joined = np.concatenate([p[k] for p in parts])
+        if v.dtype == object:
+            assert list(v) == list(joined)
+        else:
+            assert np.array_equal(v, joined, equal_nan=True), k
