@@ -16,8 +16,8 @@ from analysis.campaign import (
     parse_spec,
     run_values,
 )
-from analysis.stepsim import params_for_vehicle
 from analysis.steps import step_metrics
+from analysis.stepsim import params_for_vehicle
 from fc.control.mixer import Mixer
 from fc.control.slerp import SlerpAttitudeController
 from fc.control.vector import VectorMixer, VectorSlerp
