@@ -794,3 +794,86 @@ def run_chunk_task(
     if spec is None:
         spec = _SPEC_CACHE[key] = parse_spec(raw)
     return fly_chunk(spec, start, stop, kernel=kernel)
+
+
+# ------------------------------------------------------------------------------- step sets
+
+
+def fly_batch_vector(jobs: Sequence[Any], duration: float, *, dt_ctrl: float = 0.002,
+                     dt_phys: float = 0.001, kernel: str = "numpy") -> list[Any]:
+    """:func:`analysis.stepsim.fly_batch` on the vectorised law: the same jobs
+    (:class:`analysis.stepsim.StepJob`: true vehicle, controller parameters, start, goal,
+    robustness case, sensor seed), the same physics, sensors and disturbances, the same
+    :class:`analysis.stepsim.StepResult` per job; the law and mixer of all jobs stepped together
+    (``kernel``: ``"numpy"`` or ``"compiled"``) instead of one Python object each. The law is
+    the scalar one to the last bit, so the results are fly_batch's to rounding.
+
+    Raises:
+        ValueError: a job whose parameters select another law than SLERP (ATT_CONTROLLER 1).
+    """
+    from analysis.bounds import step_bound
+    from analysis.steps import step_metrics
+    from analysis.stepsim import _IRIS_IXX, StepResult, _sim_vehicle, controller_rate_limit
+    from sitl.disturbance import Scenario, draw_gyro_bias, measure
+
+    n = len(jobs)
+    sims = [_sim_vehicle(j.vehicle, j.case) for j in jobs]
+    bv = BatchVehicles(sims, share=False)
+    ps = [j.params for j in jobs]
+    hov = np.array([hover_thrust_fraction(p) for p in ps])
+    vmix = VectorMixer(ps)
+    if kernel == "compiled":
+        from fc.control.vector_compiled import CompiledLawMixer
+
+        lm: Any = CompiledLawMixer(ps)
+    else:
+        law, lm = VectorSlerp(ps), None
+    hm = vmix.mix(hov, np.zeros((3, n)))[0]
+    rngs = [np.random.default_rng(j.seed) for j in jobs]
+    scens = [Scenario(gyro_noise_std=j.case.gyro_noise_std, gyro_bias=j.case.gyro_bias)
+             for j in jobs]
+    biases = [draw_gyro_bias(sc, r) for sc, r in zip(scens, rngs, strict=True)]
+    noisy = [i for i, j in enumerate(jobs) if j.case.gyro_noise_std > 0.0 or any(biases[i])]
+    bs = BatchState.from_states([
+        initial_state(sv, (0.0, 0.0, -10.0), j.q0,
+                      rotor_speed=[sv.rotor_speed_for(float(hm[r, i])) for r in range(4)],
+                      on_ground=False)
+        for i, (j, sv) in enumerate(zip(jobs, sims, strict=True))
+    ])
+    torque = np.array([[c * j.vehicle.inertia[0][0] / _IRIS_IXX for c in j.case.torque_body]
+                       for j in jobs])
+    goal = np.array([j.q_goal for j in jobs], dtype=np.float64).T
+    n_sub = max(1, round(dt_ctrl / dt_phys))
+    n_ctrl = round(duration / dt_ctrl)
+    ts = np.arange(n_ctrl, dtype=np.float64) * dt_ctrl
+    qs, ws, ms = np.empty((n_ctrl, n, 4)), np.empty((n_ctrl, n, 3)), np.empty((n_ctrl, n, 4))
+    for k in range(n_ctrl):
+        y = bs.y
+        qs[k], ws[k] = y[6:10].T, y[10:13].T
+        q_m, w_m = y[6:10], y[10:13]
+        if noisy:
+            q_m, w_m = q_m.copy(), w_m.copy()
+            for i in noisy:
+                q_n, w_n = measure(scens[i], bs.state(i), rngs[i], biases[i])
+                q_m[:, i], w_m[:, i] = q_n, w_n
+        if lm is not None:
+            m = lm.step(q_m, w_m, goal, hov, dt_ctrl)
+        else:
+            tq = law.update(q_m, w_m, goal, dt_ctrl)
+            m, ach, sat = vmix.mix(hov, tq)
+            law.set_saturated(sat, ach)
+        ms[k] = m.T
+        for _ in range(n_sub):
+            bs = step_batch(bv, bs, m.T, dt_phys, stand=True, external_torque_body=torque,
+                            kernel="numpy")
+    out = []
+    for i, j in enumerate(jobs):
+        g = np.asarray(j.q_goal, dtype=float) / np.linalg.norm(j.q_goal)
+        qi = qs[:, i]
+        ang = np.degrees(2.0 * np.arccos(np.clip(np.abs(qi @ g), 0.0, 1.0)))
+        met = step_metrics(ts, qi, np.array([0.0]), g[None, :], w=ws[:, i], t_motors=ts,
+                           motors=ms[:, i], include_initial=True)[0]
+        rate = controller_rate_limit(j.params) if j.bound_rate_max is None else j.bound_rate_max
+        b = step_bound(j.vehicle, j.q0, j.q_goal, rate_max=rate)
+        out.append(StepResult(ts, qi.copy(), ws[:, i].copy(), ms[:, i].copy(), ang, met, b))
+    return out

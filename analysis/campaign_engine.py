@@ -468,3 +468,67 @@ def _usable_cpus() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:
         return os.cpu_count() or 1
+
+
+# ------------------------------------------------------------------------------- plain maps
+
+
+def map_tasks(
+    fn: Callable[[Any], Any], items: list[Any], *, engine: str = "local",
+    workers: int | None = None, address: str | None = None,
+) -> list[Any]:
+    """``[fn(x) for x in items]`` on an engine (the same three as campaigns; ``fn`` must be
+    importable by the workers, i.e. defined in a module, and ``items`` picklable), in order.
+    For small sweeps whose results need no chunk files (tools/sweep_gains.py).
+
+    Raises:
+        EngineError: unknown or missing engine, or a task that failed (its error named).
+    """
+    if engine not in ENGINES:
+        raise EngineError(f"unknown engine {engine!r} (known: {', '.join(ENGINES)})")
+    n = workers or _usable_cpus()
+    if not items:
+        return []
+    if engine == "local":
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("fork")) as ex:
+            try:
+                return list(ex.map(fn, items))
+            except BrokenProcessPool as e:
+                raise EngineError(f"local: a worker died: {e}") from None
+    if engine == "dask":
+        try:
+            import logging
+
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise EngineError("--engine dask needs Dask: pip install -e '.[campaign-dask]'"
+                              ) from None
+        cluster = None if address else LocalCluster(
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+            silence_logs=logging.ERROR)
+        client = Client(address or cluster)
+        try:
+            futs = client.map(fn, items, pure=False, retries=MAX_ATTEMPTS - 1)
+            return list(client.gather(futs))
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    try:
+        import ray  # type: ignore[import-untyped, import-not-found, unused-ignore]
+    except ImportError:
+        raise EngineError("--engine ray needs Ray: pip install -e '.[campaign-ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=n, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=MAX_ATTEMPTS - 1)(fn)
+        return list(ray.get([task.remote(x) for x in items]))
+    finally:
+        if started:
+            ray.shutdown()

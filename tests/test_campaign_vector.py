@@ -284,3 +284,28 @@ def test_chunks_of_any_size_give_identical_rows(kernel):
             assert list(v) == list(joined)
         else:
             assert np.array_equal(v, joined, equal_nan=True), k
+
+
+def test_fly_batch_vector_matches_fly_batch():
+    """The step sets of tools/sweep_gains.py on the vectorised law: the scalar fly_batch's
+    results to rounding, robustness cases (noise, bias, disturbance, slow motors) included."""
+    from analysis.campaign import fly_batch_vector
+    from analysis.stepsim import CASES, StepJob, fly_batch
+    from geometry import quaternion as qm
+
+    v = load_vehicle("iris")
+    goals = [qm.from_axis_angle((1, 0, 0), math.radians(90)),
+             qm.from_axis_angle((0.3, -0.5, 0.8), math.radians(150))]
+    jobs = []
+    for c in (None, CASES[0], CASES[4], CASES[5], CASES[6]):
+        p = params_for_vehicle(v, case=c)
+        jobs += [StepJob(v, p, qm.IDENTITY, g, c or CASES[0].__class__(), seed=3) for g in goals]
+    a = fly_batch(jobs, 0.6)
+    b = fly_batch_vector(jobs, 0.6)
+    for x, y in zip(a, b, strict=True):
+        assert float(np.max(np.abs(x.q - y.q))) < 1e-9
+        if math.isfinite(x.settling_s):
+            assert abs(x.settling_s - y.settling_s) < 1e-3
+        else:
+            assert not math.isfinite(y.settling_s)
+        assert x.metrics.overshoot_deg == pytest.approx(y.metrics.overshoot_deg, abs=1e-6)

@@ -1,8 +1,9 @@
 """Sweep the SLERP law's gains against the control-quality targets (docs/CONTROL.md).
 
 For every gain set in the grid, flies a representative step set on the Iris (body-rate limit
-set not to bind) plus the robustness cases, all in one batch (:func:`analysis.stepsim.fly_batch`:
-one controller per slot, the physics of all slots in one vectorised step), and scores it by
+set not to bind) plus the robustness cases, several gain sets in one batch
+(:func:`analysis.campaign.fly_batch_vector`: the law and mixer of all slots and their physics
+each in one vectorised step), and scores it by
 the worst target: ``score = max(value / limit)`` over
 
 - settling time / bang-bang band time: <= 1.2 roll/pitch 30..180 deg, <= 1.5 at 10 deg,
@@ -13,6 +14,12 @@ the worst target: ``score = max(value / limit)`` over
 A score <= 1 meets every target on the set. Ties are broken by the mean settling ratio.
 
     .venv/bin/python tools/sweep_gains.py --jobs 2 --out docs/sweep.csv
+    .venv/bin/python tools/sweep_gains.py --engine dask [--address tcp://HOST:8786]
+
+The gain sets run on the campaign engine (analysis/campaign_engine.py: ``--engine local``
+processes, ``dask`` or ``ray``), a few gain sets per task, and each task flies all of its sets'
+steps in one batch on the vectorised law (:func:`analysis.campaign.fly_batch_vector`, the
+scalar law to the last bit).
 
 ``--gyro 0,0.1,0.2`` sweeps ``ATT_GYRO_MARGIN`` instead (the other gains at their defaults):
 for each value the Iris score as above, plus the racer's random-axis 135/180-deg steps (the
@@ -27,14 +34,15 @@ import csv
 import itertools
 import math
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from analysis.stepsim import CASES, Case, StepJob, fly_batch, params_for_vehicle  # noqa: E402
+from analysis.campaign import fly_batch_vector, resolve_kernel  # noqa: E402
+from analysis.campaign_engine import ENGINES, EngineError, map_tasks  # noqa: E402
+from analysis.stepsim import CASES, Case, StepJob, params_for_vehicle  # noqa: E402
 from geometry import quaternion as qm  # noqa: E402
 from sitl.vehicle import load_vehicle  # noqa: E402
 
@@ -153,18 +161,37 @@ GRIDS = {
 }
 
 
-def evaluate(overrides: dict[str, float], duration: float = 1.6) -> dict[str, float]:
-    """Fly the sweep set with ``overrides`` (MAVLink names) on the Iris; return the score and
-    the worst value of each target family."""
+def _jobs(ov: dict[str, float]) -> list[StepJob]:
     v = load_vehicle("iris")
-    ov = {"ATT_RATE_MAX": FREE_RATE_DPS, **overrides}
     jobs = [StepJob(v, params_for_vehicle(v, overrides=ov), qm.IDENTITY, g)
             for _, g, _ in NOMINAL_STEPS]
     robust: list[Case] = list(CASES)
     for c in robust:
         p = params_for_vehicle(v, case=c, overrides=ov)
         jobs += [StepJob(v, p, qm.IDENTITY, g, c, seed=1) for _, g in ROBUST_STEPS]
-    res = fly_batch(jobs, duration)
+    return jobs
+
+
+def evaluate_many(sets: list[dict[str, float]], duration: float = 1.6) -> list[dict[str, float]]:
+    """:func:`evaluate` for several gain sets, all their steps flown in one batch."""
+    ovs = [{"ATT_RATE_MAX": FREE_RATE_DPS, **o} for o in sets]
+    per = [_jobs(ov) for ov in ovs]
+    res = fly_batch_vector([j for js in per for j in js], duration,
+                           kernel=resolve_kernel("auto"))
+    out, at = [], 0
+    for ov, js in zip(ovs, per, strict=True):
+        out.append(_score(ov, res[at:at + len(js)]))
+        at += len(js)
+    return out
+
+
+def evaluate(overrides: dict[str, float], duration: float = 1.6) -> dict[str, float]:
+    """Fly the sweep set with ``overrides`` (MAVLink names) on the Iris; return the score and
+    the worst value of each target family."""
+    return evaluate_many([overrides], duration)[0]
+
+
+def _score(ov: dict[str, float], res: list) -> dict[str, float]:  # type: ignore[type-arg]
     nominal = res[: len(NOMINAL_STEPS)]
     worst_ratio = max(r.ratio / lim for r, (_, _, lim) in zip(nominal, NOMINAL_STEPS,
                                                                 strict=True))
@@ -200,8 +227,8 @@ def evaluate_gyro(margin: float) -> dict[str, float]:
     v = load_vehicle("racer")
     p = params_for_vehicle(v, overrides={"ATT_RATE_MAX": FREE_RATE_DPS,
                                          "ATT_GYRO_MARGIN": margin})
-    res = fly_batch([StepJob(v, p, qm.IDENTITY, _compare_goal(c, a))
-                     for c, a in GYRO_RACER_STEPS], 1.0)
+    res = fly_batch_vector([StepJob(v, p, qm.IDENTITY, _compare_goal(c, a))
+                            for c, a in GYRO_RACER_STEPS], 1.0, kernel=resolve_kernel("auto"))
     for (c, a), r in zip(GYRO_RACER_STEPS, res, strict=True):
         k = f"racer_{c}{a}"
         row[f"{k}_ratio"] = r.ratio
@@ -213,7 +240,13 @@ def evaluate_gyro(margin: float) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    ap.add_argument("--jobs", "--workers", type=int, default=2, dest="jobs",
+                    help="worker processes / CPUs (default 2)")
+    ap.add_argument("--engine", choices=ENGINES, default="local",
+                    help="campaign engine: local processes (default), dask or ray")
+    ap.add_argument("--address", help="Dask scheduler / Ray cluster (default: a local one)")
+    ap.add_argument("--sets-per-task", type=int, default=4,
+                    help="gain sets flown together in one task (default 4)")
     ap.add_argument("--out", type=Path, default=None, help="CSV of every gain set")
     ap.add_argument("--top", type=int, default=15, help="rows to print")
     ap.add_argument("--grid", choices=sorted(GRIDS), default="integral2", help="which grid")
@@ -222,8 +255,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.gyro is not None:
         margins = [float(x) for x in args.gyro.split(",")]
-        with ProcessPoolExecutor(max_workers=args.jobs) as ex:
-            rows = list(ex.map(evaluate_gyro, margins))
+        try:
+            rows = map_tasks(evaluate_gyro, margins, engine=args.engine, workers=args.jobs,
+                             address=args.address)
+        except EngineError as e:
+            print(f"sweep_gains: {e}", file=sys.stderr)
+            return 1
         cols = ["ATT_GYRO_MARGIN", "score", *(k for k in rows[0] if k.startswith("racer_"))]
         if args.out:
             args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -239,8 +276,14 @@ def main(argv: list[str] | None = None) -> int:
     grid = GRIDS[args.grid]
     keys = list(grid)
     combos = [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*grid.values())]
-    with ProcessPoolExecutor(max_workers=args.jobs) as ex:
-        rows = list(ex.map(evaluate, combos))
+    k = max(1, args.sets_per_task)
+    try:
+        parts = map_tasks(evaluate_many, [combos[i:i + k] for i in range(0, len(combos), k)],
+                          engine=args.engine, workers=args.jobs, address=args.address)
+    except EngineError as e:
+        print(f"sweep_gains: {e}", file=sys.stderr)
+        return 1
+    rows = [r for p in parts for r in p]
     rows.sort(key=lambda r: (r["score"], r["mean_ratio"]))
     cols = list(rows[0])
     if args.out:

@@ -54,11 +54,11 @@ def _cap_about(P: Any, i: int, dx: float, dy: float, dz: float) -> float:
     """``accel_capacity`` for vehicle ``i`` (the scalar ``_Capacity.about``)."""
     a = _INF
     for r in range(4):
-        c = P[_CAX + r, i] * dx + P[_CAY + r, i] * dy + P[_CAZ + r, i] * dz
+        c = P[i, _CAX + r] * dx + P[i, _CAY + r] * dy + P[i, _CAZ + r] * dz
         if c > 1e-15:
-            s = P[_CUP + r, i] / c
+            s = P[i, _CUP + r] / c
         elif c < -1e-15:
-            s = -P[_CDN + r, i] / c
+            s = -P[i, _CDN + r] / c
         else:
             continue
         if s < a:
@@ -71,7 +71,8 @@ def _law_mix_py(
     M: Any,
     S: Any, lo: int, hi: int, motors: Any, bad: Any,
 ) -> None:
-    """Vehicles ``lo:hi``: one law update, one mix and the mixer's report back to the law.
+    """Vehicles ``lo:hi``: one law update, one mix and the mixer's report back to the law
+    (``P``, ``M`` and ``S`` are vehicle-major: row ``i`` holds vehicle ``i``).
 
     ``q`` (4, N), ``w_in`` (3, N) measured rates, ``goal`` (4, N), ``thrust`` (N,) collective
     fractions; ``lam`` the learning's forgetting factor ``math.exp(-dt)`` (1 s memory);
@@ -92,19 +93,19 @@ def _law_mix_py(
             bad[i] = 2
             continue
         wx, wy, wz = w_in[0, i], w_in[1, i], w_in[2, i]
-        jx, jy, jz = P[_JX, i], P[_JY, i], P[_JZ, i]
+        jx, jy, jz = P[i, _JX], P[i, _JY], P[i, _JZ]
         # -- lag_prediction
         hx, hy, hz = jx * wx, jy * wy, jz * wz
         gx, gy, gz = wy * hz - wz * hy, wz * hx - wx * hz, wx * hy - wy * hx
-        lag = P[_LAG, i]
+        lag = P[i, _LAG]
         if lag > 0.0:
             f = dt / (lag + dt)
-            S[_TE, i] += f * (S[_TC, i] - S[_TE, i])
-            S[_TE + 1, i] += f * (S[_TC + 1, i] - S[_TE + 1, i])
-            S[_TE + 2, i] += f * (S[_TC + 2, i] - S[_TE + 2, i])
-            px = wx + lag * (S[_TE, i] - gx) / jx
-            py = wy + lag * (S[_TE + 1, i] - gy) / jy
-            pz = wz + lag * (S[_TE + 2, i] - gz) / jz
+            S[i, _TE] += f * (S[i, _TC] - S[i, _TE])
+            S[i, _TE + 1] += f * (S[i, _TC + 1] - S[i, _TE + 1])
+            S[i, _TE + 2] += f * (S[i, _TC + 2] - S[i, _TE + 2])
+            px = wx + lag * (S[i, _TE] - gx) / jx
+            py = wy + lag * (S[i, _TE + 1] - gy) / jy
+            pz = wz + lag * (S[i, _TE + 2] - gz) / jz
         else:
             px, py, pz = wx, wy, wz
         # -- attitude_error
@@ -135,58 +136,58 @@ def _law_mix_py(
             bx = by = bz = 0.0
             a_full = _INF
         # -- effectiveness learning (VectorSlerp._learn) and the physical lag model
-        amin = P[_AMIN, i]
-        if dt > 0.0 and (amin < 1.0 or P[_ENTRY, i] > 0.0):
-            ox, oy, oz = S[_TA, i], S[_TA + 1, i], S[_TA + 2, i]
-            ta = P[_TAUP, i]
+        amin = P[i, _AMIN]
+        if dt > 0.0 and (amin < 1.0 or P[i, _ENTRY] > 0.0):
+            ox, oy, oz = S[i, _TA], S[i, _TA + 1], S[i, _TA + 2]
+            ta = P[i, _TAUP]
             if ta > 0.0:
                 fa = dt / (ta + dt)
-                S[_TA, i] += fa * (S[_TC, i] - S[_TA, i])
-                S[_TA + 1, i] += fa * (S[_TC + 1, i] - S[_TA + 1, i])
-                S[_TA + 2, i] += fa * (S[_TC + 2, i] - S[_TA + 2, i])
+                S[i, _TA] += fa * (S[i, _TC] - S[i, _TA])
+                S[i, _TA + 1] += fa * (S[i, _TC + 1] - S[i, _TA + 1])
+                S[i, _TA + 2] += fa * (S[i, _TC + 2] - S[i, _TA + 2])
             else:
-                S[_TA, i], S[_TA + 1, i], S[_TA + 2, i] = S[_TC, i], S[_TC + 1, i], S[_TC + 2, i]
+                S[i, _TA], S[i, _TA + 1], S[i, _TA + 2] = S[i, _TC], S[i, _TC + 1], S[i, _TC + 2]
             if amin < 1.0:
                 if w_seen:
-                    apx = (0.5 * (ox + S[_TA, i]) - gx) / jx
-                    apy = (0.5 * (oy + S[_TA + 1, i]) - gy) / jy
-                    apz = (0.5 * (oz + S[_TA + 2, i]) - gz) / jz
-                    if (apx * apx * P[_IC2X, i] + apy * apy * P[_IC2Y, i]
-                            + apz * apz * P[_IC2Z, i] > 0.09):
-                        amx = (wx - S[_WP, i]) / dt
-                        amy = (wy - S[_WP + 1, i]) / dt
-                        amz = (wz - S[_WP + 2, i]) / dt
-                        S[_SMP, i] = lam * S[_SMP, i] + amx * apx + amy * apy + amz * apz
-                        S[_SPP, i] = lam * S[_SPP, i] + apx * apx + apy * apy + apz * apz
-                        e = S[_SMP, i] / S[_SPP, i]
-                        S[_EFF, i] = amin if e < amin else (1.0 if e > 1.0 else e)
-                S[_WP, i], S[_WP + 1, i], S[_WP + 2, i] = wx, wy, wz
-        eff = S[_EFF, i]
+                    apx = (0.5 * (ox + S[i, _TA]) - gx) / jx
+                    apy = (0.5 * (oy + S[i, _TA + 1]) - gy) / jy
+                    apz = (0.5 * (oz + S[i, _TA + 2]) - gz) / jz
+                    if (apx * apx * P[i, _IC2X] + apy * apy * P[i, _IC2Y]
+                            + apz * apz * P[i, _IC2Z] > 0.09):
+                        amx = (wx - S[i, _WP]) / dt
+                        amy = (wy - S[i, _WP + 1]) / dt
+                        amz = (wz - S[i, _WP + 2]) / dt
+                        S[i, _SMP] = lam * S[i, _SMP] + amx * apx + amy * apy + amz * apz
+                        S[i, _SPP] = lam * S[i, _SPP] + apx * apx + apy * apy + apz * apz
+                        e = S[i, _SMP] / S[i, _SPP]
+                        S[i, _EFF] = amin if e < amin else (1.0 if e > 1.0 else e)
+                S[i, _WP], S[i, _WP + 1], S[i, _WP + 2] = wx, wy, wz
+        eff = S[i, _EFF]
         # -- braking_curve and the rate limit (gyroscopic cap: VectorSlerp._gyro)
         w_par = px * bx + py * by + pz * bz
         if phi > 0.0:
-            a = P[_MARGIN, i] * eff * a_full
-            kang = P[_KANG, i]
+            a = P[i, _MARGIN] * eff * a_full
+            kang = P[i, _KANG]
             phi_lin = a / (kang * kang)
-            phi_p = phi - P[_PHIL, i] * (wx * bx + wy * by + wz * bz)
+            phi_p = phi - P[i, _PHIL] * (wx * bx + wy * by + wz * bz)
             if phi_p <= phi_lin:
                 w_sp = kang * phi_p
                 slope = kang
             else:
                 w_sp = math.sqrt(2.0 * a * (phi_p - 0.5 * phi_lin))
                 slope = a / w_sp
-            r_max = P[_RMAX, i]
-            if w_sp > P[_GFLOOR, i]:
-                ex = bx - S[_GAX, i]
-                ey = by - S[_GAX + 1, i]
-                ez = bz - S[_GAX + 2, i]
+            r_max = P[i, _RMAX]
+            if w_sp > P[i, _GFLOOR]:
+                ex = bx - S[i, _GAX]
+                ey = by - S[i, _GAX + 1]
+                ez = bz - S[i, _GAX + 2]
                 if ex * ex + ey * ey + ez * ez > 1e-8:
                     h2x, h2y, h2z = jx * bx, jy * by, jz * bz
-                    S[_GT, i] = _cap_about(P, i, (by * h2z - bz * h2y) / jx,
+                    S[i, _GT] = _cap_about(P, i, (by * h2z - bz * h2y) / jx,
                                            (bz * h2x - bx * h2z) / jy,
                                            (bx * h2y - by * h2x) / jz)
-                    S[_GAX, i], S[_GAX + 1, i], S[_GAX + 2, i] = bx, by, bz
-                w_g = math.sqrt(P[_GM, i] * eff * S[_GT, i])
+                    S[i, _GAX], S[i, _GAX + 1], S[i, _GAX + 2] = bx, by, bz
+                w_g = math.sqrt(P[i, _GM] * eff * S[i, _GT])
                 if w_g < r_max:
                     r_max = w_g
             w_c = w_sp
@@ -199,18 +200,18 @@ def _law_mix_py(
         sx, sy, sz = w_sp * bx + 0.0, w_sp * by + 0.0, w_sp * bz + 0.0
         ex, ey, ez = sx - px, sy - py, sz - pz
         e_par = ex * bx + ey * by + ez * bz
-        kr = P[_KRATE, i]
+        kr = P[i, _KRATE]
         a_par = kr * e_par - slope * (w_par if w_par > 0.0 else 0.0)
         # -- rate_entry
-        ke = P[_ENTRY, i]
+        ke = P[i, _ENTRY]
         if ke > 0.0 and slope == 0.0 and w_par > 0.0 and w_c >= w_par + 0.5 * lag * a_full:
-            x = ((S[_TA, i] - gx) / jx * bx + (S[_TA + 1, i] - gy) / jy * by
-                 + (S[_TA + 2, i] - gz) / jz * bz) / a_full
+            x = ((S[i, _TA] - gx) / jx * bx + (S[i, _TA + 1] - gy) / jy * by
+                 + (S[i, _TA + 2] - gz) / jz * bz) / a_full
             if x > 0.0:
                 w_m = wx * bx + wy * by + wz * bz
                 a_par = kr * (
                     w_sp + 0.0 * bx + 0.0 * by + 0.0 * bz - w_m
-                    - P[_TAUP, i] * a_full * math.log1p(ke * x) / ke
+                    - P[i, _TAUP] * a_full * math.log1p(ke * x) / ke
                 )
         clamped = False
         if a_par > a_full:
@@ -221,41 +222,41 @@ def _law_mix_py(
         ay = kr * (ey - e_par * by) + a_par * by
         az = kr * (ez - e_par * bz) + a_par * bz
         # -- the integral (VectorSlerp._integrate)
-        if (dt > 0.0 and phi < P[_IZONE, i] and not clamped and S[_SAT, i] == 0.0
-                and P[_KI, i] > 0.0):
-            ki_dt = P[_KI, i] * dt / kr
-            lx, ly, lz = P[_ILX, i], P[_ILY, i], P[_ILZ, i]
-            ix = S[_I, i] + ki_dt * ax
-            iy = S[_I + 1, i] + ki_dt * ay
-            iz = S[_I + 2, i] + ki_dt * az
-            S[_I, i] = lx if ix > lx else (-lx if ix < -lx else ix)
-            S[_I + 1, i] = ly if iy > ly else (-ly if iy < -ly else iy)
-            S[_I + 2, i] = lz if iz > lz else (-lz if iz < -lz else iz)
-        ix, iy, iz = S[_I, i], S[_I + 1, i], S[_I + 2, i]
+        if (dt > 0.0 and phi < P[i, _IZONE] and not clamped and S[i, _SAT] == 0.0
+                and P[i, _KI] > 0.0):
+            ki_dt = P[i, _KI] * dt / kr
+            lx, ly, lz = P[i, _ILX], P[i, _ILY], P[i, _ILZ]
+            ix = S[i, _I] + ki_dt * ax
+            iy = S[i, _I + 1] + ki_dt * ay
+            iz = S[i, _I + 2] + ki_dt * az
+            S[i, _I] = lx if ix > lx else (-lx if ix < -lx else ix)
+            S[i, _I + 1] = ly if iy > ly else (-ly if iy < -ly else iy)
+            S[i, _I + 2] = lz if iz > lz else (-lz if iz < -lz else iz)
+        ix, iy, iz = S[i, _I], S[i, _I + 1], S[i, _I + 2]
         ax += ix
         ay += iy
         az += iz
         t_x = jx * ax + gx
         t_y = jy * ay + gy
         t_z = jz * az + gz
-        S[_TC, i] = t_x - jx * ix
-        S[_TC + 1, i] = t_y - jy * iy
-        S[_TC + 2, i] = t_z - jz * iz
+        S[i, _TC] = t_x - jx * ix
+        S[i, _TC + 1] = t_y - jy * iy
+        S[i, _TC + 2] = t_z - jz * iz
 
         # -- the mixer (Mixer.mix)
         th = thrust[i]
         th = 0.0 if th < 0.0 else (1.0 if th > 1.0 else th)
-        s_req = th * M[_SFULL, i]
-        t1 = M[_C0, i] * s_req + M[_CX, i] * t_x + M[_CY, i] * t_y + M[_CZ, i] * t_z
-        t2 = (M[_C0 + 1, i] * s_req + M[_CX + 1, i] * t_x + M[_CY + 1, i] * t_y
-              + M[_CZ + 1, i] * t_z)
-        t3 = (M[_C0 + 2, i] * s_req + M[_CX + 2, i] * t_x + M[_CY + 2, i] * t_y
-              + M[_CZ + 2, i] * t_z)
-        t4 = (M[_C0 + 3, i] * s_req + M[_CX + 3, i] * t_x + M[_CY + 3, i] * t_y
-              + M[_CZ + 3, i] * t_z)
-        tmin, tmax = M[_TMIN, i], M[_TMAX, i]
+        s_req = th * M[i, _SFULL]
+        t1 = M[i, _C0] * s_req + M[i, _CX] * t_x + M[i, _CY] * t_y + M[i, _CZ] * t_z
+        t2 = (M[i, _C0 + 1] * s_req + M[i, _CX + 1] * t_x + M[i, _CY + 1] * t_y
+              + M[i, _CZ + 1] * t_z)
+        t3 = (M[i, _C0 + 2] * s_req + M[i, _CX + 2] * t_x + M[i, _CY + 2] * t_y
+              + M[i, _CZ + 2] * t_z)
+        t4 = (M[i, _C0 + 3] * s_req + M[i, _CX + 3] * t_x + M[i, _CY + 3] * t_y
+              + M[i, _CZ + 3] * t_z)
+        tmin, tmax = M[i, _TMIN], M[i, _TMAX]
         lo_tol, hi_tol = tmin - FEASIBLE_TOL_N, tmax + FEASIBLE_TOL_N
-        k_f, w0, span = M[_KF, i], M[_WIDLE, i], M[_WSPAN, i]
+        k_f, w0, span = M[i, _KF], M[i, _WIDLE], M[i, _WSPAN]
         if (lo_tol <= t1 <= hi_tol and lo_tol <= t2 <= hi_tol and lo_tol <= t3 <= hi_tol
                 and lo_tol <= t4 <= hi_tol):
             t1, t2 = min(max(t1, tmin), tmax), min(max(t2, tmin), tmax)
@@ -264,25 +265,25 @@ def _law_mix_py(
             motors[1, i] = (math.sqrt(t2 / k_f) - w0) / span
             motors[2, i] = (math.sqrt(t3 / k_f) - w0) / span
             motors[3, i] = (math.sqrt(t4 / k_f) - w0) / span
-            S[_SAT, i] = 0.0
+            S[i, _SAT] = 0.0
             continue
-        c0 = (M[_C0, i], M[_C0 + 1, i], M[_C0 + 2, i], M[_C0 + 3, i])
-        cx = (M[_CX, i], M[_CX + 1, i], M[_CX + 2, i], M[_CX + 3, i])
-        cy = (M[_CY, i], M[_CY + 1, i], M[_CY + 2, i], M[_CY + 3, i])
-        cz = (M[_CZ, i], M[_CZ + 1, i], M[_CZ + 2, i], M[_CZ + 3, i])
-        lo4 = (M[_LO4, i], M[_LO4 + 1, i], M[_LO4 + 2, i], M[_LO4 + 3, i])
-        hi4 = (M[_HI4, i], M[_HI4 + 1, i], M[_HI4 + 2, i], M[_HI4 + 3, i])
+        c0 = (M[i, _C0], M[i, _C0 + 1], M[i, _C0 + 2], M[i, _C0 + 3])
+        cx = (M[i, _CX], M[i, _CX + 1], M[i, _CX + 2], M[i, _CX + 3])
+        cy = (M[i, _CY], M[i, _CY + 1], M[i, _CY + 2], M[i, _CY + 3])
+        cz = (M[i, _CZ], M[i, _CZ + 1], M[i, _CZ + 2], M[i, _CZ + 3])
+        lo4 = (M[i, _LO4], M[i, _LO4 + 1], M[i, _LO4 + 2], M[i, _LO4 + 3])
+        hi4 = (M[i, _HI4], M[i, _HI4 + 1], M[i, _HI4 + 2], M[i, _HI4 + 3])
         rho = ((cx[0] * t_x + cy[0] * t_y) / c0[0], (cx[1] * t_x + cy[1] * t_y) / c0[1],
                (cx[2] * t_x + cy[2] * t_y) / c0[2], (cx[3] * t_x + cy[3] * t_y) / c0[3])
         zeta = (cz[0] * t_z / c0[0], cz[1] * t_z / c0[1], cz[2] * t_z / c0[2],
                 cz[3] * t_z / c0[3])
-        s_cap = min(max(s_req, M[_SMIN0, i]), M[_SMAX0, i])
-        upper = _INF if M[_RISE, i] != 0.0 else s_cap
+        s_cap = min(max(s_req, M[i, _SMIN0]), M[i, _SMAX0])
+        upper = _INF if M[i, _RISE] != 0.0 else s_cap
         zero4 = (0.0, 0.0, 0.0, 0.0)
         g_rp = _max_gain_free(lo4, hi4, zero4, rho, upper)
         base = (g_rp * rho[0], g_rp * rho[1], g_rp * rho[2], g_rp * rho[3])
         s1 = _closest_s(lo4, hi4, base, s_cap, upper)
-        if M[_TBY, i] != 0.0:
+        if M[i, _TBY] != 0.0:
             g_y = _max_gain_free(lo4, hi4, base, zeta, upper)
             base = _axpy(base, g_y, zeta)
             s_m = _closest_s(lo4, hi4, base, s_cap, upper)
@@ -306,10 +307,10 @@ def _law_mix_py(
         motors[2, i] = 0.0 if m < 0.0 else (1.0 if m > 1.0 else m)
         m = (math.sqrt(u4 / k_f) - w0) / span
         motors[3, i] = 0.0 if m < 0.0 else (1.0 if m > 1.0 else m)
-        a_x = M[_RX, i] * u1 + M[_RX + 1, i] * u2 + M[_RX + 2, i] * u3 + M[_RX + 3, i] * u4
-        a_y = M[_RY, i] * u1 + M[_RY + 1, i] * u2 + M[_RY + 2, i] * u3 + M[_RY + 3, i] * u4
-        a_z = M[_RZ, i] * u1 + M[_RZ + 1, i] * u2 + M[_RZ + 2, i] * u3 + M[_RZ + 3, i] * u4
-        eps = M[_EPS, i]
+        a_x = M[i, _RX] * u1 + M[i, _RX + 1] * u2 + M[i, _RX + 2] * u3 + M[i, _RX + 3] * u4
+        a_y = M[i, _RY] * u1 + M[i, _RY + 1] * u2 + M[i, _RY + 2] * u3 + M[i, _RY + 3] * u4
+        a_z = M[i, _RZ] * u1 + M[i, _RZ + 1] * u2 + M[i, _RZ + 2] * u3 + M[i, _RZ + 3] * u4
+        eps = M[i, _EPS]
         sat = (
             s_m < s_req - eps
             or s_m > s_req + eps
@@ -318,12 +319,12 @@ def _law_mix_py(
         )
         # -- set_saturated: the achieved torque feeds the lag model
         if sat:
-            S[_SAT, i] = 1.0
-            S[_TC, i] = a_x - jx * ix
-            S[_TC + 1, i] = a_y - jy * iy
-            S[_TC + 2, i] = a_z - jz * iz
+            S[i, _SAT] = 1.0
+            S[i, _TC] = a_x - jx * ix
+            S[i, _TC + 1] = a_y - jy * iy
+            S[i, _TC + 2] = a_z - jz * iz
         else:
-            S[_SAT, i] = 0.0
+            S[i, _SAT] = 0.0
 
 
 # the mixer's own helpers; compiled in place by _compiled()
@@ -401,22 +402,23 @@ class CompiledLawMixer:
                      (_RISE, mx._may_rise.astype(np.float64)),
                      (_TBY, mx._tby.astype(np.float64))):
             M[r] = v
-        self._P, self._M = P, M
+        # vehicle-major: each vehicle's constants are one contiguous row (a few cache lines)
+        self._P, self._M = np.ascontiguousarray(P.T), np.ascontiguousarray(M.T)
         self.reset()
 
     def reset(self) -> None:
         """Clear every vehicle's law state (as ``VectorSlerp.reset``)."""
-        S = np.zeros((_S_ROWS, self.n))
-        S[_EFF] = 1.0
-        S[_GAX] = 2.0
-        S[_GT] = _INF
+        S = np.zeros((self.n, _S_ROWS))  # vehicle-major, as the constants
+        S[:, _EFF] = 1.0
+        S[:, _GAX] = 2.0
+        S[:, _GT] = _INF
         self._S = S
         self._w_seen = False
         self._bad = np.zeros(self.n, dtype=np.int8)
 
     @property
     def effectiveness(self) -> F64:
-        return self._S[_EFF].copy()
+        return self._S[:, _EFF].copy()
 
     def step(self, q: F64, w_body: F64, goal: F64, thrust: F64, dt: float) -> F64:
         """One control step for every vehicle: returns the ``(4, N)`` motor commands.
@@ -437,6 +439,6 @@ class CompiledLawMixer:
             what = "attitude" if self._bad[i] == 1 else "target"
             self._bad[:] = 0
             raise ValueError(f"{what} quaternion of vehicle {i} is zero or not finite")
-        if dt > 0.0 and bool(np.any(self._P[_AMIN] < 1.0)):
+        if dt > 0.0 and bool(np.any(self._P[:, _AMIN] < 1.0)):
             self._w_seen = True
         return motors

@@ -1,0 +1,142 @@
+#!/usr/bin/env python3
+"""Campaign throughput: vehicle-control-steps per second (law + mixer + physics + metrics, 2 ms
+control step, 1 ms physics step) of the campaign engine, with ratios measured in the same run.
+
+    .venv/bin/python tools/bench_campaign.py            # 10,000 Iris runs of 3 s (the target)
+    .venv/bin/python tools/bench_campaign.py --quick    # 2,000 runs of 1 s
+    .venv/bin/python tools/bench_campaign.py --json FILE
+
+Measures, on scenarios/campaign_iris.toml with ``runs`` and ``duration_s`` replaced:
+
+1. the scalar baseline: the per-vehicle law and mixer objects (as tools/sweep_gains.py flew
+   before the engine) with the same batch physics, on a small batch;
+2. the local engine with 1 worker, then 2 (ratio: the parallel speed-up);
+3. Dask distributed on a LocalCluster of 2 worker processes (ratio against the local engine).
+
+Each campaign's wall time covers everything from the call to the last chunk on disk (pool or
+cluster start-up, setup of every run, flying, metrics, Parquet writes), not the report. Targets
+(issue 16): >= 2 M vehicle-control-steps/s with 2 local workers at 10,000 runs, >= 1.8x from 1
+worker to 2, Dask within 15 % of local. The machine is shared: run it when it is quiet, and read
+the ratios rather than the absolute figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from analysis.campaign import parse_spec, resolve_kernel  # noqa: E402
+from analysis.campaign_engine import run_campaign  # noqa: E402
+
+
+def scalar_baseline(n: int = 200, steps: int = 100) -> float:
+    """Vehicle-control-steps/s of the scalar law + mixer objects over the batch physics."""
+    from analysis.stepsim import params_for_vehicle
+    from fc.control.mixer import Mixer
+    from fc.control.slerp import SlerpAttitudeController
+    from fc.params.table import hover_thrust_fraction
+    from sitl.batch import BatchState, BatchVehicles, step_batch
+    from sitl.dynamics import initial_state
+    from sitl.vehicle import default_vehicle
+
+    v = default_vehicle()
+    p = params_for_vehicle(v)
+    h = hover_thrust_fraction(p)
+    hm = Mixer(p).mix(h, (0.0, 0.0, 0.0)).motors
+    st = initial_state(v, (0.0, 0.0, -10.0), (1.0, 0.0, 0.0, 0.0),
+                       rotor_speed=[v.rotor_speed_for(u) for u in hm], on_ground=False)
+    bs = BatchState.from_states([st] * n)
+    bv = BatchVehicles([v] * n, share=False)
+    rng = np.random.default_rng(0)
+    goals = []
+    for _ in range(n):
+        a = rng.normal(size=3)
+        a /= np.linalg.norm(a)
+        ang = np.radians(rng.uniform(10, 180))
+        goals.append((float(np.cos(ang / 2)), *(float(x) for x in np.sin(ang / 2) * a)))
+    ctl = [SlerpAttitudeController(p) for _ in range(n)]
+    mx = [Mixer(p) for _ in range(n)]
+    cmd = np.empty((n, 4))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        y = bs.y
+        for i in range(n):
+            o = ctl[i].update((y[6, i], y[7, i], y[8, i], y[9, i]), (y[10, i], y[11, i], y[12, i]),
+                              goals[i], 0.002)
+            m = mx[i].mix(h, o.torque)
+            ctl[i].set_saturated(m.saturated, m.torque)
+            cmd[i] = m.motors
+        for _ in range(2):
+            bs = step_batch(bv, bs, cmd, 0.001, stand=True, kernel="numpy")
+    return n * steps / (time.perf_counter() - t0)
+
+
+def campaign_rate(spec: object, engine: str, workers: int, chunk_runs: int) -> dict[str, float]:
+    with tempfile.TemporaryDirectory(prefix="bench_campaign_") as d:
+        res = run_campaign(spec, d, engine=engine, workers=workers,  # type: ignore[arg-type]
+                           chunk_runs=chunk_runs, report=False)
+    return {"wall_s": res.wall_s, "rate": float(res.extra["vehicle_control_steps_per_s"])}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="2,000 runs of 1 s")
+    ap.add_argument("--runs", type=int, help="runs (default 10,000; --quick 2,000)")
+    ap.add_argument("--duration", type=float, help="seconds per run (default 3; --quick 1)")
+    ap.add_argument("--no-dask", action="store_true", help="skip the Dask measurement")
+    ap.add_argument("--json", help="also write the figures to this file")
+    a = ap.parse_args(argv)
+    runs = a.runs or (2000 if a.quick else 10_000)
+    duration = a.duration or (1.0 if a.quick else 3.0)
+    with open(ROOT / "scenarios" / "campaign_iris.toml", "rb") as f:
+        data = tomllib.load(f)
+    data["campaign"]["runs"] = runs
+    data["campaign"]["duration_s"] = duration
+    spec = parse_spec(data)
+    kernel = resolve_kernel(spec.kernel)
+    chunk = max(1, runs // 8)  # 8 equal chunks: both workers get the same share
+    steps = runs * round(duration / spec.dt_ctrl_s)
+    print(f"bench_campaign: {runs} Iris runs x {duration:g} s = {steps / 1e6:.1f} M "
+          f"vehicle-control-steps per campaign, kernel {kernel}, chunks of {chunk} runs")
+    out: dict[str, object] = {"runs": runs, "duration_s": duration, "kernel": kernel,
+                              "chunk_runs": chunk}
+    base = scalar_baseline()
+    out["scalar_law_rate"] = base
+    print(f"  scalar law + mixer objects, batch physics: {base / 1e6:8.3f} M/s")
+    one = campaign_rate(spec, "local", 1, chunk)
+    print(f"  local engine, 1 worker:  {one['rate'] / 1e6:8.3f} M/s  ({one['wall_s']:.1f} s)")
+    two = campaign_rate(spec, "local", 2, chunk)
+    print(f"  local engine, 2 workers: {two['rate'] / 1e6:8.3f} M/s  ({two['wall_s']:.1f} s)")
+    out["local_1"], out["local_2"] = one, two
+    out["speedup_1_to_2"] = two["rate"] / one["rate"]
+    out["vector_over_scalar"] = one["rate"] / base
+    print(f"  speed-up 1 -> 2 workers: {out['speedup_1_to_2']:.2f}x (target >= 1.8x)")
+    print(f"  one worker over the scalar objects: {out['vector_over_scalar']:.1f}x")
+    if not a.no_dask:
+        try:
+            dk = campaign_rate(spec, "dask", 2, chunk)
+        except Exception as e:  # no dask installed, or it could not start
+            print(f"  dask: skipped ({e})")
+        else:
+            out["dask_2"] = dk
+            out["dask_over_local"] = dk["rate"] / two["rate"]
+            print(f"  dask LocalCluster, 2 workers: {dk['rate'] / 1e6:8.3f} M/s "
+                  f"({dk['wall_s']:.1f} s); dask / local = {out['dask_over_local']:.2f} "
+                  f"(target >= 0.85)")
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
