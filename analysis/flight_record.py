@@ -1,6 +1,7 @@
 """The flight's record at the head of a flight controller's tlog: which vehicle flew (name,
 SHA-256 of its file, where it was read) and every parameter (PARAM_VALUE), as fc/start.py
-writes them; and the scenario steps the flight controller said it did not fly.
+writes them (log only, from component 155, MAV_COMP_ID_LOG); and the scenario steps the
+flight controller (component 1) said it did not fly.
 
 `vehicle_for(record)` finds the vehicle file again (where it was read, else by name in
 ``sitl/vehicles``) and refuses one whose content is no longer what flew, so the analysis
@@ -17,6 +18,7 @@ from pymavlink.dialects.v20 import common
 
 from fc.airframe import VEHICLES_DIR, VehicleRecord, file_sha256, parse_record_text
 from fc.link.gcs import float32_decimal
+from fc.start import RECORD_COMPONENT_ID
 from protocol.tlog import read_tlog
 
 
@@ -46,7 +48,7 @@ def read_flight_record(path: str | Path) -> FlightRecord:
         real32 = int(common.MAV_PARAM_TYPE_REAL32)
         for name, value, ptype, comp in zip(pv["param_id"], pv["param_value"], pv["param_type"],
                                             pv.compid, strict=True):
-            if comp != 1 or str(name) in rec.params:
+            if comp != RECORD_COMPONENT_ID or str(name) in rec.params:
                 continue
             v = float(value)
             if int(ptype) != real32:  # integers travel bytewise
@@ -54,16 +56,17 @@ def read_flight_record(path: str | Path) -> FlightRecord:
             rec.params[str(name)] = float32_decimal(v)
     st = data.get("STATUSTEXT")
     if st is not None:
-        chunks: dict[int, list[str]] = {}
+        chunks: dict[int, dict[int, list[str]]] = {}  # per component, per text id
         for text, ident, seq, comp in zip(st["text"], st["id"], st["chunk_seq"], st.compid,
                                           strict=True):
-            if comp != 1:
+            if comp not in (1, RECORD_COMPONENT_ID):
                 continue
-            whole = _reassemble(str(text), int(ident), int(seq), chunks)
+            whole = _reassemble(str(text), int(ident), int(seq), chunks.setdefault(comp, {}))
             if whole is None:
                 continue
-            if rec.vehicle is None and (got := parse_record_text(whole)) is not None:
-                rec.vehicle = got
+            if comp == RECORD_COMPONENT_ID:
+                if rec.vehicle is None and (got := parse_record_text(whole)) is not None:
+                    rec.vehicle = got
             elif "not flown" in whole:
                 rec.not_flown.append(whole)
     return rec

@@ -26,7 +26,13 @@ from fc.link.gcs import GcsProtocol
 from fc.params.store import ParamStore
 from fc.params.table import ParamError
 from fc.scenario import Scenario, ScenarioPlayer
-from fc.start import apply_start_values, record_messages, start_in_the_air, step_not_flown
+from fc.start import (
+    RECORD_COMPONENT_ID,
+    apply_start_values,
+    record_messages,
+    start_in_the_air,
+    step_not_flown,
+)
 from geometry import quaternion as qm
 from protocol.mavlink import (
     HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP,
@@ -175,8 +181,10 @@ class FlightController:
 
             self.tlog = TlogWriter(self.opt.tlog_path)
             self.tlog.open()
+            # the flight's record: log only, from the logger's component (never on a link)
+            rec_codec = MavCodec(self.opt.system_id, RECORD_COMPONENT_ID)
             for m in record_messages(self.gcs, self.opt.vehicle):
-                self._log(self.codec_gcs.encode(m))
+                self._log(rec_codec.encode(m))
         self.running = True
 
     def close(self) -> None:

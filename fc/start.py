@@ -18,6 +18,10 @@ from fc.params.table import ParamError
 
 log = logging.getLogger(__name__)
 
+#: the flight's record is written to the tlog only, as from MAV_COMP_ID_LOG (155): it never
+#: went over a link, and tools that account for what component 1 sent do not count it
+RECORD_COMPONENT_ID = 155
+
 
 def apply_start_values(
     store: ParamStore, vehicle: VehicleRecord | None, overrides: dict[str, float]
@@ -48,9 +52,10 @@ def apply_start_values(
 
 
 def record_messages(gcs: Any, vehicle: VehicleRecord | None) -> list[Any]:
-    """The flight's record for the head of the tlog: which vehicle (STATUSTEXT, split the
-    MAVLink 2 way: `fc.airframe.parse_record_text` reads it back) and every parameter as
-    PARAM_VALUE (as MAVProxy logs a parameter download: pymavlink's ``mavparms`` reads them)."""
+    """The flight's record for the head of the tlog (written from `RECORD_COMPONENT_ID`):
+    which vehicle (STATUSTEXT, split the MAVLink 2 way: `fc.airframe.parse_record_text` reads
+    it back) and every parameter as PARAM_VALUE (as MAVProxy logs a parameter download:
+    pymavlink's ``mavparms`` reads them)."""
     out: list[Any] = []
     if vehicle is not None:
         out += gcs.statustexts(MAV_SEVERITY_INFO, vehicle.text())

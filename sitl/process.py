@@ -183,7 +183,7 @@ class Telemetry(NamedTuple):
     rates: Vec3  # measured body rates, rad/s FRD
     truth: Truth | None  # present every truth_divider periods
     heartbeat: bool  # a HEARTBEAT is due with this period (1 Hz of simulation time)
-    battery: BatteryReading | None = None  # with the HEARTBEAT, when the vehicle has one
+    battery: BatteryReading | None = None  # 1 Hz (at x.5 s), when the vehicle has one
 
 
 @dataclass
@@ -432,7 +432,13 @@ class SimulatorCore:
         if k % self._truth_div == 0:
             truth = self._truth(s)
         hb = k == 0 or t_us // 1_000_000 != self.time_us_at(k - 1) // 1_000_000
-        bat = self.battery.reading() if hb and self.battery is not None else None
+        # BATTERY_STATUS at 1 Hz, half a second after each HEARTBEAT (never in the same
+        # period: at most three packets a period, as before)
+        bat = None
+        if self.battery is not None and k > 0 and (
+            (t_us + 500_000) // 1_000_000 != (self.time_us_at(k - 1) + 500_000) // 1_000_000
+        ):
+            bat = self.battery.reading()
         return Telemetry(t_us, q, rates, truth, hb, bat)
 
     def _truth(self, s: State) -> Truth:
@@ -544,8 +550,8 @@ class TelemetryEncoder:
             out.append(self.truth(tel.truth, tel.time_us))
         if heartbeat and tel.heartbeat:
             out.append(self.heartbeat())
-            if tel.battery is not None:
-                out.append(self._pack(battery_status(tel.battery, self._cells)))
+        if heartbeat and tel.battery is not None:
+            out.append(self._pack(battery_status(tel.battery, self._cells)))
         return out
 
 

@@ -30,6 +30,8 @@ FC_HANDLED = {
     mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
     mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_LIST,
     mavlink.MAVLINK_MSG_ID_PING,
+    mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL,  # random sticks in range are real sticks
+    mavlink.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL,
 }
 HARMLESS_IDS = [i for i in KNOWN_IDS if i not in FC_HANDLED]
 UNKNOWN_IDS = [i for i in range(1, 20000) if i not in mavlink.mavlink_map]

@@ -310,10 +310,19 @@ def test_telemetry_encoder_round_trips_through_pymavlink() -> None:
         "ATTITUDE_QUATERNION",
         "HIL_STATE_QUATERNION",
         "HEARTBEAT",
-        "BATTERY_STATUS",  # with the HEARTBEAT
     ]
     assert rx.stats.packets_bad == 0
-    aq, hs, hb, bs = msgs
+    aq, hs, hb = msgs
+    # BATTERY_STATUS at 1 Hz, half a second after the HEARTBEAT (never in the same period)
+    kinds = []
+    for _ in range(core.config.rate_hz):
+        core.advance_period()
+        got = [m for p in enc.encode(core.telemetry()) for m in rx.decode(p)]
+        kinds.append([m.get_type() for m in got])
+        if "BATTERY_STATUS" in kinds[-1]:
+            bs = got[-1]
+            assert core.time_us == 500_000 and "HEARTBEAT" not in kinds[-1]
+    assert sum("BATTERY_STATUS" in k for k in kinds) == 1, "once a second"
     assert bs.battery_remaining == 100 and bs.voltages[bat.cells] == 65535
     assert sum(bs.voltages[: bat.cells]) == pytest.approx(
         1000 * bat.cells * bat.v_cell_full, rel=0.01)
