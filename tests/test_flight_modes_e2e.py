@@ -197,3 +197,22 @@ def test_takeoff_altitude_hold_sticks_and_landing(free_flight) -> None:  # type:
     except AssertionError:
         print(pair.logs())
         raise
+
+
+def test_a_start_in_the_air_without_arming_falls_and_says_so(tmp_path: Path) -> None:
+    """The simulator at 20 m and a flight controller not told to start armed (the launcher
+    always tells it): the vehicle falls, and the ground station hears it fall and land hard."""
+    pair = SitlPair(tmp_path, lockstep=True, stand=False,
+                    sim_args=["--lockstep-spin-us", "0", "--altitude", "20"],
+                    fc_args=["--params", "none", "--no-tlog", "--lockstep-spin-us", "0"])
+    pair.start()
+    gcs = Gcs(pair.gcs_port, pair)
+    try:
+        gcs.until("'Hit the ground'", lambda: any("Hit the ground" in t for t in gcs.texts))
+        falling = [t for t in gcs.texts if t.startswith("Falling at")]
+        assert falling and falling[0].endswith("disarmed in the air"), gcs.texts
+        hit = float(next(t for t in gcs.texts if "Hit the ground" in t).split()[4])
+        assert hit > 15.0, f"{hit} m/s: 20 m of free fall (less drag) is about 19 m/s"
+    finally:
+        gcs.conn.close()
+        pair.stop()

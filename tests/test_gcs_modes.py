@@ -259,3 +259,17 @@ def test_battery_draws_its_hover_current_and_its_voltage_sags_with_the_charge() 
     msg = battery_status(r, b.cells)
     assert sum(msg.voltages[: b.cells]) == pytest.approx(1000 * r.voltage_v, abs=b.cells)
     assert msg.voltages[b.cells] == 65535 and msg.battery_remaining == round(100 * r.remaining)
+
+
+def test_a_disarmed_vehicle_falling_and_hitting_the_ground_says_so(b: Bench) -> None:
+    alt, vz = 520.0, 0.0
+    for _ in range(100):  # 2 s of free fall at 50 Hz, disarmed
+        vz -= GRAVITY * 0.02
+        alt += vz * 0.02
+        altitude(b, alt, vz)
+    altitude(b, alt, 0.0)  # the ground stops it
+    said = [e.text for e in b.core.take_events()]
+    assert said[0].startswith("Falling at ") and said[0].endswith("m/s: disarmed in the air")
+    assert float(said[0].split()[2]) > 3.0
+    assert said[1] == f"Hit the ground at {-vz:.1f} m/s"
+    assert len(said) == 2, "each said once"
