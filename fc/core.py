@@ -28,6 +28,7 @@ from fc.params.table import AttitudeParams, hover_thrust_fraction
 from geometry import quaternion as qm
 
 ZERO3: qm.Vec3 = (0.0, 0.0, 0.0)
+TAKEOFF_BRAKE_ACC = 1.0  # m/s^2: the take-off setpoint's deceleration into its goal
 
 
 class MainMode(IntEnum):
@@ -560,11 +561,13 @@ class FlightCore:
         elif sub == AUTO_TAKEOFF:
             goal = self.takeoff_goal if self.takeoff_goal is not None else v.alt_amsl
             sp = v.alt_amsl if alt_sp is None else alt_sp
-            # a smooth take-off: the setpoint climbs at MPC_TKO_SPEED to the goal
-            sp = min(goal, sp + c.takeoff_speed * dt) if sp < goal else goal
+            # a smooth take-off: the setpoint climbs at MPC_TKO_SPEED and slows into the goal
+            # at TAKEOFF_BRAKE_ACC (PX4 shapes it with its jerk-limited trajectory)
+            rate = min(c.takeoff_speed, math.sqrt(2.0 * TAKEOFF_BRAKE_ACC * max(0.0, goal - sp)))
+            sp = min(goal, sp + rate * dt)
             self.alt_sp = alt_sp = sp
-            ff = c.takeoff_speed if sp < goal else 0.0
-            if abs(goal - v.alt_amsl) < 0.1 and sp >= goal:
+            ff = rate if sp < goal else 0.0
+            if abs(goal - v.alt_amsl) < 0.1 and abs(v.climb_rate) < 0.2 and sp >= goal:
                 self.main_mode, self.sub_mode = MainMode.AUTO, AUTO_LOITER
                 self._enter_mode()
                 self.alt_sp = alt_sp = goal
