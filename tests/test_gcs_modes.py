@@ -273,3 +273,19 @@ def test_a_disarmed_vehicle_falling_and_hitting_the_ground_says_so(b: Bench) -> 
     assert float(said[0].split()[2]) > 3.0
     assert said[1] == f"Hit the ground at {-vz:.1f} m/s"
     assert len(said) == 2, "each said once"
+
+
+def test_a_scenario_step_is_flown_only_armed_and_in_a_mode_that_flies_it(b: Bench) -> None:
+    from fc.start import step_not_flown
+
+    assert step_not_flown(b.core) == "disarmed"
+    b.core.arm(b.t_wall)
+    assert step_not_flown(b.core) is None  # STABILIZED without sticks: the scenario flies
+    assert b.core.set_mode(MainMode.AUTO, AUTO_LOITER)[0]
+    assert step_not_flown(b.core) is None  # HOLD flies the target it is given
+    altitude(b, 500.0)
+    assert b.core.land()[0]
+    assert step_not_flown(b.core) == "mode LAND"
+    assert b.core.set_mode(MainMode.STABILIZED)[0]
+    sticks(b, y=100)
+    assert step_not_flown(b.core) == "the sticks fly STABILIZED"
