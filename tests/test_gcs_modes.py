@@ -259,3 +259,33 @@ def test_battery_draws_its_hover_current_and_its_voltage_sags_with_the_charge() 
     msg = battery_status(r, b.cells)
     assert sum(msg.voltages[: b.cells]) == pytest.approx(1000 * r.voltage_v, abs=b.cells)
     assert msg.voltages[b.cells] == 65535 and msg.battery_remaining == round(100 * r.remaining)
+
+
+def test_a_disarmed_vehicle_falling_and_hitting_the_ground_says_so(b: Bench) -> None:
+    alt, vz = 520.0, 0.0
+    for _ in range(100):  # 2 s of free fall at 50 Hz, disarmed
+        vz -= GRAVITY * 0.02
+        alt += vz * 0.02
+        altitude(b, alt, vz)
+    altitude(b, alt, 0.0)  # the ground stops it
+    said = [e.text for e in b.core.take_events()]
+    assert said[0].startswith("Falling at ") and said[0].endswith("m/s: disarmed in the air")
+    assert float(said[0].split()[2]) > 3.0
+    assert said[1] == f"Hit the ground at {-vz:.1f} m/s"
+    assert len(said) == 2, "each said once"
+
+
+def test_a_scenario_step_is_flown_only_armed_and_in_a_mode_that_flies_it(b: Bench) -> None:
+    from fc.start import step_not_flown
+
+    assert step_not_flown(b.core) == "disarmed"
+    b.core.arm(b.t_wall)
+    assert step_not_flown(b.core) is None  # STABILIZED without sticks: the scenario flies
+    assert b.core.set_mode(MainMode.AUTO, AUTO_LOITER)[0]
+    assert step_not_flown(b.core) is None  # HOLD flies the target it is given
+    altitude(b, 500.0)
+    assert b.core.land()[0]
+    assert step_not_flown(b.core) == "mode LAND"
+    assert b.core.set_mode(MainMode.STABILIZED)[0]
+    sticks(b, y=100)
+    assert step_not_flown(b.core) == "the sticks fly STABILIZED"
