@@ -5,9 +5,14 @@ estimate. Pure computation (no I/O); used by tools/compare_controllers.py, tools
 and the control-quality tests.
 
 The controller sees its airframe estimates (:class:`fc.params.table.AttitudeParams`, built from the
-vehicle by :func:`params_for_vehicle`); a :class:`Case` can make them wrong on purpose (inertia,
-thrust coefficient) and change the simulated vehicle (motor lag), the sensors (gyro noise and
-bias, drawn from a seeded ``numpy.random.Generator``) or add a constant disturbance torque.
+vehicle by :func:`params_for_vehicle`: the nominal vehicle). A :class:`Case` perturbs the *plant*,
+the same for every controller (PX4's chain has no airframe estimate to perturb): the simulated
+inertia, thrust and moment coefficients, motor lag, the sensors (gyro noise and bias, drawn
+from a seeded ``numpy.random.Generator``) or a constant disturbance torque.
+
+``ATT_CONTROLLER`` picks what drives the motors: 0 the SLERP law through its mixer, 1 PX4
+v1.16.1's chain (:class:`fc.control.px4.chain.Px4Chain`, its own allocator; collective from
+:func:`fc.control.px4.chain.collective_command`, the same rotor speeds at hover).
 
 Units SI; quaternions body->world ``(w, x, y, z)``; rates and torques body FRD.
 """
@@ -16,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +30,7 @@ from numpy.typing import NDArray
 from analysis.bounds import StepBound, step_bound
 from analysis.steps import StepMetrics, step_metrics
 from fc.control.mixer import Mixer
-from fc.control.px4.attitude import Px4AttitudeController
+from fc.control.px4.chain import Px4Chain, collective_command
 from fc.control.slerp import SlerpAttitudeController
 from fc.params.table import AttitudeParams, hover_thrust_fraction, params_from_mapping
 from geometry.quaternion import Quat, Vec3
@@ -40,20 +45,23 @@ __all__ = [
     "StepResult",
     "StepJob",
     "build_controller",
+    "make_drive",
     "fly_batch",
     "fly_step",
     "params_for_vehicle",
 ]
 
-Controller = SlerpAttitudeController | Px4AttitudeController
+Controller = SlerpAttitudeController | Px4Chain
 F64 = NDArray[np.float64]
+Motors = tuple[float, float, float, float]
 
 
 @dataclass(frozen=True)
 class Case:
     """A robustness case: what differs from the nominal run.
 
-    ``inertia_scale``/``k_f_scale``: the controller's estimate is the true value times this.
+    ``inertia_scale``/``k_f_scale``: the simulated vehicle's inertia / thrust and moment
+    coefficients are the nominal ones times this (the controllers keep the nominal values).
     ``motor_lag_scale``: the simulated motors' time constants times this (estimate unchanged).
     ``gyro_noise_std`` rad/s white per sample; ``gyro_bias`` rad/s; ``torque_body`` N*m constant.
     """
@@ -84,22 +92,20 @@ _IRIS_IXX = 0.029125
 
 
 def params_for_vehicle(
-    vehicle: Vehicle, base: AttitudeParams | None = None, case: Case | None = None,
+    vehicle: Vehicle, base: AttitudeParams | None = None,
     overrides: Mapping[str, float] | None = None,
 ) -> AttitudeParams:
     """The controller's parameter table for ``vehicle``: the airframe estimates taken from the
-    vehicle (diagonal of the inertia; products are not modelled by the law), scaled as ``case``
-    says; gains and limits from ``base`` (default: the defaults) and ``overrides``
-    (``{MAVLink name: value}``)."""
-    c = case or Case()
+    vehicle (diagonal of the inertia; products are not modelled by the law); gains and limits
+    from ``base`` (default: the defaults) and ``overrides`` (``{MAVLink name: value}``)."""
     J = vehicle.inertia
     pos = vehicle.rotor_positions
     values: dict[str, float] = {
         "VEH_MASS": vehicle.mass,
-        "VEH_IXX": J[0][0] * c.inertia_scale,
-        "VEH_IYY": J[1][1] * c.inertia_scale,
-        "VEH_IZZ": J[2][2] * c.inertia_scale,
-        "MOT_K_F": vehicle.k_f * c.k_f_scale,
+        "VEH_IXX": J[0][0],
+        "VEH_IYY": J[1][1],
+        "VEH_IZZ": J[2][2],
+        "MOT_K_F": vehicle.k_f,
         "MOT_K_M": vehicle.k_m / vehicle.k_f,
         "MOT_W_IDLE": vehicle.omega_idle,
         "MOT_W_MAX": vehicle.omega_max,
@@ -115,10 +121,40 @@ def params_for_vehicle(
 
 
 def build_controller(params: AttitudeParams) -> Controller:
-    """The law ``ATT_CONTROLLER`` selects (0 SLERP, 1 PX4 cascade), as FlightCore does."""
+    """The law ``ATT_CONTROLLER`` selects (0 SLERP, 1 PX4 v1.16.1 chain), as FlightCore does."""
     if params.controller == 1:
-        return Px4AttitudeController(params)
+        return Px4Chain(params)
     return SlerpAttitudeController(params)
+
+
+Drive = Callable[[Quat, Vec3, Quat, float], Motors]
+
+
+def make_drive(params: AttitudeParams) -> tuple[Drive, Motors]:
+    """``(drive, hover_motors)``: ``drive(q, w_gyro, q_goal, dt)`` gives the motor commands of
+    the controller ``params`` selects at the hover collective (the SLERP law through the mixer,
+    its saturation fed back; PX4's chain through its own allocator); ``hover_motors`` are the
+    commands that hover with zero torque (the rotor speeds a run starts from)."""
+    hover = hover_thrust_fraction(params)
+    if params.controller == 1:
+        chain = Px4Chain(params)
+        u = collective_command(params, hover)
+        upd = chain.update
+
+        def drive_px4(q: Quat, w: Vec3, q_goal: Quat, dt: float) -> Motors:
+            return upd(q, w, q_goal, dt, u).motors
+
+        return drive_px4, (u, u, u, u)
+    ctl = SlerpAttitudeController(params)
+    mixer = Mixer(params)
+    mix, update, set_sat = mixer.mix, ctl.update, ctl.set_saturated
+
+    def drive_slerp(q: Quat, w: Vec3, q_goal: Quat, dt: float) -> Motors:
+        mo = mix(hover, update(q, w, q_goal, dt).torque)
+        set_sat(mo.saturated, mo.torque)
+        return mo.motors
+
+    return drive_slerp, mixer.mix(hover, (0.0, 0.0, 0.0)).motors
 
 
 @dataclass(frozen=True)
@@ -168,6 +204,24 @@ def controller_rate_limit(params: AttitudeParams) -> float:
     return math.radians(params.rate_max_dps)
 
 
+def sim_vehicle(vehicle: Vehicle, case: Case) -> Vehicle:
+    """The plant ``case`` flies: ``vehicle`` with its inertia, thrust and moment coefficients
+    and motor time constants scaled as the case says."""
+    c = case
+    v = vehicle
+    if c.inertia_scale != 1.0:
+        k = c.inertia_scale
+        (a, b, d), (e, f, g), (h, i, j) = v.inertia
+        v = dataclasses.replace(v, inertia=((a * k, b * k, d * k), (e * k, f * k, g * k),
+                                            (h * k, i * k, j * k)))
+    if c.k_f_scale != 1.0:
+        v = dataclasses.replace(v, k_f=v.k_f * c.k_f_scale, k_m=v.k_m * c.k_f_scale)
+    if c.motor_lag_scale != 1.0:
+        v = dataclasses.replace(v, tau_up=v.tau_up * c.motor_lag_scale,
+                                tau_down=v.tau_down * c.motor_lag_scale)
+    return v
+
+
 def fly_step(
     vehicle: Vehicle,
     params: AttitudeParams,
@@ -183,31 +237,22 @@ def fly_step(
 ) -> StepResult:
     """Fly from rest at ``q0`` (rotors at hover speed) toward ``q_goal`` for ``duration`` s.
 
-    ``params`` are the controller's (estimates and gains; ``ATT_CONTROLLER`` picks the law);
-    ``vehicle`` is the true airframe; ``case`` the perturbation (its estimate scaling must
-    already be in ``params``: use :func:`params_for_vehicle`); it changes the simulated motor
-    lag, the sensors and the disturbance here. ``seed`` seeds the sensor noise.
-    ``bound_rate_max`` (rad/s) overrides the rate limit used for the bound.
+    ``params`` are the controller's (estimates and gains, from :func:`params_for_vehicle`;
+    ``ATT_CONTROLLER`` picks the law); ``vehicle`` is the nominal airframe; ``case`` perturbs
+    the plant (:func:`sim_vehicle`), the sensors and the disturbance. ``seed`` seeds the sensor
+    noise. ``bound_rate_max`` (rad/s) overrides the rate limit used for the bound.
     """
     c = case or Case()
-    sim_v = vehicle
-    if c.motor_lag_scale != 1.0:
-        sim_v = dataclasses.replace(
-            vehicle, tau_up=vehicle.tau_up * c.motor_lag_scale,
-            tau_down=vehicle.tau_down * c.motor_lag_scale,
-        )
+    sim_v = sim_vehicle(vehicle, c)
     rng = np.random.default_rng(seed)
     scen = Scenario(gyro_noise_std=c.gyro_noise_std, gyro_bias=c.gyro_bias)
     bias = draw_gyro_bias(scen, rng)
     tq_scale = vehicle.inertia[0][0] / _IRIS_IXX
     torque = (c.torque_body[0] * tq_scale, c.torque_body[1] * tq_scale,
               c.torque_body[2] * tq_scale)
-    ctl = build_controller(params)
-    mixer = Mixer(params)
-    hover = hover_thrust_fraction(params)
-    hover_mix = mixer.mix(hover, (0.0, 0.0, 0.0))
+    drive, hover_motors = make_drive(params)
     # the true rotors spin at the speed the hover command asks for
-    w_hover = [sim_v.rotor_speed_for(u) for u in hover_mix.motors]
+    w_hover = [sim_v.rotor_speed_for(u) for u in hover_motors]
     state = initial_state(sim_v, (0.0, 0.0, -10.0), q0, rotor_speed=w_hover, on_ground=False)
     step = make_stepper(sim_v, dt_phys)
     n_sub = max(1, round(dt_ctrl / dt_phys))
@@ -223,15 +268,13 @@ def fly_step(
             q_m, w_m = measure(scen, state, rng, bias)
         else:
             q_m, w_m = state.q, state.w_body
-        out = ctl.update(q_m, w_m, q_goal, dt_ctrl)
-        mo = mixer.mix(hover, out.torque)
-        ctl.set_saturated(mo.saturated, mo.torque)
+        motors = drive(q_m, w_m, q_goal, dt_ctrl)
         ts[k] = k * dt_ctrl
         qs[k] = state.q
         ws[k] = state.w_body
-        ms[k] = mo.motors
+        ms[k] = motors
         for _ in range(n_sub):
-            state = step(state, mo.motors, True, True, zero, torque, zero)
+            state = step(state, motors, True, True, zero, torque, zero)
     # angle to the goal
     g = np.asarray(q_goal, dtype=float) / np.linalg.norm(q_goal)
     ang = np.degrees(2.0 * np.arccos(np.clip(np.abs(qs @ g), 0.0, 1.0)))
@@ -256,14 +299,6 @@ class StepJob:
     bound_rate_max: float | None = None
 
 
-def _sim_vehicle(v: Vehicle, c: Case) -> Vehicle:
-    if c.motor_lag_scale == 1.0:
-        return v
-    return dataclasses.replace(
-        v, tau_up=v.tau_up * c.motor_lag_scale, tau_down=v.tau_down * c.motor_lag_scale
-    )
-
-
 def fly_batch(
     jobs: list[StepJob], duration: float, *, dt_ctrl: float = 0.002, dt_phys: float = 0.001
 ) -> list[StepResult]:
@@ -271,19 +306,17 @@ def fly_batch(
     physics of all of them in one vectorised :func:`sitl.batch.step_batch` per physics step.
     Same model and results as :func:`fly_step` to rounding."""
     n = len(jobs)
-    sims = [_sim_vehicle(j.vehicle, j.case) for j in jobs]
+    sims = [sim_vehicle(j.vehicle, j.case) for j in jobs]
     bv = BatchVehicles.from_vehicles(sims)
-    ctls = [build_controller(j.params) for j in jobs]
-    mixers = [Mixer(j.params) for j in jobs]
-    hovers = [hover_thrust_fraction(j.params) for j in jobs]
+    drives = [make_drive(j.params) for j in jobs]
     rngs = [np.random.default_rng(j.seed) for j in jobs]
     scens = [Scenario(gyro_noise_std=j.case.gyro_noise_std, gyro_bias=j.case.gyro_bias)
              for j in jobs]
     biases = [draw_gyro_bias(sc, r) for sc, r in zip(scens, rngs, strict=True)]
     noisy = [j.case.gyro_noise_std > 0.0 or any(b) for j, b in zip(jobs, biases, strict=True)]
     states = []
-    for j, sv, mx, h in zip(jobs, sims, mixers, hovers, strict=True):
-        w_hover = [sv.rotor_speed_for(u) for u in mx.mix(h, (0.0, 0.0, 0.0)).motors]
+    for j, sv, (_, hm) in zip(jobs, sims, drives, strict=True):
+        w_hover = [sv.rotor_speed_for(u) for u in hm]
         states.append(initial_state(sv, (0.0, 0.0, -10.0), j.q0, rotor_speed=w_hover,
                                     on_ground=False))
     bs = BatchState.from_states(states)
@@ -307,10 +340,7 @@ def fly_batch(
             w = (float(y[10, i]), float(y[11, i]), float(y[12, i]))
             if noisy[i]:
                 q, w = measure(scens[i], bs.state(i), rngs[i], biases[i])
-            out = ctls[i].update(q, w, goals[i], dt_ctrl)
-            mo = mixers[i].mix(hovers[i], out.torque)
-            ctls[i].set_saturated(mo.saturated, mo.torque)
-            cmd[i] = mo.motors
+            cmd[i] = drives[i][0](q, w, goals[i], dt_ctrl)
         ms[k] = cmd
         for _ in range(n_sub):
             bs = step_batch(bv, bs, cmd, dt_phys, stand=True, external_torque_body=torque)

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 from fc.control.mixer import Mixer, MixerOutput
-from fc.control.px4.attitude import Px4AttitudeController, max_axis_torques
-from fc.control.slerp import SlerpAttitudeController
+from fc.control.px4.chain import Px4Chain, collective_command
+from fc.control.slerp import SlerpAttitudeController, max_axis_torques
 from fc.link.latency import LatencyConfig, LinkDelayCompensator, scale_torque
 from fc.params.table import AttitudeParams, hover_thrust_fraction
 from geometry import quaternion as qm
@@ -116,9 +116,9 @@ class FlightCore:
 
     # -- configuration -----------------------------------------------------------------------
     def _build(self) -> None:
-        # ATT_CONTROLLER: 0 = SLERP law, 1 = PX4-style cascade (same interface)
-        self.controller: SlerpAttitudeController | Px4AttitudeController = (
-            Px4AttitudeController(self.params)
+        # ATT_CONTROLLER: 0 = SLERP law + mixer, 1 = PX4 v1.16.1's chain (its own allocator)
+        self.controller: SlerpAttitudeController | Px4Chain = (
+            Px4Chain(self.params)
             if self.params.controller == 1
             else SlerpAttitudeController(self.params)
         )
@@ -309,6 +309,8 @@ class FlightCore:
         # on a jittery link, steer with a fraction g of the law's authority: the remaining
         # angle scaled by g (the target moved toward the attitude: angle gain and braking
         # acceleration times g) ...
+        if isinstance(self.controller, Px4Chain):
+            return self._px4_step(self.controller, q, w_body, dt)
         q_goal = tgt.q if g >= 1.0 else qm.slerp(q_c, tgt.q, g)
         out = self.controller.update(q_c, w_c, q_goal, dt, tgt.w_ff)
         torque = out.torque
@@ -337,5 +339,26 @@ class FlightCore:
             link_delay.record(t_wall, mix.torque, self.controller.integral_torque, w_c)
         angle = out.angle_remaining if g >= 1.0 else out.angle_remaining / g
         step = ControlStep(mix.motors, torque, thrust, mix, angle)
+        self.last_step = step
+        return step
+
+    def _px4_step(self, chain: Px4Chain, q: qm.Quat, w_body: qm.Vec3, dt: float) -> ControlStep:
+        """ATT_CONTROLLER = 1: PX4's chain on the measured state (PX4 has no link-delay
+        compensation); the target's body yaw rate is PX4's yaw feed-forward (mavlink_receiver
+        passes SET_ATTITUDE_TARGET's body_yaw_rate as yaw_sp_move_rate); the collective is
+        converted to PX4's normalized thrust. ``mix`` is None (the chain allocates itself);
+        ``torque_demand`` is PX4's normalized torque times ``torque_norm``, so
+        ACTUATOR_CONTROL_TARGET reports PX4's own torque setpoint."""
+        tgt = self.target
+        thrust = tgt.thrust
+        if thrust is None:
+            c = 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2])
+            thrust = min(1.0, self.hover / max(c, self._cos_tilt_cap))
+        out = chain.update(q, w_body, tgt.q, dt, collective_command(self.params, thrust),
+                           tgt.w_ff[2])
+        n = self.torque_norm
+        tau = out.torque_sp
+        step = ControlStep(out.motors, (tau[0] * n[0], tau[1] * n[1], tau[2] * n[2]), thrust,
+                           None, qm.angle_between(q, tgt.q))
         self.last_step = step
         return step

@@ -162,7 +162,7 @@ def evaluate(overrides: dict[str, float], duration: float = 1.6) -> dict[str, fl
             for _, g, _ in NOMINAL_STEPS]
     robust: list[Case] = list(CASES)
     for c in robust:
-        p = params_for_vehicle(v, case=c, overrides=ov)
+        p = params_for_vehicle(v, overrides=ov)
         jobs += [StepJob(v, p, qm.IDENTITY, g, c, seed=1) for _, g in ROBUST_STEPS]
     res = fly_batch(jobs, duration)
     nominal = res[: len(NOMINAL_STEPS)]

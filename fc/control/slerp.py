@@ -108,7 +108,7 @@ from fc.control.mixer import allocation_inverse
 from fc.params.table import AttitudeParams, hover_thrust_fraction, max_total_thrust
 from geometry.quaternion import Quat, Vec3, canonical
 
-__all__ = ["AttitudeOutput", "SlerpAttitudeController", "accel_capacity"]
+__all__ = ["AttitudeOutput", "SlerpAttitudeController", "accel_capacity", "max_axis_torques"]
 
 _INF = math.inf
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
@@ -573,3 +573,13 @@ class SlerpAttitudeController:
             (qd0 - qpar[0], qd1 - qpar[1], qd2 - qpar[2], qd3 - qpar[3]),
             (sx, sy, sz),
         )
+
+
+def max_axis_torques(params: AttitudeParams) -> Vec3:
+    """The law's torque per unit of normalized torque (ACTUATOR_CONTROL_TARGET), N*m per body
+    axis: the largest torque about x, y, z with the collective at hover (airframe estimates)."""
+    return (
+        accel_capacity(params, (1.0, 0.0, 0.0)) * params.ixx,
+        accel_capacity(params, (0.0, 1.0, 0.0)) * params.iyy,
+        accel_capacity(params, (0.0, 0.0, 1.0)) * params.izz,
+    )

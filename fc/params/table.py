@@ -281,7 +281,7 @@ class AttitudeParams:
     # mixer
     mixer_sat_mode: int = 0
     controller: int = 0
-    # PX4-style cascade (ATT_CONTROLLER = 1, fc/control/px4/attitude.py): PX4's published defaults
+    # PX4 v1.16.1 attitude and rate control (ATT_CONTROLLER = 1, fc/control/px4/): PX4 defaults
     px4_roll_p: float = 6.5
     px4_pitch_p: float = 6.5
     px4_yaw_p: float = 2.8
@@ -302,6 +302,26 @@ class AttitudeParams:
     px4_pr_int_lim: float = 0.3
     px4_yr_int_lim: float = 0.3
     px4_dgyro_cutoff_hz: float = 30.0
+    # PX4 v1.16.1 chain beyond the cascade (issue 14: gyro pipeline, rate K/FF, yaw torque low
+    # pass, control allocation); PX4's names and defaults, fc/control/px4/
+    px4_rollrate_k: float = 1.0
+    px4_pitchrate_k: float = 1.0
+    px4_yawrate_k: float = 1.0
+    px4_rollrate_ff: float = 0.0
+    px4_pitchrate_ff: float = 0.0
+    px4_yawrate_ff: float = 0.0
+    px4_yaw_tq_cutoff_hz: float = 2.0
+    px4_gyro_cutoff_hz: float = 40.0
+    px4_gyro_nf0_frq_hz: float = 0.0
+    px4_gyro_nf0_bw_hz: float = 20.0
+    px4_gyro_nf1_frq_hz: float = 0.0
+    px4_gyro_nf1_bw_hz: float = 20.0
+    px4_mc_airmode: int = 0
+    px4_thr_mdl_fac: float = 0.0
+    px4_ca_rotor0_ct: float = 6.5
+    px4_ca_rotor1_ct: float = 6.5
+    px4_ca_rotor2_ct: float = 6.5
+    px4_ca_rotor3_ct: float = 6.5
 
     def __post_init__(self) -> None:
         validate_table(self, ATTITUDE_PARAMS)
@@ -430,7 +450,7 @@ ATTITUDE_PARAMS: tuple[ParamSpec, ...] = (
     ),
     _spec(
         "ATT_CONTROLLER", "controller", 0, 1, "",
-        "Attitude law: 0 = SLERP law, 1 = PX4-style cascade (MC_* parameters)", True,
+        "Attitude law: 0 = SLERP law, 1 = PX4 v1.16.1 chain (MC_*, IMU_*, CA_* parameters)", True,
     ),
     # PX4 mc_att_control / mc_rate_control, same names and units as PX4 (rate PID outputs are
     # normalized torque: 1 = the mixer's full torque about that axis at hover collective)
@@ -462,6 +482,34 @@ ATTITUDE_PARAMS: tuple[ParamSpec, ...] = (
           "PX4 cascade: yaw rate integrator limit (normalized torque)"),
     _spec("IMU_DGYRO_CUTOFF", "px4_dgyro_cutoff_hz", 0.0, 1000.0, "Hz",
           "PX4 cascade: low-pass cutoff of the differentiated gyro (D term); 0 = none"),
+    # PX4 v1.16.1 chain beyond the cascade (fc/control/px4/): PX4's names, defaults and ranges
+    _spec("MC_ROLLRATE_K", "px4_rollrate_k", 0.01, 5.0, "", "PX4: roll rate controller gain K"),
+    _spec("MC_PITCHRATE_K", "px4_pitchrate_k", 0.01, 5.0, "",
+          "PX4: pitch rate controller gain K"),
+    _spec("MC_YAWRATE_K", "px4_yawrate_k", 0.01, 5.0, "", "PX4: yaw rate controller gain K"),
+    _spec("MC_ROLLRATE_FF", "px4_rollrate_ff", 0.0, 10.0, "", "PX4: roll rate feed-forward"),
+    _spec("MC_PITCHRATE_FF", "px4_pitchrate_ff", 0.0, 10.0, "", "PX4: pitch rate feed-forward"),
+    _spec("MC_YAWRATE_FF", "px4_yawrate_ff", 0.0, 10.0, "", "PX4: yaw rate feed-forward"),
+    _spec("MC_YAW_TQ_CUTOFF", "px4_yaw_tq_cutoff_hz", 0.0, 10.0, "Hz",
+          "PX4: low pass on the yaw torque setpoint; 0 = none"),
+    _spec("IMU_GYRO_CUTOFF", "px4_gyro_cutoff_hz", 0.0, 1000.0, "Hz",
+          "PX4: gyro low pass (2nd order) feeding P, I and D; 0 = none"),
+    _spec("IMU_GYRO_NF0_FRQ", "px4_gyro_nf0_frq_hz", 0.0, 1000.0, "Hz",
+          "PX4: gyro notch 0 frequency; 0 = off"),
+    _spec("IMU_GYRO_NF0_BW", "px4_gyro_nf0_bw_hz", 0.0, 100.0, "Hz",
+          "PX4: gyro notch 0 bandwidth"),
+    _spec("IMU_GYRO_NF1_FRQ", "px4_gyro_nf1_frq_hz", 0.0, 1000.0, "Hz",
+          "PX4: gyro notch 1 frequency; 0 = off"),
+    _spec("IMU_GYRO_NF1_BW", "px4_gyro_nf1_bw_hz", 0.0, 100.0, "Hz",
+          "PX4: gyro notch 1 bandwidth"),
+    _spec("MC_AIRMODE", "px4_mc_airmode", 0, 2, "",
+          "PX4 allocator: 0 = off, 1 = roll/pitch, 2 = roll/pitch/yaw", True),
+    _spec("THR_MDL_FAC", "px4_thr_mdl_fac", 0.0, 1.0, "",
+          "PX4: thrust model factor at the motor output; 0 = command as allocated"),
+    _spec("CA_ROTOR0_CT", "px4_ca_rotor0_ct", 0.0, 100.0, "", "PX4: rotor 1 thrust coefficient"),
+    _spec("CA_ROTOR1_CT", "px4_ca_rotor1_ct", 0.0, 100.0, "", "PX4: rotor 2 thrust coefficient"),
+    _spec("CA_ROTOR2_CT", "px4_ca_rotor2_ct", 0.0, 100.0, "", "PX4: rotor 3 thrust coefficient"),
+    _spec("CA_ROTOR3_CT", "px4_ca_rotor3_ct", 0.0, 100.0, "", "PX4: rotor 4 thrust coefficient"),
 )
 
 check_table_specs(AttitudeParams, ATTITUDE_PARAMS)
