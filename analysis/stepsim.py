@@ -127,13 +127,17 @@ def build_controller(params: AttitudeParams) -> Controller:
     return SlerpAttitudeController(params)
 
 
-Drive = Callable[[Quat, Vec3, Quat, float], Motors]
+Drive = Callable[..., Motors]
+_Z3: Vec3 = (0.0, 0.0, 0.0)
 
 
 def make_drive(params: AttitudeParams) -> tuple[Drive, Motors]:
-    """``(drive, hover_motors)``: ``drive(q, w_gyro, q_goal, dt)`` gives the motor commands of
+    """``(drive, hover_motors)``: ``drive(q, w_gyro, q_goal, dt, w_ff=(0, 0, 0))`` gives the
+    motor commands of
     the controller ``params`` selects at the hover collective (the SLERP law through the mixer,
-    its saturation fed back; PX4's chain through its own allocator); ``hover_motors`` are the
+    its saturation fed back, ``w_ff`` its body-rate feed-forward; PX4's chain through its own
+    allocator, ``w_ff[2]`` its yaw feed-forward as PX4's offboard path passes SET_ATTITUDE_TARGET's
+    body yaw rate, roll and pitch rates unused as in PX4); ``hover_motors`` are the
     commands that hover with zero torque (the rotor speeds a run starts from)."""
     hover = hover_thrust_fraction(params)
     if params.controller == 1:
@@ -141,16 +145,16 @@ def make_drive(params: AttitudeParams) -> tuple[Drive, Motors]:
         u = collective_command(params, hover)
         upd = chain.update
 
-        def drive_px4(q: Quat, w: Vec3, q_goal: Quat, dt: float) -> Motors:
-            return upd(q, w, q_goal, dt, u).motors
+        def drive_px4(q: Quat, w: Vec3, q_goal: Quat, dt: float, w_ff: Vec3 = _Z3) -> Motors:
+            return upd(q, w, q_goal, dt, u, w_ff[2]).motors
 
         return drive_px4, (u, u, u, u)
     ctl = SlerpAttitudeController(params)
     mixer = Mixer(params)
     mix, update, set_sat = mixer.mix, ctl.update, ctl.set_saturated
 
-    def drive_slerp(q: Quat, w: Vec3, q_goal: Quat, dt: float) -> Motors:
-        mo = mix(hover, update(q, w, q_goal, dt).torque)
+    def drive_slerp(q: Quat, w: Vec3, q_goal: Quat, dt: float, w_ff: Vec3 = _Z3) -> Motors:
+        mo = mix(hover, update(q, w, q_goal, dt, w_ff).torque)
         set_sat(mo.saturated, mo.torque)
         return mo.motors
 

@@ -1,14 +1,14 @@
-"""The lag-aware limit of Iris roll and pitch steps at PX4's 220 deg/s, against both laws.
+"""The lag-aware limit of Iris roll and pitch steps at a body-rate limit, against both laws.
 
 For each step: the lag-free rate-limited band time (analysis.bounds), the lag-aware optimum
 (analysis.optimal: the simulator's own rotor lag, collective held at hover and collective free),
-the SLERP law and the PX4-style baseline flown in the same in-process simulation as
-tools/compare_controllers.py, and what that optimum means for the "30 % faster than the
-baseline" target: the largest time reduction any controller can reach. Prints a markdown table
+the SLERP law and PX4 v1.16.1's chain flown in the same in-process simulation as
+tools/compare_controllers.py (both limited to ``--rate`` deg/s: ATT_RATE_MAX, and every
+MC_*RATE_MAX), and each law's settling time over the best optimum. Prints a markdown table
 (docs/CONTROL.md quotes it). Each optimum takes IPOPT 3 to 20 s on this machine.
 
     .venv/bin/python tools/optimal_limit.py --jobs 2
-    .venv/bin/python tools/optimal_limit.py --steps roll:135 --collective hover
+    .venv/bin/python tools/optimal_limit.py --steps roll:135 --collective hover --rate 720
 """
 
 from __future__ import annotations
@@ -36,11 +36,14 @@ AXES = {"roll": (1.0, 0.0, 0.0), "pitch": (0.0, 1.0, 0.0)}
 DEFAULT_STEPS = "roll:60,roll:90,roll:135,roll:180,pitch:60,pitch:90,pitch:135,pitch:180"
 
 
-def _optimum(job: tuple[str, str, float, str]) -> tuple[tuple[str, str, float, str], float, float]:
-    veh, axis, deg, collective = job
+Job = tuple[str, str, float, str, float]
+
+
+def _optimum(job: Job) -> tuple[Job, float, float]:
+    veh, axis, deg, collective, rate = job
     t0 = time.perf_counter()
     try:
-        o = time_optimal_step(load_vehicle(veh), axis, deg * DEG, RATE_DPS * DEG,
+        o = time_optimal_step(load_vehicle(veh), axis, deg * DEG, rate * DEG,
                               collective=collective)
         t = o.band_time_s
     except OptimalStepError as e:
@@ -49,14 +52,16 @@ def _optimum(job: tuple[str, str, float, str]) -> tuple[tuple[str, str, float, s
     return job, t, time.perf_counter() - t0
 
 
-def _flown(veh: str, axis: str, deg: float) -> tuple[float, float, float]:
+def _flown(veh: str, axis: str, deg: float, rate: float) -> tuple[float, float, float]:
     """(lag-free band time, SLERP settling, PX4 settling), s."""
     v = load_vehicle(veh)
     goal = qm.from_axis_angle(AXES[axis], deg * DEG)
-    bound = step_bound(v, qm.IDENTITY, goal, rate_max=RATE_DPS * DEG).rate_limited_band_s
+    bound = step_bound(v, qm.IDENTITY, goal, rate_max=rate * DEG).band_s
     out = []
     for law in (0, 1):
-        p = params_for_vehicle(v, overrides={"ATT_RATE_MAX": RATE_DPS, "ATT_CONTROLLER": law})
+        p = params_for_vehicle(v, overrides={
+            "ATT_RATE_MAX": rate, "MC_ROLLRATE_MAX": rate, "MC_PITCHRATE_MAX": rate,
+            "MC_YAWRATE_MAX": rate, "ATT_CONTROLLER": law})
         out.append(fly_step(v, p, qm.IDENTITY, goal, 4.0).settling_s)
     return bound, out[0], out[1]
 
@@ -67,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", default=DEFAULT_STEPS, help="axis:deg,... (axes roll, pitch)")
     ap.add_argument("--collective", default="hover,free", help="hover, free or both")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--rate", type=float, default=RATE_DPS,
+                    help=f"body-rate limit, deg/s (default {RATE_DPS:g})")
     a = ap.parse_args(argv)
     try:
         steps = [(s.split(":")[0], float(s.split(":")[1])) for s in a.steps.split(",")]
@@ -85,25 +92,27 @@ def main(argv: list[str] | None = None) -> int:
     if not cols or any(c not in ("hover", "free") for c in cols):
         print(f"bad --collective {a.collective!r}: hover, free or hover,free", file=sys.stderr)
         return 2
-    jobs = [(a.vehicle, ax, d, c) for ax, d in steps for c in cols]
+    if not 1.0 <= a.rate <= 1800.0:
+        print(f"bad --rate {a.rate!r}: 1..1800 deg/s", file=sys.stderr)
+        return 2
+    jobs = [(a.vehicle, ax, d, c, a.rate) for ax, d in steps for c in cols]
     with ProcessPoolExecutor(max_workers=max(1, a.jobs)) as ex:
         opt = {j: (t, w) for j, t, w in ex.map(_optimum, jobs)}
     args = " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
     cmd = f"python tools/optimal_limit.py {args}"
-    print(f"`{cmd.strip()}` ({a.vehicle}, body-rate limit {RATE_DPS:g} deg/s; times in s)\n")
+    print(f"`{cmd.strip()}` ({a.vehicle}, body-rate limit {a.rate:g} deg/s; times in s)\n")
     head = ["step", "lag-free bound"] + [f"optimum, collective {c}" for c in cols] + [
-        "SLERP", "SLERP / best optimum", "PX4", "0.7 x PX4",
-        "best reduction vs PX4", "SLERP reduction", "IPOPT wall s"]
+        "SLERP", "SLERP / best optimum", "PX4", "PX4 / best optimum", "IPOPT wall s"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for ax, d in steps:
-        bound, slerp, px4 = _flown(a.vehicle, ax, d)
-        ts = [opt[(a.vehicle, ax, d, c)][0] for c in cols]
+        bound, slerp, px4 = _flown(a.vehicle, ax, d, a.rate)
+        ts = [opt[(a.vehicle, ax, d, c, a.rate)][0] for c in cols]
         best = min(ts)
-        wall = sum(opt[(a.vehicle, ax, d, c)][1] for c in cols)
+        wall = sum(opt[(a.vehicle, ax, d, c, a.rate)][1] for c in cols)
         cells = [f"{ax} {d:g}", f"{bound:.4f}"] + [f"{t:.4f}" for t in ts] + [
-            f"{slerp:.4f}", f"{slerp / best:.3f}", f"{px4:.4f}", f"{0.7 * px4:.4f}",
-            f"{100 * (1 - best / px4):.1f} %", f"{100 * (1 - slerp / px4):.1f} %", f"{wall:.0f}"]
+            f"{slerp:.4f}", f"{slerp / best:.3f}", f"{px4:.4f}", f"{px4 / best:.3f}",
+            f"{wall:.0f}"]
         print("| " + " | ".join(cells) + " |")
     return 0
 
