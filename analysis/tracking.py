@@ -69,21 +69,23 @@ def _smoothstep(x: float) -> float:
     return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
 
 
+_TURN_V, _TURN_BANK, _TURN_IN = 10.0, 30 * DEG, 1.0
+_TURN_S = np.linspace(0.0, _TURN_IN, 2001)
+_TURN_R = np.array([9.80665 * math.tan(_TURN_BANK * _smoothstep(x / _TURN_IN)) / _TURN_V
+                    for x in _TURN_S])
+_TURN_PSI = np.concatenate([[0.0], np.cumsum(0.5 * (_TURN_R[1:] + _TURN_R[:-1])
+                                             * np.diff(_TURN_S))])
+
+
 def _turn(t: float) -> Quat:
     """Coordinated turn at 10 m/s: bank in to 30 deg over 1 s (quintic), hold, with the yaw rate
-    of a level turn ``g tan(phi) / V`` all the way (integrated in closed form for the hold)."""
-    v, g, t_in = 10.0, 9.80665, 1.0
-    phi = 30 * DEG * _smoothstep(t / t_in)
-    # yaw: integral of g tan(phi(s)) / V; numerically over the bank-in, exact after
-    n = 200
-    if t < t_in:
-        s = np.linspace(0.0, t, n)
-        psi = float(np.trapezoid([g * math.tan(30 * DEG * _smoothstep(x / t_in)) / v for x in s],
-                                 s)) if t > 0 else 0.0
+    of a level turn ``g tan(phi) / V`` all the way (the bank-in's yaw integrated once on a
+    0.5 ms grid, exact after)."""
+    phi = _TURN_BANK * _smoothstep(t / _TURN_IN)
+    if t < _TURN_IN:
+        psi = float(np.interp(t, _TURN_S, _TURN_PSI))
     else:
-        s = np.linspace(0.0, t_in, n)
-        psi = float(np.trapezoid([g * math.tan(30 * DEG * _smoothstep(x / t_in)) / v for x in s],
-                                 s)) + g * math.tan(30 * DEG) / v * (t - t_in)
+        psi = float(_TURN_PSI[-1]) + float(_TURN_R[-1]) * (t - _TURN_IN)
     return qm.mul(qm.from_axis_angle((0.0, 0.0, 1.0), psi),
                   qm.from_axis_angle((1.0, 0.0, 0.0), phi))
 

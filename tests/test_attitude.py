@@ -274,12 +274,17 @@ def test_hot_path_output_is_a_normal_frozen_dataclass():
 @given(quats, rates, rates)
 def test_torque_is_j_alpha_plus_gyroscopic_term(q, w, w_ff):
     """At the target, with the lag model and the integral off, the law is a pure rate loop:
-    alpha = k_rate * (w_ff - w) and torque = J alpha + w x (J w)."""
+    alpha = k_rate * (w_ff - w) and torque = J alpha + w x (J w), the setpoint w_ff held to
+    ATT_RATE_MAX as a magnitude."""
     p = with_param(with_param(P, "ATT_LAG_COMP", 0.0), "ATT_RATE_I", 0.0)
     out = SlerpAttitudeController(p).update(q, w, q, 0.002, w_ff)
     j = np.diag([p.ixx, p.iyy, p.izz])
     wv = np.array(w)
-    alpha = p.rate_gain * (np.array(w_ff) - wv)
+    sp = np.array(w_ff)
+    n = float(np.linalg.norm(sp))
+    if n > p.rate_max:
+        sp *= p.rate_max / n
+    alpha = p.rate_gain * (sp - wv)
     expect = j @ alpha + np.cross(wv, j @ wv)
     assert out.torque == pytest.approx(tuple(expect), abs=1e-9)
-    assert out.rate_setpoint == pytest.approx(w_ff, abs=1e-12)
+    assert out.rate_setpoint == pytest.approx(tuple(sp), abs=1e-12)

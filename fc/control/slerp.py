@@ -229,6 +229,7 @@ class SlerpAttitudeController:
         self._inv_cap2 = tuple(1.0 / (c * c) if 0.0 < c < _INF else 0.0 for c in caps)
         self._gyro_init(params)
         self._adapt_reset()
+        self._track_reset()
 
     def _gyro_init(self, p: AttitudeParams) -> None:
         """Precompute the gyroscopic rate cap (ATT_GYRO_MARGIN, see the module docstring): a
@@ -304,6 +305,46 @@ class SlerpAttitudeController:
         self._tex = self._tey = self._tez = 0.0
         self._tcx = self._tcy = self._tcz = 0.0
         self._adapt_reset()
+        self._track_reset()
+
+    def _track_reset(self) -> None:
+        self._tg_in: Quat | None = None  # the last setpoint as given
+        self._ff_in: Vec3 = _ZERO3
+        self._tg: Quat = (1.0, 0.0, 0.0, 0.0)  # the setpoint carried forward by its rate
+        self._t_since = 0.0
+        self._aff: Vec3 = _ZERO3  # the setpoint's angular acceleration (rate differences)
+
+    def _moving_target(self, q_target: Quat, w_ff: Vec3, dt: float) -> tuple[Quat, Vec3]:
+        """A streamed target between its updates (only when it carries a rate): carry the last
+        setpoint forward by its rate, ``q <- q (1, w dt / 2)``, and estimate its angular
+        acceleration from the rate change between setpoints (backward difference, used only
+        when the previous setpoint carried a rate too and came at most 0.1 s earlier).
+        Returns the target to steer on and the acceleration feed-forward (body, rad/s^2)."""
+        if q_target != self._tg_in or w_ff != self._ff_in:
+            f0 = self._ff_in
+            ts = self._t_since + dt
+            if self._tg_in is not None and (f0[0] or f0[1] or f0[2]) and 0.0 < ts <= 0.1:
+                self._aff = ((w_ff[0] - f0[0]) / ts, (w_ff[1] - f0[1]) / ts,
+                             (w_ff[2] - f0[2]) / ts)
+            else:
+                self._aff = _ZERO3
+            self._tg_in, self._ff_in = q_target, w_ff
+            tw, tx, ty, tz = q_target
+            n = math.sqrt(tw * tw + tx * tx + ty * ty + tz * tz)
+            self._tg = (tw / n, tx / n, ty / n, tz / n)
+            self._t_since = 0.0
+            return self._tg, self._aff
+        self._t_since += dt
+        a = self._aff
+        h = 0.5 * dt
+        fx, fy, fz = (w_ff[0] + a[0] * self._t_since, w_ff[1] + a[1] * self._t_since,
+                      w_ff[2] + a[2] * self._t_since)
+        w, x, y, z = self._tg
+        w, x, y, z = (w - h * (x * fx + y * fy + z * fz), x + h * (w * fx + y * fz - z * fy),
+                      y + h * (w * fy + z * fx - x * fz), z + h * (w * fz + x * fy - y * fx))
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        self._tg = (w / n, x / n, y / n, z / n)
+        return self._tg, a
 
     def _phys_lag(self, dt: float) -> None:
         """Advance the torque model at the physical mean rotor lag (``_tax``...: a first-order
@@ -398,6 +439,18 @@ class SlerpAttitudeController:
             raise ValueError(f"target quaternion is zero or not finite: {q_target}")
         if not 0.0 <= dt < _INF:
             raise ValueError(f"dt must be finite and >= 0, got {dt}")
+        fx, fy, fz = w_ff
+        if fx or fy or fz or self._tg_in is not None:
+            # a moving target: carried forward between setpoints (see _moving_target)
+            if not _INF > abs(fx) + abs(fy) + abs(fz):
+                raise ValueError(f"feed-forward rate not finite: {w_ff}")
+            if fx or fy or fz:
+                (tw, tx, ty, tz), aff = self._moving_target(q_target, w_ff, dt)
+            else:
+                self._track_reset()
+                aff = _ZERO3
+        else:
+            aff = _ZERO3
         wx, wy, wz = w_body
         # actuator-lag compensation: estimate the torque the rotors deliver now (first-order
         # lag of what was asked) and steer on the rate that torque is carrying the body to
@@ -480,7 +533,7 @@ class SlerpAttitudeController:
             # predicted remaining angle: where the body is once its rate has caught up with
             # the lag-free rate w_p (ATT_PHI_PRED * the lag horizon ahead); steering the curve
             # on it damps the approach for any rotor lag (see the module docstring)
-            phi_p = phi - self._phi_lead * (wx * bx + wy * by + wz * bz)
+            phi_p = phi - self._phi_lead * ((wx - fx) * bx + (wy - fy) * by + (wz - fz) * bz)
             if phi_p <= phi_lin:
                 w_sp = kang * phi_p
                 slope = kang
@@ -501,13 +554,20 @@ class SlerpAttitudeController:
         else:
             w_sp = slope = w_c = 0.0
 
-        fx, fy, fz = w_ff
         sx, sy, sz = w_sp * bx + fx, w_sp * by + fy, w_sp * bz + fz
+        if fx or fy or fz:
+            # with a feed-forward the setpoint still obeys ATT_RATE_MAX (as a magnitude)
+            sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+            if sn > self._rate_max:
+                k_s = self._rate_max / sn
+                sx, sy, sz = sx * k_s, sy * k_s, sz * k_s
         ex, ey, ez = sx - px, sy - py, sz - pz
         e_par = ex * bx + ey * by + ez * bz
         kr = self._k_rate
         # along track: feedback plus the curve's deceleration d(w_sp)/dt = -slope * phi_dot
-        a_par = kr * e_par - slope * (w_par if w_par > 0.0 else 0.0)
+        # (relative to a moving target: the remaining angle closes at w_par - w_ff . v_b)
+        w_rel = w_par - (fx * bx + fy * by + fz * bz)
+        a_par = kr * e_par - slope * (w_rel if w_rel > 0.0 else 0.0)
         # entry to the rate limit (ATT_RATE_ENTRY, see the module docstring): while the curve
         # is clamped at the rate limit with room to spare above the passively predicted rate
         # w_par (so the brake is not affected), steer on the rate the body reaches when the
@@ -551,9 +611,9 @@ class SlerpAttitudeController:
             self._ix = lx if ix > lx else (-lx if ix < -lx else ix)
             self._iy = ly if iy > ly else (-ly if iy < -ly else iy)
             self._iz = lz if iz > lz else (-lz if iz < -lz else iz)
-        ax += self._ix
-        ay += self._iy
-        az += self._iz
+        ax += self._ix + aff[0]
+        ay += self._iy + aff[1]
+        az += self._iz + aff[2]
 
         # torque = J alpha + w x (J w)
         torque = (jx * ax + gx, jy * ay + gy, jz * az + gz)
