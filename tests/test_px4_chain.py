@@ -240,3 +240,32 @@ def test_flight_core_drives_the_motors_through_the_chain():
     # zero pitch and yaw demand: the pitch pairs balance; the mean is PX4's hover collective
     assert m[0] + m[2] == pytest.approx(m[1] + m[3], abs=1e-9)
     assert sum(m) / 4 == pytest.approx(collective_command(P, core.hover), abs=1e-9)
+
+
+def test_px4_chain_flies_the_sitl_end_to_end(tmp_path):
+    """Real processes (tools/sitl_launch.py: the simulator and the FC over MAVLink/UDP, in
+    lockstep), ATT_CONTROLLER = 1: every step of a short scenario settles."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    scen = tmp_path / "px4.toml"
+    scen.write_text(
+        'name = "px4 chain"\nthrust = 0.52\nsettle_s = 1.5\n'
+        "[[event]]\nt = 0.1\narm = true\n"
+        "[[event]]\nt = 0.3\neuler_deg = [30, 0, 0]\n"
+        "[[event]]\nt = 1.8\neuler_deg = [0, -30, 0]\n"
+        "[[event]]\nt = 3.3\ndisarm = true\n"
+    )
+    res = subprocess.run(
+        [sys.executable, str(root / "tools" / "sitl_launch.py"), "--scenario", str(scen),
+         "--json", "--can", "none", "--log-dir", str(tmp_path), "--param", "ATT_CONTROLLER=1"],
+        capture_output=True, text=True, timeout=120, cwd=str(root))
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = json.loads(res.stdout)
+    assert report["settled"] is True, report
+    assert len(report["steps"]) == 2
+    for step in report["steps"]:
+        assert step["final_error_deg"] < 2.0

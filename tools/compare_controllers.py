@@ -409,6 +409,24 @@ def render(res: Results, command: str) -> str:
     return "\n".join(parts)
 
 
+def _clean_command(command: str) -> str:
+    """The command as a reader reruns it: without --save/--load and their files."""
+    toks = shlex.split(command)
+    out = []
+    skip = False
+    for t in toks:
+        if skip:
+            skip = False
+            continue
+        if t in ("--save", "--load"):
+            skip = True
+            continue
+        if t.startswith(("--save=", "--load=")):
+            continue
+        out.append(t)
+    return " ".join(shlex.quote(t) for t in out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
@@ -436,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.save is not None:
             with args.save.open("wb") as fh:
                 pickle.dump((res, command), fh)
-    body = render(res, command.strip())
+    body = render(res, _clean_command(command))
     text = args.doc.read_text() if args.doc.exists() else f"# Control quality\n\n{BEGIN}\n{END}\n"
     if BEGIN not in text or END not in text:
         text += f"\n{BEGIN}\n{END}\n"
