@@ -167,7 +167,7 @@ def _jobs(ov: dict[str, float]) -> list[StepJob]:
             for _, g, _ in NOMINAL_STEPS]
     robust: list[Case] = list(CASES)
     for c in robust:
-        p = params_for_vehicle(v, case=c, overrides=ov)
+        p = params_for_vehicle(v, overrides=ov)
         jobs += [StepJob(v, p, qm.IDENTITY, g, c, seed=1) for _, g in ROBUST_STEPS]
     return jobs
 
