@@ -813,11 +813,11 @@ def fly_batch_vector(jobs: Sequence[Any], duration: float, *, dt_ctrl: float = 0
     """
     from analysis.bounds import step_bound
     from analysis.steps import step_metrics
-    from analysis.stepsim import _IRIS_IXX, StepResult, _sim_vehicle, controller_rate_limit
+    from analysis.stepsim import _IRIS_IXX, StepResult, controller_rate_limit, sim_vehicle
     from sitl.disturbance import Scenario, draw_gyro_bias, measure
 
     n = len(jobs)
-    sims = [_sim_vehicle(j.vehicle, j.case) for j in jobs]
+    sims = [sim_vehicle(j.vehicle, j.case) for j in jobs]
     bv = BatchVehicles(sims, share=False)
     ps = [j.params for j in jobs]
     hov = np.array([hover_thrust_fraction(p) for p in ps])

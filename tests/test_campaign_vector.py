@@ -298,7 +298,7 @@ def test_fly_batch_vector_matches_fly_batch():
              qm.from_axis_angle((0.3, -0.5, 0.8), math.radians(150))]
     jobs = []
     for c in (None, CASES[0], CASES[4], CASES[5], CASES[6]):
-        p = params_for_vehicle(v, case=c)
+        p = params_for_vehicle(v)  # the case perturbs the plant (analysis.stepsim.sim_vehicle)
         jobs += [StepJob(v, p, qm.IDENTITY, g, c or CASES[0].__class__(), seed=3) for g in goals]
     a = fly_batch(jobs, 0.6)
     b = fly_batch_vector(jobs, 0.6)
