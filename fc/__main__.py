@@ -90,10 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lockstep-spin-us",
         type=_spin_us,
-        default=500.0,
+        default=0.0,
         help="lockstep: poll this long for the simulator's answer before sleeping, us "
-        "(0 = never; default 500; off with a CAN hub): saves the wake-up latency, costs CPU "
-        "while waiting",
+        "(default 0 = never, polite on a shared machine; sitl_launch.py --fast uses 500; off "
+        "with a CAN hub): saves the wake-up latency, holds a CPU while waiting",
     )
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system ID 1..255 (default 1)")
     p.add_argument(

@@ -80,7 +80,8 @@ class FcOptions:
     scenario: Scenario | None = None
     exit_after_scenario: bool = True
     #: lockstep only: poll this long (s) for the simulator's answer before sleeping in epoll
-    spin_wait_s: float = 0.0005
+    #: (0: never, the polite default; the launcher's --fast spins 0.0005)
+    spin_wait_s: float = 0.0
     #: real time only: compensate the link's transport delay (fc/link/latency.py); never in lockstep
     link_delay_comp: bool = True
     extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
@@ -133,6 +134,7 @@ class FlightController:
         self._next_sim_heartbeat = 0.0
         self.errors: list[str] = []
         self.can: Any = None  # fc.link.can_output.CanOutput when a CAN bus is configured
+        self._can_fd: int | None = None  # the bus's descriptor when the loop waits on it
 
     # -- life cycle ----------------------------------------------------------------------------
     def start(self) -> None:
@@ -298,12 +300,13 @@ class FlightController:
         for s in self.gcs.streams(t_sim, t_wall):
             self._gcs_broadcast(s)
         if self.can is not None:
-            self._service_can(t_sim, t_wall)
+            # where the loop waits on the bus's descriptor, it reads the bus when that is ready
+            self._service_can(t_sim, t_wall, read=self._can_fd is None)
         self._flush_events()
 
-    def _service_can(self, t_sim: float, t_wall: float) -> None:
+    def _service_can(self, t_sim: float, t_wall: float, read: bool = True) -> None:
         """Read ESC status from the bus; tell the ground station about ESC health changes."""
-        for severity, text in self.can.service(t_sim, t_wall):
+        for severity, text in self.can.service(t_sim, t_wall, read):
             log.warning("%s", text)
             self._gcs_broadcast(self.gcs.statustext(severity, text))
         esc = self.can.esc_status_message(t_sim)
@@ -367,6 +370,10 @@ class FlightController:
         monotonic = time.monotonic
         core = self.core
         spin_s = self.opt.spin_wait_s if self.opt.lockstep else 0.0
+        can_fd = self.can.receive_fd() if self.can is not None else None
+        if can_fd is not None:
+            self.poller.register(can_fd, select.EPOLLIN)
+            self._can_fd = can_fd
         t_wall = monotonic()
         while self.running:
             if t_wall >= self._next_sim_heartbeat:
@@ -374,22 +381,28 @@ class FlightController:
                 self._send_sim(self.gcs.heartbeat())
                 # 10 Hz until the simulator answers, so a late-starting one links at once
                 self._next_sim_heartbeat = t_wall + (0.1 if core.telemetry_lost else 1.0)
-            events = poll(0.0)
-            if not events:
-                if spin_s > 0.0:
+            if spin_s > 0.0:
+                events = poll(0.0)
+                if not events:
                     # lockstep: the answer is usually tens of microseconds away; a short spin
                     # saves the sleep and wake-up (and the cold caches) of a blocking wait
                     deadline = monotonic() + spin_s
                     while not events and monotonic() < deadline:
                         events = poll(0.0)
-                if not events:
-                    events = poll(0.01)
+                    if not events:
+                        events = poll(0.01)
+            else:
+                # one blocking wait (a poll(0) first would be a second system call, and system
+                # calls are much of what a lockstep period costs)
+                events = poll(0.01)
             t_wall = monotonic()
             for fd, _mask in events:
                 if fd == sim_fd:
                     data = sim_link.recv_one()
                     if data is not None:
                         self._on_sim_datagram(data, t_wall)
+                elif fd == can_fd:
+                    self._service_can(self.t_sim, t_wall)
                 else:
                     link = gcs_by_fd[fd]
                     for data, addr in link.recv_all():

@@ -31,7 +31,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -443,12 +443,15 @@ class CanLogWriter:
         self._writer: Any = None
         self._lock = threading.Lock()
         self.frames_written = 0
+        self._asc = False
+        self._asc_channels: dict[str | int | None, str] = {}
 
     def open(self) -> CanLogWriter:
         import can
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = can.Logger(str(self.path))
+        self._asc = type(self._writer) is can.ASCWriter
         return self
 
     def write(self, msg: can.Message) -> None:
@@ -460,12 +463,39 @@ class CanLogWriter:
 
     def write_frame(self, can_id: int, data: bytes, timestamp: float, *, tx: bool,
                     channel: str | int | None = None) -> None:
-        """Log a DroneCAN frame (extended ID); ``timestamp`` in seconds (Unix epoch is what
-        log viewers expect)."""
+        """Log a DroneCAN frame (extended ID, a data frame); ``timestamp`` in seconds (Unix
+        epoch is what log viewers expect); ``channel`` as ``can.Message.channel``.
+
+        The same bytes as :meth:`write` of the equivalent ``can.Message`` (tested against
+        python-can's writer), but for .asc, once the writer has its header, the line is
+        formatted here without building the message: the CAN log is on the control loop's
+        path (a frame each way per period)."""
+        with self._lock:
+            writer = self._writer
+            if writer is None:
+                return
+            if self._asc and writer.header_written:
+                ch = self._asc_channels.get(channel)
+                if ch is None:
+                    ch = self._asc_channels[channel] = self._asc_channel(channel, writer)
+                started = writer.started
+                rel = timestamp - started if timestamp >= started else timestamp
+                writer.file.write(
+                    f"{rel: 9.6f} {ch}  {f'{can_id:X}x':<15} {'Tx' if tx else 'Rx':<4} "
+                    f"d {len(data):x} {data.hex(' ').upper()}\n")
+                self.frames_written += 1
+                return
         import can
 
         self.write(can.Message(timestamp=timestamp, arbitration_id=can_id, data=data,
                                is_extended_id=True, is_rx=not tx, channel=channel))
+
+    @staticmethod
+    def _asc_channel(channel: str | int | None, writer: Any) -> str:
+        from can.util import channel2int
+
+        n = channel2int(channel)
+        return str(writer.channel if n is None else n + 1)  # as python-can's ASCWriter
 
     def close(self) -> None:
         with self._lock:
@@ -539,6 +569,12 @@ class DroneCanPort:
         self._tx_frames = 0
         self._tx_errors = 0
         self._rx_errors = 0
+        # the UDP loopback bus's frame paths (batched sends, no can.Message) where it is the bus
+        # and no python-can filters are set (recv_frames does not apply them)
+        self._send_extended: Callable[[list[dronecan.Frame]], None] | None = getattr(
+            bus, "send_extended", None)
+        self._recv_frames: Callable[..., list[Any]] | None = (
+            getattr(bus, "recv_frames", None) if not getattr(bus, "filters", None) else None)
 
     @classmethod
     def open(cls, spec: str, node_id: int, *, log_path: str | os.PathLike[str] | None = None,
@@ -566,6 +602,11 @@ class DroneCanPort:
         tid = self._tids.get(dtid, 0)
         self._tids[dtid] = dronecan.next_transfer_id(tid)
         frames = dronecan.encode_transfer(message, priority, self.node_id, tid)
+        if self._send_extended is not None:
+            ok = self.send_frames(frames)
+            if ok:
+                self._tx_transfers += 1
+            return ok
         for can_id, data in frames:
             msg = can.Message(timestamp=time.time(), arbitration_id=can_id, data=data,
                               is_extended_id=True, is_rx=False)
@@ -582,11 +623,66 @@ class DroneCanPort:
         self._tx_transfers += 1
         return True
 
-    def poll(self, timeout_s: float = 0.0,
-             max_frames: int = 1000) -> list[dronecan.ReceivedTransfer]:
+    def encode(self, message: dronecan.AnyMessage,
+               priority: int = dronecan.DEFAULT_PRIORITY) -> list[dronecan.Frame]:
+        """The frames of the next transfer of ``message`` (its transfer ID is used up), for
+        :meth:`send_frames`, which can batch the frames of several messages and ports."""
+        dtid = message.DATA_TYPE_ID
+        tid = self._tids.get(dtid, 0)
+        self._tids[dtid] = dronecan.next_transfer_id(tid)
+        self._tx_transfers += 1
+        return dronecan.encode_transfer(message, priority, self.node_id, tid)
+
+    def send_frames(self, frames: list[dronecan.Frame]) -> bool:
+        """Send extended data frames ``(can_id, data)`` in order; on the UDP loopback bus in
+        one datagram (up to its batch size). True when every frame was handed to the bus;
+        failures are counted and logged as :meth:`send`'s."""
+        batch = self._send_extended
+        if batch is None:
+            import can
+
+            for can_id, data in frames:
+                try:
+                    self.bus.send(can.Message(timestamp=time.time(), arbitration_id=can_id,
+                                              data=data, is_extended_id=True, is_rx=False))
+                except Exception as exc:  # backends raise CanError, OSError, their own errors
+                    self._count_tx_error(exc)
+                    return False
+                self._tx_frames += 1
+                if self.log is not None:
+                    self.log.write_frame(can_id, data, time.time(), tx=True)
+            return True
+        from protocol.canloop import MAX_BATCH
+
+        for k in range(0, len(frames), MAX_BATCH):
+            chunk = frames[k:k + MAX_BATCH]
+            try:
+                batch(chunk)
+            except Exception as exc:
+                self._count_tx_error(exc)
+                return False
+            self._tx_frames += len(chunk)
+            if self.log is not None:
+                now = time.time()
+                for can_id, data in chunk:
+                    self.log.write_frame(can_id, data, now, tx=True)
+        return True
+
+    def _count_tx_error(self, exc: BaseException) -> None:
+        self._tx_errors += 1
+        if self._tx_errors == 1 or self._tx_errors % 1000 == 0:
+            log.warning("CAN send failed (%d so far): %s", self._tx_errors, exc)
+
+    def poll(self, timeout_s: float = 0.0, max_frames: int = 1000, *,
+             stop_after: Callable[[int], bool] | None = None
+             ) -> list[dronecan.ReceivedTransfer]:
         """Read the frames waiting on the bus (waiting up to ``timeout_s`` for the first one),
         at most ``max_frames``, and return the transfers they complete. Transfer timestamps
-        are ``time.monotonic()`` at reception. Receive errors are counted, not raised."""
+        are ``time.monotonic()`` at reception. Receive errors are counted, not raised.
+        ``stop_after``: on the UDP loopback bus, stop reading after a datagram holding a frame
+        whose CAN ID it accepts (see ``UdpLoopbackBus.recv_frames``); ignored elsewhere."""
+        if self._recv_frames is not None:
+            return self._poll_frames(timeout_s, stop_after)
         done: list[dronecan.ReceivedTransfer] = []
         wait = timeout_s
         for _ in range(max_frames):
@@ -606,6 +702,53 @@ class DroneCanPort:
                                      is_extended=msg.is_extended_id,
                                      is_data_frame=not (msg.is_remote_frame
                                                         or msg.is_error_frame))
+            if transfer is not None:
+                done.append(transfer)
+        return done
+
+    def _poll_frames(self, timeout_s: float, stop_after: Callable[[int], bool] | None
+                     ) -> list[dronecan.ReceivedTransfer]:
+        """:meth:`poll` on the UDP loopback bus: its frames without ``can.Message`` objects."""
+        recv = self._recv_frames
+        assert recv is not None
+        try:
+            frames = recv(stop_after)
+            if not frames and timeout_s > 0.0:
+                import select
+
+                if select.select([self.bus.fileno()], [], [], timeout_s)[0] or \
+                        getattr(self.bus, "pending", False):
+                    frames = recv(stop_after)
+        except Exception as exc:
+            self._rx_errors += 1
+            if self._rx_errors == 1 or self._rx_errors % 1000 == 0:
+                log.warning("CAN receive failed (%d so far): %s", self._rx_errors, exc)
+            return []
+        if not frames:
+            return []
+        done: list[dronecan.ReceivedTransfer] = []
+        now = time.monotonic()
+        feed = self._rx.feed
+        logger = self.log
+        wall = time.time() if logger is not None else 0.0
+        channel = getattr(self.bus, "channel", None)
+        for frame, own in frames:
+            data_frame = not (frame.is_remote_frame or frame.is_error_frame)
+            if logger is not None:
+                if data_frame and frame.is_extended_id:
+                    logger.write_frame(frame.arbitration_id, frame.data, wall, tx=own,
+                                       channel=channel)
+                else:
+                    import can
+
+                    logger.write(can.Message(
+                        timestamp=wall, arbitration_id=frame.arbitration_id,
+                        is_extended_id=frame.is_extended_id,
+                        is_remote_frame=frame.is_remote_frame,
+                        is_error_frame=frame.is_error_frame, dlc=frame.dlc, data=frame.data,
+                        channel=channel, is_rx=not own, check=False))
+            transfer = feed(frame.arbitration_id, frame.data, now,
+                            is_extended=frame.is_extended_id, is_data_frame=data_frame)
             if transfer is not None:
                 done.append(transfer)
         return done

@@ -13,6 +13,26 @@ them, with no relay process in between; a sender gets its own frames back only w
 ``receive_own_messages=True`` (it then also sends to its own port, so the frame arrives
 through the socket like any other and :meth:`UdpLoopbackBus.fileno` stays truthful).
 
+Members: a frame goes only to the members a bus knows (plus its own port with
+``receive_own_messages``), one ``sendto`` each, instead of to every port of the range: on this
+kind of machine a ``sendto`` costs 10-20 us, to a port nobody bound (an ICMP reply) the most.
+A bus learns the members from control datagrams (:data:`CONTROL_SIZE` = 4 bytes: magic
+b"CJ", version 1, kind): on opening it sends JOIN to every other port of the range; a member
+that reads a JOIN adds the sender and answers HERE (which adds it on the other side); LEAVE on
+shutdown removes it; any valid frame from a port of the range adds that port too. Control
+datagrams are read with the frames (:meth:`UdpLoopbackBus.recv`) and before each send (a
+``poll``, and if something waits, the queue is read: its frames are kept for recv, see
+:attr:`UdpLoopbackBus.pending`), so a member is known before it is sent to. So that nothing
+depends on a control datagram arriving, a bus still sends every frame to every port of the
+range after opening until it knows a member (at most for :data:`FULL_FANOUT_S`), and one frame
+a second after that.
+
+Several frames may travel in one datagram (:meth:`UdpLoopbackBus.send_extended`, used for
+multi-frame DroneCAN transfers and batched ESC traffic): a datagram is one or more frames back to
+back, at most :data:`MAX_BATCH`; a receiver hands them out one by one in order (the ones not yet
+returned are :attr:`UdpLoopbackBus.pending`; :meth:`recv` returns them before reading the socket,
+so drain with ``recv(0)`` until None rather than waiting on ``fileno()`` alone).
+
 Unlike a real CAN bus there is no arbitration and no flow control: a receiver that does not
 read fast enough loses datagrams when its socket buffer fills (the kernel drops them). At
 DroneCAN ESC rates (about 1,000 frames/s) that is far away (docs/BENCHMARKS.md).
@@ -27,6 +47,9 @@ Wire format (one datagram per frame, :data:`FRAME_SIZE` = 17 bytes, network byte
     8      1     DLC 0..8
     9      8     data, zero-padded after DLC bytes (all zero for a remote frame)
 
+(a datagram of several frames is these 17 bytes repeated; a control datagram is
+``b"CJ" 0x01 KIND``, KIND 1 JOIN, 2 HERE, 3 LEAVE.)
+
 Classic CAN only: sending a CAN FD message raises ValueError. A received datagram that is not
 exactly a valid frame, or that comes from a port outside the range, is counted
 (:attr:`UdpLoopbackBus.counters`) and dropped; reception never raises for bad input.
@@ -35,6 +58,7 @@ Reception timestamps are ``time.time()`` when the frame is read.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import errno
 import select
@@ -42,6 +66,7 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,7 +79,9 @@ __all__ = [
     "Frame",
     "UdpLoopCounters",
     "UdpLoopbackBus",
+    "decode_datagram",
     "decode_frame",
+    "encode_extended",
     "encode_frame",
 ]
 
@@ -67,7 +94,16 @@ _FLAGS_KNOWN = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
 _STRUCT = struct.Struct("!2sBBIB8s")
 FRAME_SIZE = _STRUCT.size
 _ZEROS = bytes(8)
-_RECV_SIZE = FRAME_SIZE + 1  # anything longer than a frame arrives truncated: still too long
+MAX_BATCH = 32
+"""Most frames in one datagram."""
+_RECV_SIZE = MAX_BATCH * FRAME_SIZE + 1  # anything longer arrives truncated: still too long
+CONTROL_MAGIC = b"CJ"
+CONTROL_SIZE = 4
+JOIN, HERE, LEAVE = 1, 2, 3
+FULL_FANOUT_S = 1.0
+"""After opening, every frame goes to every port of the range until a member is known, at most
+this long (s, wall clock); after that one frame a second does (see the module docstring)."""
+_EXT_DATA = struct.Struct("!2sBBIB")  # the header of an extended data frame (flags = 1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -129,6 +165,35 @@ def decode_frame(datagram: bytes) -> Frame | None:
     return Frame(ident, payload[:used], dlc, extended, remote, bool(flags & FLAG_ERROR))
 
 
+def encode_extended(can_id: int, data: bytes) -> bytes:
+    """The datagram of an extended-ID data frame (``can_id`` < 2**29, at most 8 data bytes),
+    byte-identical to ``encode_frame(Frame(can_id, data, len(data), True))`` (tested), without
+    the checks and the dataclass: for the hot path, whose IDs and lengths are built right.
+    Raises struct.error for an ID out of 32 bits or more than 8 data bytes."""
+    n = len(data)
+    if n > 8:
+        raise ValueError(f"classic CAN data frame with {n} data bytes")
+    return _EXT_DATA.pack(MAGIC, VERSION, FLAG_EXTENDED, can_id, n) + data + _ZEROS[n:]
+
+
+def decode_datagram(datagram: bytes) -> list[Frame] | None:
+    """The frames of a datagram of one or more frames (at most :data:`MAX_BATCH`), or None
+    when it is not exactly that (any frame invalid: see :func:`decode_frame`). Never raises."""
+    n = len(datagram)
+    if n == FRAME_SIZE:
+        one = decode_frame(datagram)
+        return None if one is None else [one]
+    if n == 0 or n % FRAME_SIZE or n > MAX_BATCH * FRAME_SIZE:
+        return None
+    out = []
+    for off in range(0, n, FRAME_SIZE):
+        f = decode_frame(datagram[off:off + FRAME_SIZE])
+        if f is None:
+            return None
+        out.append(f)
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # The python-can bus
 
@@ -184,7 +249,10 @@ class UdpLoopbackBus(can.BusABC):
         self.channel_info = (f"udploop {host}:{base} slot {port - base} of {slots} "
                              f"(ports {base}..{base + slots - 1})")
         targets = [p for p in range(base, base + slots) if p != port or receive_own_messages]
-        self._targets = [(host, p) for p in targets]
+        self._targets = [(host, p) for p in targets]  # every port: the full fan-out
+        self._own = [(host, port)] if receive_own_messages else []
+        self._members: dict[int, None] = {}  # ports of the members we know (not our own)
+        self._member_targets: list[tuple[str, int]] = list(self._own)
         self._poller = select.poll()
         self._poller.register(sock.fileno(), select.POLLIN)
         self._lock = threading.Lock()  # counters only; sockets are thread-safe
@@ -193,7 +261,14 @@ class UdpLoopbackBus(can.BusABC):
         self._rx_frames = 0
         self._rx_invalid = 0
         self._rx_foreign = 0
+        self._pending: collections.deque[tuple[Frame, bool]] = collections.deque()
+        #: look for control datagrams before each send (see _sync); an owner that reads the bus
+        #: whenever its descriptor is readable (the flight controller's loop) turns it off
+        self.sync_before_send = True
+        self._fanout_until = time.monotonic() + FULL_FANOUT_S
+        self._next_fanout = self._fanout_until
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+        self._control(JOIN, [(host, p) for p in range(base, base + slots) if p != port])
 
     @staticmethod
     def _bind(host: str, base: int, slots: int) -> tuple[socket.socket, int]:
@@ -225,14 +300,90 @@ class UdpLoopbackBus(can.BusABC):
             return UdpLoopCounters(self._tx_frames, self._tx_errors, self._rx_frames,
                                    self._rx_invalid, self._rx_foreign)
 
+    @property
+    def members(self) -> list[int]:
+        """The UDP ports of the other members this bus knows (and sends to), sorted."""
+        return sorted(self._members)
+
+    @property
+    def pending(self) -> int:
+        """Frames already read from a multi-frame datagram and not yet returned by recv."""
+        return len(self._pending)
+
     def fileno(self) -> int:
         """The UDP socket's descriptor: readable when a datagram (perhaps an invalid one,
         which :meth:`recv` drops) is waiting."""
         return self._sock.fileno()
 
     # -- sending ---------------------------------------------------------------------------------
+    def _control(self, kind: int, dests: list[tuple[str, int]]) -> None:
+        datagram = CONTROL_MAGIC + bytes((VERSION, kind))
+        for addr in dests:
+            with contextlib.suppress(OSError):
+                self._sock.sendto(datagram, addr)
+
+    def _add_member(self, port: int) -> None:
+        if port not in self._members:
+            self._members[port] = None
+            self._member_targets = [*self._own, *((self.host, p) for p in sorted(self._members))]
+
+    def _on_control(self, datagram: bytes, port: int) -> None:
+        """A control datagram from ``port`` (in the range, not ours)."""
+        kind = datagram[3]
+        if datagram[2] != VERSION or kind not in (JOIN, HERE, LEAVE):
+            with self._lock:
+                self._rx_invalid += 1
+            return
+        if kind == LEAVE:
+            if self._members.pop(port, 0) is None:
+                self._member_targets = [*self._own,
+                                        *((self.host, p) for p in sorted(self._members))]
+            return
+        self._add_member(port)
+        if kind == JOIN:
+            self._control(HERE, [(self.host, port)])
+
+    def _sync(self) -> None:
+        """Read what waits on the socket (a ``poll`` first, so an empty queue costs one system
+        call): control datagrams update the members (one that has just joined is then sent
+        to), frames are kept for recv (:attr:`pending`)."""
+        if self._pending or not self._poller.poll(0):
+            return
+        while True:
+            got = self._read_one()
+            if got is None:
+                return
+            self._pending.extend(got)
+
+    def _send_datagram(self, datagram: bytes, frames: int) -> None:
+        if self.sync_before_send:
+            self._sync()
+        now = time.monotonic()
+        if (now < self._fanout_until and not self._members) or now >= self._next_fanout:
+            dests = self._targets
+            if now >= self._fanout_until:
+                self._next_fanout = now + FULL_FANOUT_S
+        else:
+            dests = self._member_targets
+        sendto = self._sock.sendto
+        failed: OSError | None = None
+        for addr in dests:
+            try:
+                sendto(datagram, addr)
+            except ConnectionRefusedError:
+                pass  # an earlier datagram's ICMP "port unreachable": nobody there, harmless
+            except OSError as exc:  # e.g. a full send buffer, or the bus was shut down
+                failed = exc
+        with self._lock:
+            if failed is None:
+                self._tx_frames += frames
+            else:
+                self._tx_errors += 1
+        if failed is not None:
+            raise can.CanOperationError(f"udploop {self.channel}: send failed: {failed}")
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Send ``msg`` to every other slot (and our own with ``receive_own_messages``).
+        """Send ``msg`` to every member (and our own port with ``receive_own_messages``).
         Never blocks (``timeout`` is ignored). Raises ValueError for a CAN FD message or one
         classic CAN cannot carry, ``can.CanOperationError`` when a port could not be sent to
         (the others still got the frame)."""
@@ -244,32 +395,93 @@ class UdpLoopbackBus(can.BusABC):
         datagram = encode_frame(Frame(msg.arbitration_id, b"" if msg.is_remote_frame else data,
                                       dlc, msg.is_extended_id, msg.is_remote_frame,
                                       msg.is_error_frame))
-        sendto = self._sock.sendto
-        failed: OSError | None = None
-        for addr in self._targets:
-            try:
-                sendto(datagram, addr)
-            except ConnectionRefusedError:
-                pass  # an earlier datagram's ICMP "port unreachable": nobody there, harmless
-            except OSError as exc:  # e.g. a full send buffer, or the bus was shut down
-                failed = exc
-        with self._lock:
-            if failed is None:
-                self._tx_frames += 1
-            else:
-                self._tx_errors += 1
-        if failed is not None:
-            raise can.CanOperationError(f"udploop {self.channel}: send failed: {failed}")
+        self._send_datagram(datagram, 1)
+
+    def send_extended(self, frames: list[tuple[int, bytes]]) -> None:
+        """Send extended-ID data frames ``(can_id, data)`` in one datagram (in order; at most
+        :data:`MAX_BATCH`), without building ``can.Message`` objects: the hot path of the
+        DroneCAN ports. Raises ValueError for an ID out of 29 bits, more than 8 data bytes or
+        too many frames, ``can.CanOperationError`` as :meth:`send`."""
+        if not 1 <= len(frames) <= MAX_BATCH:
+            raise ValueError(f"send_extended takes 1..{MAX_BATCH} frames, got {len(frames)}")
+        parts = []
+        for can_id, data in frames:
+            if not 0 <= can_id < 1 << 29:
+                raise ValueError(f"CAN ID 0x{can_id:X} out of range for an extended (29-bit) ID")
+            parts.append(encode_extended(can_id, data))
+        self._send_datagram(b"".join(parts), len(frames))
 
     # -- receiving -------------------------------------------------------------------------------
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        recvfrom = self._sock.recvfrom
-        deadline = None if timeout is None else time.monotonic() + timeout
-        base, end, own = self.base, self.base + self.slots, self.port
+    def _message(self, frame: Frame, own: bool) -> can.Message:
+        return can.Message(timestamp=time.time(), arbitration_id=frame.arbitration_id,
+                           is_extended_id=frame.is_extended_id,
+                           is_remote_frame=frame.is_remote_frame,
+                           is_error_frame=frame.is_error_frame, dlc=frame.dlc,
+                           data=frame.data, channel=self.channel, is_rx=not own, check=False)
+
+    def recv_frames(self, stop_after: Callable[[int], bool] | None = None
+                    ) -> list[tuple[Frame, bool]]:
+        """The frames waiting (pending ones first, then the socket's queue, without blocking),
+        as ``(frame, own)`` (``own``: our own frame echoed, ``receive_own_messages``): the hot
+        path of the DroneCAN ports (no ``can.Message``, no filters). Counts and drops bad
+        datagrams as :meth:`recv` does.
+
+        Reads until the queue is empty, or, with ``stop_after``, also stops after a datagram
+        holding a frame whose arbitration ID it accepts (a receiver that expects one such frame
+        per period saves the receive call that would find the queue empty; the rest stays
+        queued, the descriptor readable)."""
+        out = list(self._pending)
+        self._pending.clear()
         while True:
-            try:
-                datagram, addr = recvfrom(_RECV_SIZE)
-            except BlockingIOError:
+            got = self._read_one()
+            if got is None:
+                return out
+            out += got
+            if stop_after is not None and any(stop_after(f.arbitration_id) for f, _ in got):
+                return out
+
+    def _read_one(self) -> list[tuple[Frame, bool]] | None:
+        """The frames of one datagram from the socket ([] for a control or bad one), or None
+        when nothing is waiting."""
+        try:
+            datagram, addr = self._sock.recvfrom(_RECV_SIZE)
+        except BlockingIOError:
+            return None
+        except (InterruptedError, ConnectionRefusedError):
+            return []
+        except OSError as exc:
+            raise can.CanOperationError(f"udploop {self.channel}: receive failed: "
+                                        f"{exc}") from exc
+        port = addr[1]
+        if not self.base <= port < self.base + self.slots:
+            with self._lock:
+                self._rx_foreign += 1
+            return []
+        if len(datagram) == CONTROL_SIZE and datagram[:2] == CONTROL_MAGIC:
+            if port != self.port:
+                self._on_control(datagram, port)
+            return []
+        frames = decode_datagram(datagram)
+        if frames is None:
+            with self._lock:
+                self._rx_invalid += 1
+            return []
+        own = port == self.port
+        if not own and port not in self._members:
+            self._add_member(port)
+        with self._lock:
+            self._rx_frames += len(frames)
+        return [(f, own) for f in frames]
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        pending = self._pending
+        if pending:
+            frame, own = pending.popleft()
+            return self._message(frame, own), False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            got = self._read_one()
+            if got is None:
                 if deadline is None:
                     self._poller.poll(None)
                     continue
@@ -277,30 +489,10 @@ class UdpLoopbackBus(can.BusABC):
                 if remaining <= 0.0 or not self._poller.poll(remaining * 1000.0):
                     return None, False
                 continue
-            except (InterruptedError, ConnectionRefusedError):
-                continue
-            except OSError as exc:
-                raise can.CanOperationError(f"udploop {self.channel}: receive failed: "
-                                            f"{exc}") from exc
-            port = addr[1]
-            if not base <= port < end:
-                with self._lock:
-                    self._rx_foreign += 1
-                continue
-            frame = decode_frame(datagram)
-            if frame is None:
-                with self._lock:
-                    self._rx_invalid += 1
-                continue
-            with self._lock:
-                self._rx_frames += 1
-            msg = can.Message(timestamp=time.time(), arbitration_id=frame.arbitration_id,
-                              is_extended_id=frame.is_extended_id,
-                              is_remote_frame=frame.is_remote_frame,
-                              is_error_frame=frame.is_error_frame, dlc=frame.dlc,
-                              data=frame.data, channel=self.channel, is_rx=port != own,
-                              check=False)
-            return msg, False
+            if got:
+                pending.extend(got[1:])
+                frame, own = got[0]
+                return self._message(frame, own), False
 
     # -- life cycle ------------------------------------------------------------------------------
     def shutdown(self) -> None:
@@ -308,6 +500,7 @@ class UdpLoopbackBus(can.BusABC):
         if self._is_shutdown:
             return
         super().shutdown()
+        self._control(LEAVE, [(self.host, p) for p in self._members])
         self._sock.close()
 
     @staticmethod

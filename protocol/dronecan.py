@@ -351,6 +351,17 @@ class RawCommand:
     @classmethod
     def decode(cls, payload: bytes) -> RawCommand:
         """Raises DecodeError when the length is not that of a whole number of commands."""
+        if len(payload) == 7:  # four commands, the usual case: the same values, unrolled
+            acc = int.from_bytes(payload, "big")
+            cmd = []
+            for shift in (42, 28, 14, 0):
+                v = (acc >> shift) & 0x3FFF
+                # each int14 is its low 8 bits, then its top 6 bits (see RawCommand.encode)
+                v = ((v & 0x3F) << 8) | (v >> 6)
+                cmd.append(v - 0x4000 if v & 0x2000 else v)
+            msg = object.__new__(cls)
+            object.__setattr__(msg, "cmd", tuple(cmd))  # in range by construction
+            return msg
         r = _BitReader(payload)
         cmds = []
         while r.remaining >= 14:

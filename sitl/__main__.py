@@ -105,10 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cpu", type=int, metavar="N",
                    help="pin the process to the N-th CPU it may use (lockstep: the launcher pins "
                         "the simulator and the flight controller to different CPUs)")
-    g.add_argument("--lockstep-spin-us", type=_nonneg_float, default=500.0, metavar="US",
+    g.add_argument("--lockstep-spin-us", type=_nonneg_float, default=0.0, metavar="US",
                    help="lockstep: poll this long for the flight controller's answer before "
-                        "sleeping, us (0 = never; default 500; off with a CAN hub): saves the "
-                        "wake-up latency, costs CPU while waiting")
+                        "sleeping, us (default 0 = never, polite on a shared machine; "
+                        "sitl_launch.py --fast uses 500; off with a CAN hub): saves the "
+                        "wake-up latency, holds a CPU while waiting")
     g.add_argument("--lockstep-resend-ms", type=_positive_float, default=50.0, metavar="MS",
                    help="lockstep: resend the current telemetry after this much wall-clock "
                         "silence, ms (default %(default)g)")

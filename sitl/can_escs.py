@@ -74,6 +74,10 @@ LOCKSTEP_WAIT_S = 0.02
 
 RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)
 
+
+def _is_raw_command(can_id: int) -> bool:
+    return (can_id >> 8) & 0xFFFF == dc.RawCommand.DATA_TYPE_ID
+
 Command4 = tuple[float, float, float, float]
 ZERO4: Command4 = (0.0, 0.0, 0.0, 0.0)
 
@@ -338,8 +342,9 @@ class CanEscs:
         if len(cmd) < ESC_COUNT:
             self.stats.raw_short += 1
             cmd = cmd + (0,) * (ESC_COUNT - len(cmd))
-        f = dc.raw_to_unit
-        self.command = (f(cmd[0]), f(cmd[1]), f(cmd[2]), f(cmd[3]))
+        full = dc.RAW_COMMAND_FULL_SCALE  # dc.raw_to_unit, inlined: negative (reverse) reads 0
+        self.command = tuple(  # type: ignore[assignment]
+            0.0 if c <= 0 else 1.0 if c >= full else c / full for c in cmd[:4])
         self.last_tid = tr.transfer_id
 
     def poll(self) -> bool:
@@ -347,7 +352,9 @@ class CanEscs:
         in ``command``)."""
         if not self.ports:
             return False
-        _, tr = self._take(self.ports[0].poll(0.0), None)
+        # the FC sends one RawCommand datagram per step: stop reading after it (no receive
+        # call spent on finding the queue empty); anything after it is read next period
+        _, tr = self._take(self.ports[0].poll(0.0, stop_after=_is_raw_command), None)
         if tr is None:
             return False
         self._apply(tr)
@@ -406,21 +413,27 @@ class CanEscs:
             return
         if t_us < self._next_node_status_us - 2_000_000:  # time went backwards: restart
             self._next_node_status_us = self._next_status_us = 0
+        # what is due goes out together: on the UDP loopback bus one datagram for all four
+        # nodes (a real bus would carry the same frames back to back)
+        frames: list[dc.Frame] = []
         if t_us >= self._next_node_status_us:
             self._next_node_status_us = (t_us // 1_000_000 + 1) * 1_000_000
             uptime = t_us // 1_000_000
             for port in ports:
-                port.send(dc.NodeStatus(uptime, dc.NodeStatus.HEALTH_OK,
-                                        dc.NodeStatus.MODE_OPERATIONAL), NODE_STATUS_PRIORITY)
+                frames += port.encode(dc.NodeStatus(uptime, dc.NodeStatus.HEALTH_OK,
+                                                    dc.NodeStatus.MODE_OPERATIONAL),
+                                      NODE_STATUS_PRIORITY)
                 self.stats.node_status_sent += 1
         if t_us >= self._next_status_us:
             p = self._status_period_us
             self._next_status_us = (t_us // p + 1) * p
             model, vehicle = self.model, self.vehicle
             for i, port in enumerate(ports):
-                port.send(model.status(vehicle, i, rotor_speed[i], commands[i]),
-                          ESC_STATUS_PRIORITY)
+                frames += port.encode(model.status(vehicle, i, rotor_speed[i], commands[i]),
+                                      ESC_STATUS_PRIORITY)
                 self.stats.status_sent += 1
+        if frames:
+            ports[0].send_frames(frames)
 
     def summary(self) -> str:
         s = self.stats

@@ -557,7 +557,8 @@ class SimulatorProcess:
         core: the simulator core (its config says lockstep or real time).
         endpoint: where to bind (``in``) or whom to send to (``out``).
         speed: real-time factor (simulation seconds per wall second), > 0.
-        lockstep_spin_s: lockstep: poll this long (s) for the answer before a blocking wait.
+        lockstep_spin_s: lockstep: poll this long (s) for the answer before a blocking wait
+            (default 0: never, polite on a shared machine; the launcher's --fast spins).
         lockstep_resend_s: lockstep: resend the current telemetry after this much wall-clock
             silence, s.
         duration_s: stop after this much simulation time, s (None: run until stopped).
@@ -575,7 +576,7 @@ class SimulatorProcess:
         *,
         speed: float = 1.0,
         lockstep_resend_s: float = 0.05,
-        lockstep_spin_s: float = 0.0005,
+        lockstep_spin_s: float = 0.0,
         duration_s: float | None = None,
         tlog: Any = None,
         can: Any = None,
@@ -837,14 +838,16 @@ class SimulatorProcess:
             if self._done():
                 break
             timeout_ms = (last_send + resend - monotonic()) * 1000.0
-            events = poller.poll(0)
-            if not events and spin_s > 0.0:
-                # the answer is usually tens of microseconds away: a short spin saves the
-                # sleep and wake-up (and the cold caches) of a blocking wait
-                deadline = monotonic() + spin_s
-                while not events and monotonic() < deadline:
-                    events = poller.poll(0)
-            if not events:
+            events = None
+            if spin_s > 0.0:
+                events = poller.poll(0)
+                if not events:
+                    # the answer is usually tens of microseconds away: a short spin saves the
+                    # sleep and wake-up (and the cold caches) of a blocking wait
+                    deadline = monotonic() + spin_s
+                    while not events and monotonic() < deadline:
+                        events = poller.poll(0)
+            if not events:  # not spinning: the one system call of the wait
                 events = poller.poll(timeout_ms if timeout_ms > 0 else 0)
             if not events:
                 if monotonic() - last_send >= resend:
@@ -856,21 +859,24 @@ class SimulatorProcess:
                 if fd != sock_fd:
                     self._drain_wake()
                     continue
-                while True:
-                    try:
-                        data, addr = recvfrom(65535)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except ConnectionRefusedError:
-                        continue
-                    except OSError as exc:
-                        log.debug("recv failed: %s", exc)
-                        break
-                    if handle(data, addr) == CURRENT:
-                        self.advance()
-                        flush()
-                        if self._done():
-                            break
+                # one datagram per wake-up: the poll is level-triggered, so a queued one wakes
+                # the next poll at once, and no receive call is spent on finding the queue empty
+                try:
+                    data, addr = recvfrom(65535)
+                except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+                    continue
+                except OSError as exc:
+                    log.debug("recv failed: %s", exc)
+                    continue
+                if handle(data, addr) == CURRENT:
+                    self.advance()
+                    flush()
+        if not self._done():
+            # stopped from outside (a signal): what the FC sent before the stop still counts
+            for data, addr in self._recv(sock):
+                if handle(data, addr) == CURRENT:
+                    self.advance()
+                    flush()
 
     def _run_realtime(self) -> None:
         link = self.link

@@ -312,18 +312,29 @@ class GroundStation(threading.Thread):
 
 def pair_commands(sim_port: int, gcs_port: int, tlog: Path, scenario: Path,
                   sim_prefix: list[str] | None = None,
-                  fc_prefix: list[str] | None = None) -> tuple[list[str], list[str]]:
+                  fc_prefix: list[str] | None = None, *, can: str = "none",
+                  fast: bool = False) -> tuple[list[str], list[str]]:
     """Arguments (after ``python``) of the lockstep simulator and flight controller.
 
-    ``*_prefix`` replaces ``-m`` (e.g. ``["-m", "cProfile", "-o", FILE, "-m"]``).
+    ``*_prefix`` replaces ``-m`` (e.g. ``["-m", "cProfile", "-o", FILE, "-m"]``). ``can``: a
+    CAN spec for both (as ``tools/sitl_launch.py`` passes it: RawCommand and ESC nodes on, the
+    FC logging frames next to the tlog), or ``none``. ``fast``: as the launcher's ``--fast``
+    (one CPU each and a 500 us spin before each blocking wait); otherwise the polite default
+    (no pinning, no spinning).
     """
     sim = [*(sim_prefix or ["-m"]), "sitl", "--lockstep", "--stand", "--quiet",
            "--link", f"udpin:127.0.0.1:{sim_port}"]
     fc = [*(fc_prefix or ["-m"]), "fc", "--lockstep", "--scenario", str(scenario),
           "--sim", f"udpout:127.0.0.1:{sim_port}", "--gcs", f"{gcs_port}:0",
           "--tlog", str(tlog), "--params", "none"]
-    if len(os.sched_getaffinity(0)) >= 2:
-        # as tools/sitl_launch.py does in lockstep: one CPU each
+    if can != "none":
+        sim += ["--can", can, "--actuators", "mavlink"]
+        fc += ["--can", can, "--can-log", str(tlog.with_suffix(".asc"))]
+    spin = "500" if fast else "0"
+    sim += ["--lockstep-spin-us", spin]
+    fc += ["--lockstep-spin-us", spin]
+    if fast and len(os.sched_getaffinity(0)) >= 2:
+        # as tools/sitl_launch.py --fast does: one CPU each
         sim += ["--cpu", "0"]
         fc += ["--cpu", "1"]
     return sim, fc
@@ -355,14 +366,17 @@ class LockstepRun:
     cpu_sim_s: float
 
 
-def lockstep_once(scenario: Path, workdir: Path, timeout_s: float = 120.0) -> LockstepRun:
-    """Fly ``scenario`` once with both processes; measure from the link up to the FC's exit."""
+def lockstep_once(scenario: Path, workdir: Path, timeout_s: float = 120.0, *,
+                  can: str = "none", fast: bool = False) -> LockstepRun:
+    """Fly ``scenario`` once with both processes; measure from the link up to the FC's exit.
+    ``can``, ``fast``: as :func:`pair_commands`."""
     import psutil
 
     sim_port, gcs_port = free_udp_port(), free_udp_port()
     gcs = GroundStation(gcs_port)
     gcs.start()
-    sim_cmd, fc_cmd = pair_commands(sim_port, gcs_port, workdir / "fc.tlog", scenario)
+    sim_cmd, fc_cmd = pair_commands(sim_port, gcs_port, workdir / "fc.tlog", scenario,
+                                    can=can, fast=fast)
     sim = fc = None
     samples: list[tuple[float, float, float, float]] = []  # (sim s, cpu fc, cpu sim, wall)
     try:

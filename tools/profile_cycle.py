@@ -184,7 +184,8 @@ def _label(key: Key) -> str:
     return f"{short}:{line}({name})"
 
 
-def profile_run(seconds: float, outdir: Path, timer: str) -> dict[str, Any]:
+def profile_run(seconds: float, outdir: Path, timer: str, can: str = "none",
+                fast: bool = False) -> dict[str, Any]:
     """Fly the pair under the profiler; return the paths, cycles and wall timing."""
     scenario = outdir / "profile.toml"
     write_scenario(scenario, seconds)
@@ -197,7 +198,8 @@ def profile_run(seconds: float, outdir: Path, timer: str) -> dict[str, Any]:
         fc_pre = ["-c", _CPU_RUNNER, str(fc_prof)]
     sim_port, gcs_port = bench.free_udp_port(), bench.free_udp_port()
     sim_cmd, fc_cmd = bench.pair_commands(sim_port, gcs_port, outdir / "fc.tlog", scenario,
-                                          sim_prefix=sim_pre, fc_prefix=fc_pre)
+                                          sim_prefix=sim_pre, fc_prefix=fc_pre, can=can,
+                                          fast=fast)
     gcs = bench.GroundStation(gcs_port)
     gcs.start()
     sim = fc = None
@@ -234,18 +236,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-scale", action="store_true",
                     help="skip the unprofiled reference run (no scaled columns)")
     ap.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    ap.add_argument("--can", default="none",
+                    help="CAN bus as the launcher's --can: auto (the udploop bus, as the "
+                    "default demo), a spec, or none (default none)")
+    ap.add_argument("--fast", action="store_true",
+                    help="as the launcher's --fast: pin the two processes and spin-wait")
     args = ap.parse_args(argv)
     if args.seconds < 1.0:
         ap.error("--seconds must be at least 1")
     with tempfile.TemporaryDirectory() as tmp:
         outdir = args.keep or Path(tmp)
         outdir.mkdir(parents=True, exist_ok=True)
-        run = profile_run(args.seconds, outdir, args.timer)
+        can = args.can
+        if can == "auto":
+            from protocol.canbus import default_can_spec
+
+            can = default_can_spec()
+        run = profile_run(args.seconds, outdir, args.timer, can, args.fast)
         res_fc = attribute(pstats.Stats(str(run["fc_prof"])))
         res_sim = attribute(pstats.Stats(str(run["sim_prof"])))
         ref = None
         if not args.no_scale:  # the same flight without a profiler: real CPU per cycle
-            ref = bench.lockstep_once(outdir / "profile.toml", outdir)
+            ref = bench.lockstep_once(outdir / "profile.toml", outdir, can=can,
+                                      fast=args.fast)
     cycles = run["cycles"]
     per = {name: {p: 1e6 * v / cycles for p, v in res[0].items()}
            for name, res in (("fc", res_fc), ("sim", res_sim))}

@@ -41,6 +41,10 @@ EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTE
 )
 
 
+FAST_SPIN_US = 500
+"""--fast: how long each lockstep process polls for the other's answer before sleeping, us."""
+
+
 class Child:
     """A child process whose stderr is relayed with a prefix; watches for a marker line."""
 
@@ -203,9 +207,16 @@ def build_parser() -> argparse.ArgumentParser:
         "times, s",
     )
     p.add_argument(
+        "--fast",
+        action="store_true",
+        help="lockstep: pin the simulator and the flight controller to CPUs 0 and 1 and let "
+        "each spin-wait up to 500 us for the other's answer (faster on a quiet machine, but "
+        "holds two CPUs; off by default so a shared machine stays usable)",
+    )
+    p.add_argument(
         "--no-pin",
         action="store_true",
-        help="lockstep: do not pin the simulator and the flight controller to CPUs 0 and 1",
+        help="with --fast: spin-wait but do not pin the processes to CPUs",
     )
     p.add_argument("--json", action="store_true", help="print the step table as JSON on stdout")
     p.add_argument(
@@ -300,9 +311,12 @@ def _run(
     py = sys.executable
 
     sim_argv = [py, "-m", "sitl", "--link", f"udpin:127.0.0.1:{sim_port}", "--seed", str(args.seed)]
+    pin = args.fast and not args.no_pin and len(os.sched_getaffinity(0)) >= 2
     if lockstep:
         sim_argv.append("--lockstep")
-        if len(os.sched_getaffinity(0)) >= 2 and not args.no_pin:
+        if args.fast:
+            sim_argv += ["--lockstep-spin-us", str(FAST_SPIN_US)]
+        if pin:
             # the two processes hand over every period: one CPU each, no migrations
             sim_argv += ["--cpu", "0"]
     else:
@@ -337,7 +351,9 @@ def _run(
         fc_argv += ["--gcs", g]
     if lockstep:
         fc_argv.append("--lockstep")
-        if len(os.sched_getaffinity(0)) >= 2 and not args.no_pin:
+        if args.fast:
+            fc_argv += ["--lockstep-spin-us", str(FAST_SPIN_US)]
+        if pin:
             fc_argv += ["--cpu", "1"]
     if scenario is not None:
         fc_argv += ["--scenario", str(args.scenario)]

@@ -221,7 +221,9 @@ class CanOutput:
         self._raw_tid = 0
         self._message_cls: Any = None
         self._bus_send: Any = None
+        self._bus_send_frames: Any = None
         self._log_write: Any = None
+        self._log_frame: Any = None
         self._next_node_status = 0.0
         self.commands_sent = 0
         self.command_errors = 0
@@ -250,7 +252,10 @@ class CanOutput:
             raise CanOutputError(f"--can: {exc}") from exc
         self._message_cls = can.Message
         self._bus_send = self.port.bus.send
+        # the UDP loopback bus takes frames without can.Message objects (protocol/canloop.py)
+        self._bus_send_frames = getattr(self.port.bus, "send_extended", None)
         self._log_write = self.port.log.write if self.port.log is not None else None
+        self._log_frame = self.port.log.write_frame if self.port.log is not None else None
         log.info("CAN: node %d on %s%s", self.node_id, self.spec,
                  f", logging to {self.log_path}" if self.log_path else "")
         return self
@@ -261,7 +266,9 @@ class CanOutput:
             self.port.close()
             self.port = None
             self._bus_send = None
+            self._bus_send_frames = None
             self._log_write = None
+            self._log_frame = None
 
     def __enter__(self) -> CanOutput:
         return self.open()
@@ -286,11 +293,15 @@ class CanOutput:
             payload = b"\x00\x00\x00\x00\x00\x00\x00"
         tid = self._raw_tid
         self._raw_tid = (tid + 1) & 0x1F
-        msg = self._message_cls(timestamp=time.time(), arbitration_id=self._raw_can_id,
-                                data=payload + bytes((0xC0 | tid,)), is_extended_id=True,
-                                is_rx=False)
+        data = payload + bytes((0xC0 | tid,))
+        frames = self._bus_send_frames
         try:
-            send(msg)
+            if frames is not None:
+                frames([(self._raw_can_id, data)])
+            else:
+                msg = self._message_cls(timestamp=time.time(), arbitration_id=self._raw_can_id,
+                                        data=data, is_extended_id=True, is_rx=False)
+                send(msg)
         except Exception as exc:  # backends raise CanError, OSError, their own errors
             self.command_errors += 1
             if self.command_errors == 1 or self.command_errors % 1000 == 0:
@@ -298,8 +309,8 @@ class CanOutput:
                             exc)
         else:
             self.commands_sent += 1
-            if self._log_write is not None:
-                self._log_write(msg)
+            if self._log_frame is not None:
+                self._log_frame(self._raw_can_id, data, time.time(), tx=True)
         if t_sim >= self._next_node_status or t_sim < self._next_node_status - 2.0:
             # (the second test: simulation time went backwards, e.g. a restarted simulator)
             self._next_node_status = math.floor(t_sim / NODE_STATUS_PERIOD_S + 1.0)
@@ -313,10 +324,27 @@ class CanOutput:
                                      dc.NodeStatus.MODE_OPERATIONAL), NODE_STATUS_PRIORITY)
 
     # -- receiving -----------------------------------------------------------------------------
-    def service(self, t_sim: float, t_wall: float) -> list[tuple[int, str]]:
-        """Read what the bus holds (non-blocking), update the ESC nodes and telemetry, and
-        return ``(MAV_SEVERITY, text)`` events: an ESC node online, offline (see the module
-        docstring for the rule), back online, or reporting a non-OK health.
+    def receive_fd(self) -> int | None:
+        """A descriptor that is readable whenever :meth:`service` has frames to read, where the
+        bus has one that says so exactly (the UDP loopback bus, which :meth:`service` drains);
+        None otherwise. A caller that waits on it passes ``read=False`` to :meth:`service`
+        when the descriptor was not readable, saving a receive call per control step."""
+        bus = getattr(self.port, "bus", None)
+        if bus is None or not hasattr(bus, "recv_frames"):
+            return None
+        try:
+            fd: int = bus.fileno()
+        except Exception:  # python-can raises NotImplementedError where there is none
+            return None
+        # the caller reads whenever fd is readable, so the bus's membership news is read then;
+        # the bus need not look for it before each send (a system call per RawCommand)
+        bus.sync_before_send = False
+        return fd
+
+    def service(self, t_sim: float, t_wall: float, read: bool = True) -> list[tuple[int, str]]:
+        """Read what the bus holds (non-blocking; not with ``read=False``), update the ESC nodes
+        and telemetry, and return ``(MAV_SEVERITY, text)`` events: an ESC node online, offline
+        (see the module docstring for the rule), back online, or reporting a non-OK health.
 
         ``t_sim``: simulation time, s; ``t_wall``: ``time.monotonic()``, s.
         """
@@ -330,7 +358,7 @@ class CanOutput:
             self._last_t_sim = t_sim
             self._t_sim_advanced_wall = t_wall
         events: list[tuple[int, str]] = []
-        for tr in port.poll(0.0):
+        for tr in port.poll(0.0) if read else ():
             msg = tr.message
             if isinstance(msg, dc.EscStatus):
                 self._on_esc_status(msg, tr.source_node_id, t_sim)
