@@ -286,7 +286,9 @@ def summarize(skeletons: list[SkeletonRun], demos: list[DemoRun],
     skel_us = _median([s.us_per_exchange for s in skeletons])
     rows: list[dict[str, Any]] = [{
         "figure": "skeleton: bare pymavlink lockstep", "checkout": "-", "value": skel,
-        "unit": "x real time", "vs_skeleton": 1.0, "target": None, "n": len(skeletons)}]
+        "unit": "x real time", "vs_skeleton": 1.0, "target": None, "n": len(skeletons),
+        "cpu_s_per_sim_s": _median([s.cpu_s / ((s.exchanges + 500) * PERIOD_S)
+                                    for s in skeletons])}]
     groups: dict[tuple[str, str], list[DemoRun]] = {}
     for d in demos:
         groups.setdefault((d.label, d.can), []).append(d)
@@ -324,14 +326,19 @@ def table(summary: dict[str, Any], command: str, loads: list[float]) -> str:
              f"Python {platform.python_version()}; 1-min load average during the runs: "
              f"median {_median(loads):.2f}, min {min(loads):.2f}, max {max(loads):.2f}",
              "",
-             "| figure | checkout | median | vs skeleton | runs | target |",
-             "| --- | --- | ---: | ---: | ---: | --- |"]
+             "| figure | checkout | median | vs skeleton | runs | CPU s per sim s | target |",
+             "| --- | --- | ---: | ---: | ---: | ---: | --- |"]
     for r in summary["rows"]:
         val = f"{r['value']:.2f} us" if r["unit"] == "us" else f"{r['value']:.1f}x"
         ratio = (f"{r['vs_skeleton']:.2f} of an exchange" if r["unit"] == "us"
                  else f"{r['vs_skeleton']:.2f}")
+        cpu = r.get("cpu_s_per_sim_s")
+        cpu_text = "" if cpu is None else f"{cpu:.3f}"
         lines.append(f"| {r['figure']} | {r['checkout']} | {val} | {ratio} | {r['n']} | "
-                     f"{_met(r)} |")
+                     f"{cpu_text} | {_met(r)} |")
+    lines.append("")
+    lines.append("CPU s per sim s: user + system CPU of all processes of a run (start-up and "
+                 "analysis included) over its simulated time.")
     lines.append("")
     lines.append(f"skeleton: {summary['skeleton_us_per_exchange']:.0f} us per exchange")
     return "\n".join(lines)
@@ -354,12 +361,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--launcher-arg", action="append", default=[], metavar="ARG",
                     help="one more argument for every launcher run (e.g. --launcher-arg=--fast;"
                     " a --scenario for a short smoke run)")
+    ap.add_argument("--variant", action="append", default=[], metavar="ARGS",
+                    help="also run this checkout's demo with these launcher arguments, e.g. "
+                    "--variant=--fast or '--variant=--fast --no-pin' (repeatable)")
     ap.add_argument("--json", action="store_true", help="print JSON on stdout (table on stderr)")
     args = ap.parse_args(argv)
     if args.rounds < 1 or args.exchanges < 100:
         ap.error("--rounds must be >= 1 and --exchanges >= 100")
     checkouts = [("this", ROOT)] + [(f"before{i or ''}:{d}", d.resolve())
                                     for i, d in enumerate(args.before)]
+    variants = [(f"this {v}", v.split()) for v in args.variant]
     for _label, d in checkouts:
         if not (d / "tools" / "sitl_launch.py").exists():
             ap.error(f"{d} has no tools/sitl_launch.py")
@@ -394,6 +405,17 @@ def main(argv: list[str] | None = None) -> int:
                                  f"{r.load[0]:.1f}")
                     except Exception as exc:
                         errors.append(f"{label} --can {can}: {exc}")
+                if label == "this":
+                    for vlabel, vargs in variants:
+                        try:
+                            r = run_demo(d, "auto", Path(tmp), vlabel,
+                                         [*args.launcher_arg, *vargs])
+                            demos.append(r)
+                            loads += list(r.load)
+                            progress(f"round {k + 1}: {vlabel}: steady {r.steady:.1f}x, whole "
+                                     f"{r.whole:.1f}x, CPU {r.cpu_s:.1f} s")
+                        except Exception as exc:
+                            errors.append(f"{vlabel}: {exc}")
                 if not args.no_law and k < 3:
                     try:
                         laws[label].append(law_step_us(d))

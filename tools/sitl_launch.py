@@ -26,7 +26,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from analysis.flightlog import FlightLogError, load_flight  # noqa: E402
 from fc.scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
 from protocol.tlog import TlogError, new_log_path  # noqa: E402
 from tools.procs import free_udp_port  # noqa: E402
@@ -378,7 +377,8 @@ def _run(
     started = time.monotonic()
     try:
         sim.start()
-        time.sleep(0.2)
+        # no head start for the simulator: the flight controller says hello at 10 Hz until the
+        # simulator answers, so it links within 0.1 s of the simulator binding its port
         fc.start()
         link_deadline = time.monotonic() + 20.0
         while not sim.seen_marker.wait(0.05):
@@ -447,6 +447,8 @@ def report(
     tlog: Path, name: str, wall_s: float, as_json: bool, vehicle: str | None, params: list[str]
 ) -> int:
     """Analyse the run's tlog (steps, metrics, time-optimal bounds) and print the table."""
+    # imported here, not at the top: the children start without waiting for the analysis code
+    from analysis.flightlog import FlightLogError, load_flight
     from analysis.report import analyze, format_report, to_json_obj
     from fc.params.table import default_params
     from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
