@@ -26,7 +26,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from analysis.flightlog import FlightLogError, load_flight  # noqa: E402
 from fc.scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
 from protocol.tlog import TlogError, new_log_path  # noqa: E402
 from tools.log_limits import LogLimits, enforce  # noqa: E402
@@ -40,6 +39,10 @@ EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTE
     4,
     130,
 )
+
+
+FAST_SPIN_US = 500
+"""--fast: how long each lockstep process polls for the other's answer before sleeping, us."""
 
 
 class Child:
@@ -234,9 +237,16 @@ def build_parser() -> argparse.ArgumentParser:
         "times, s",
     )
     p.add_argument(
+        "--fast",
+        action="store_true",
+        help="lockstep: pin the simulator and the flight controller to CPUs 0 and 1 and let "
+        "each spin-wait up to 500 us for the other's answer (faster on a quiet machine, but "
+        "holds two CPUs; off by default so a shared machine stays usable)",
+    )
+    p.add_argument(
         "--no-pin",
         action="store_true",
-        help="lockstep: do not pin the simulator and the flight controller to CPUs 0 and 1",
+        help="with --fast: spin-wait but do not pin the processes to CPUs",
     )
     p.add_argument("--json", action="store_true", help="print the step table as JSON on stdout")
     p.add_argument(
@@ -372,9 +382,12 @@ def _run(
     py = sys.executable
 
     sim_argv = [py, "-m", "sitl", "--link", f"udpin:127.0.0.1:{sim_port}", "--seed", str(args.seed)]
+    pin = args.fast and not args.no_pin and len(os.sched_getaffinity(0)) >= 2
     if lockstep:
         sim_argv.append("--lockstep")
-        if len(os.sched_getaffinity(0)) >= 2 and not args.no_pin:
+        if args.fast:
+            sim_argv += ["--lockstep-spin-us", str(FAST_SPIN_US)]
+        if pin:
             # the two processes hand over every period: one CPU each, no migrations
             sim_argv += ["--cpu", "0"]
     else:
@@ -424,7 +437,9 @@ def _run(
         fc_argv.append("--start-armed")
     if lockstep:
         fc_argv.append("--lockstep")
-        if len(os.sched_getaffinity(0)) >= 2 and not args.no_pin:
+        if args.fast:
+            fc_argv += ["--lockstep-spin-us", str(FAST_SPIN_US)]
+        if pin:
             fc_argv += ["--cpu", "1"]
     if scenario is not None:
         fc_argv += ["--scenario", str(args.scenario)]
@@ -448,7 +463,8 @@ def _run(
     started = time.monotonic()
     try:
         sim.start()
-        time.sleep(0.2)
+        # no head start for the simulator: the flight controller says hello at 10 Hz until the
+        # simulator answers, so it links within 0.1 s of the simulator binding its port
         fc.start()
         link_deadline = time.monotonic() + 20.0
         while not sim.seen_marker.wait(0.05):
@@ -522,7 +538,9 @@ def report(
     The bound is the recorded vehicle's (the flight's record at the head of the tlog, with its
     ATT_RATE_MAX); a step the vehicle did not fly (disarmed, or a mode that does not fly the
     scenario's targets) is reported as not flown and fails the run."""
+    # imported here, not at the top: the children start without waiting for the analysis code
     from analysis.flight_record import RecordError, read_flight_record, vehicle_for
+    from analysis.flightlog import FlightLogError, load_flight
     from analysis.report import analyze, format_report, to_json_obj
     from fc.params.table import default_params
     from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
