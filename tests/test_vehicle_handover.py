@@ -72,20 +72,24 @@ def launch(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[st
     )
 
 
-def test_racer_flies_the_default_demo_on_its_own_estimates(tmp_path: Path) -> None:
-    """The launcher hands the racer to both processes: the FC's estimates are the racer's, the
-    tlog records it, the bound is the racer's, and every step of the demo settles."""
-    r = launch("--vehicle", "racer", "--log-dir", str(tmp_path), "--json", "--can", "none")
+# the Iris-class default flies the demo in tests/test_launcher.py
+@pytest.mark.parametrize("path", [p for p in VEHICLES if p.stem != "iris"], ids=lambda p: p.stem)
+def test_every_vehicle_flies_the_default_demo_on_its_own_estimates(
+    tmp_path: Path, path: Path
+) -> None:
+    """The launcher hands the vehicle (the racer) to both processes: the FC's estimates are its
+    own, the tlog records it, the bound is its own, and every step of the demo settles."""
+    name = load_vehicle(path).name
+    r = launch("--vehicle", path.stem, "--log-dir", str(tmp_path), "--json", "--can", "none")
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     out = json.loads(r.stdout)
-    assert out["settled"] and out["vehicle"] == "racer" and not out["not_flown"]
+    assert out["settled"] and out["vehicle"] == name and not out["not_flown"]
     (tlog,) = tmp_path.glob("*.tlog")
     rec = read_flight_record(tlog)
-    assert rec.vehicle is not None and rec.vehicle.name == "racer"
-    assert vehicle_for(rec.vehicle) == VEHICLES_DIR / "racer.toml"
-    racer = read_airframe("racer").values
-    for name, value in racer.items():
-        assert rec.params[name] == pytest.approx(value, rel=1e-6), name  # float32 on the wire
+    assert rec.vehicle is not None and rec.vehicle.name == name
+    assert vehicle_for(rec.vehicle) == path
+    for pname, value in read_airframe(path).values.items():
+        assert rec.params[pname] == pytest.approx(value, rel=1e-6), pname  # float32 on the wire
 
 
 @pytest.mark.parametrize(
