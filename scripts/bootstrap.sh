@@ -10,12 +10,18 @@ PY=${PYTHON:-python3}
 level=${1:-run}
 case "$level" in
   run) lock=requirements/run.lock; about="the demo's packages (about 170 MB, 20-40 s)" ;;
-  test) lock=requirements/test.lock; about="the test packages (about 2 GB: MAVProxy, casadi, numba; 1-2 min)" ;;
+  test) lock=requirements/test.lock; about="the test packages (about 2.5 GB: MAVProxy, casadi, numba, Ray, Dask; 1-3 min)" ;;
   *) echo "bootstrap.sh: unknown level '$level' (run or test)" >&2; exit 2 ;;
 esac
 stamp=.venv/.installed-$level
-if [ -x .venv/bin/python ] && [ -f "$stamp" ] && [ ! "$lock" -nt "$stamp" ] && [ ! pyproject.toml -nt "$stamp" ]; then
+fresh() {  # $1 stamp, $2 lock: .venv was set up from that lock after its last change
+  [ -x .venv/bin/python ] && [ -f "$1" ] && [ ! "$2" -nt "$1" ] && [ ! pyproject.toml -nt "$1" ]
+}
+if fresh "$stamp" "$lock"; then
   exit 0
+fi
+if [ "$level" = run ] && fresh .venv/.installed-test requirements/test.lock; then
+  exit 0  # the test set includes the demo's
 fi
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv with $("$PY" --version 2>&1)"
