@@ -446,7 +446,7 @@ def bench_lockstep(quick: bool) -> list[Figure]:
                extra={"runs": runs_json}),
         Figure("lockstep_rtf_cpu", "lockstep real-time factor, sim s / CPU s (both)",
                best_c.rtf_cpu, "x", base, 1.0, best_c.rtf_cpu,
-               "includes the lockstep spin-wait (a waiting process polls up to 0.5 ms); "
+               "blocking waits, no spin (the polite default); "
                "CPU per 2 ms cycle: fc "
                f"{1e6 * best_c.cpu_fc_s / cycles:.0f} us + sim "
                f"{1e6 * best_c.cpu_sim_s / cycles:.0f} us",

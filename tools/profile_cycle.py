@@ -4,6 +4,11 @@
     .venv/bin/python tools/profile_cycle.py --seconds 5            # wall-clock profile
     .venv/bin/python tools/profile_cycle.py --seconds 5 --timer cpu  # CPU-time profile
     .venv/bin/python tools/profile_cycle.py --seconds 5 --top 8 --keep prof/  # + hot functions
+    .venv/bin/python tools/profile_cycle.py --seconds 5 --timer cpu --can auto  # as fly.sh: CAN on
+
+``--can auto`` (or a spec) adds the CAN bus as the launcher does (the udploop bus, RawCommand
+and ESC nodes, the FC's .asc log); ``--fast`` pins and spins as ``sitl_launch.py --fast``
+(default: the polite default, blocking waits, no pinning).
 
 Flies the lockstep pair for ``--seconds`` of simulated time (a generated scenario: arm, then an
 attitude step every second), ground-station link and tlog on, as ``tools/bench.py`` does:
