@@ -85,6 +85,15 @@ over-estimated, weaker or slower rotors) is braked on a curve it can follow, so 
 stay small for the nominal airframe. Never above 1: more authority than estimated is simply
 not used by the plan. ``ATT_ACC_ADAPT = 1`` switches the learning off.
 
+Rotor lag, learned with it (issue 14): a slower rotor looks, at the start of a manoeuvre, like
+less authority, so the two are fitted together. Three torque models run side by side, first-
+order lags of the demands at 1, 1.5 and 2 times the mean rotor time constant; each gets its own
+least-squares effectiveness over the same samples, and the model whose fit leaves the least
+residual wins: its effectiveness is the one the plan uses, and its lag scales the lag horizon
+(``ATT_LAG_COMP`` times the mean rotor lag, and the angle prediction with it). On the nominal
+airframe the nominal model wins and nothing changes; with the rotor lag doubled the 2x model
+wins within about 30 ms of a step's acceleration.
+
 The integral term removes the steady error under a constant disturbance torque. Its integrand
 is the feedback acceleration over ``k_rate`` (the rate error net of the curve's feed-forward),
 which integrates to about zero along a nominal approach (so the integral does not cause
@@ -112,6 +121,7 @@ __all__ = ["AttitudeOutput", "SlerpAttitudeController", "accel_capacity", "max_a
 
 _INF = math.inf
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
+_LAG_SCALES = (1.0, 1.5, 2.0)  # rotor-lag learning: candidate multiples of the nominal lag
 
 
 @dataclass(frozen=True)
@@ -206,7 +216,9 @@ class SlerpAttitudeController:
         self._k_ang = params.angle_gain
         self._k_rate = params.rate_gain
         # torque lag estimate: mean rotor time constant, scaled by ATT_LAG_COMP
-        self._lag = params.lag_comp * 0.5 * (params.motor_tau_up + params.motor_tau_down)
+        self._lag0 = params.lag_comp * 0.5 * (params.motor_tau_up + params.motor_tau_down)
+        self._lag = self._lag0
+        self._phi_pred = params.phi_pred
         self._phi_lead = params.phi_pred * self._lag
         self._entry_k = params.rate_entry
         self._tex = self._tey = self._tez = 0.0
@@ -284,6 +296,12 @@ class SlerpAttitudeController:
         return math.sqrt(self._gyro_margin * self._eff * self._gyro_t)
 
     def _adapt_reset(self) -> None:
+        self._lag_models = [[0.0, 0.0, 0.0] for _ in _LAG_SCALES]
+        self._lag_smp = [0.0 for _ in _LAG_SCALES]
+        self._lag_spp = [0.0 for _ in _LAG_SCALES]
+        self._lag_smm = 0.0
+        self._lag_scale = 1.0
+        self._set_lag(1.0)
         self._tax = self._tay = self._taz = 0.0
         self._wpx = self._wpy = self._wpz = 0.0
         self._w_seen = False
@@ -346,6 +364,12 @@ class SlerpAttitudeController:
         self._tg = (w / n, x / n, y / n, z / n)
         return self._tg, a
 
+    def _set_lag(self, scale: float) -> None:
+        """Use ``scale`` times the nominal lag horizon (rotor-lag learning)."""
+        self._lag_scale = scale
+        self._lag = self._lag0 * scale
+        self._phi_lead = self._phi_pred * self._lag
+
     def _phys_lag(self, dt: float) -> None:
         """Advance the torque model at the physical mean rotor lag (``_tax``...: a first-order
         lag of the demands, N*m), used by the learning and by the entry to the rate limit."""
@@ -373,6 +397,14 @@ class SlerpAttitudeController:
         """
         ox, oy, oz = self._tax, self._tay, self._taz
         self._phys_lag(dt)
+        olds = [tuple(m) for m in self._lag_models]
+        tc = (self._tcx, self._tcy, self._tcz)
+        for sc, m in zip(_LAG_SCALES, self._lag_models, strict=True):
+            ta = sc * self._tau_phys
+            fa = dt / (ta + dt) if ta > 0.0 else 1.0
+            m[0] += fa * (tc[0] - m[0])
+            m[1] += fa * (tc[1] - m[1])
+            m[2] += fa * (tc[2] - m[2])
         if self._w_seen:
             apx = (0.5 * (ox + self._tax) - gx) / self._jx
             apy = (0.5 * (oy + self._tay) - gy) / self._jy
@@ -383,11 +415,26 @@ class SlerpAttitudeController:
                 amy = (wy - self._wpy) / dt
                 amz = (wz - self._wpz) / dt
                 lam = math.exp(-dt)  # 1 s memory
-                self._smp = lam * self._smp + amx * apx + amy * apy + amz * apz
-                self._spp = lam * self._spp + apx * apx + apy * apy + apz * apz
-                e = self._smp / self._spp
                 lo = self._adapt_min
+                # rotor-lag learning: each candidate lag model gets its own least-squares
+                # effectiveness; the one whose fit leaves the least residual wins, and its
+                # effectiveness is the one the plan uses
+                self._lag_smm = lam * self._lag_smm + amx * amx + amy * amy + amz * amz
+                best, k_best = _INF, 0
+                for k, (o, m) in enumerate(zip(olds, self._lag_models, strict=True)):
+                    qx_ = (0.5 * (o[0] + m[0]) - gx) / self._jx
+                    qy_ = (0.5 * (o[1] + m[1]) - gy) / self._jy
+                    qz_ = (0.5 * (o[2] + m[2]) - gz) / self._jz
+                    smp = lam * self._lag_smp[k] + amx * qx_ + amy * qy_ + amz * qz_
+                    spp = lam * self._lag_spp[k] + qx_ * qx_ + qy_ * qy_ + qz_ * qz_
+                    self._lag_smp[k], self._lag_spp[k] = smp, spp
+                    res = self._lag_smm - smp * smp / spp
+                    if res < best:
+                        best, k_best = res, k
+                e = self._lag_smp[k_best] / self._lag_spp[k_best]
                 self._eff = lo if e < lo else (1.0 if e > 1.0 else e)
+                if _LAG_SCALES[k_best] != self._lag_scale:
+                    self._set_lag(_LAG_SCALES[k_best])
         self._wpx, self._wpy, self._wpz = wx, wy, wz
         self._w_seen = True
 

@@ -269,8 +269,8 @@ class AttitudeParams:
     rate_max_dps: float = 220.0
     accel_margin: float = 0.85
     accel_adapt_min: float = 0.5
-    lag_comp: float = 1.2
-    phi_pred: float = 0.5
+    lag_comp: float = 1.0
+    phi_pred: float = 0.55
     rate_entry: float = 1.0
     gyro_margin: float = 0.25
     angle_gain: float = 70.0
