@@ -350,7 +350,7 @@ def targets_table(res: Results) -> str:
         w = max(q)
         n_ok = sum(1 for x, _ in q if x <= 1.05)
         rows.append(("within 5 % of the lag-aware optimum, roll/pitch 10-180, every rate",
-                     n_ok == len(q), f"{n_ok}/{len(q)} within; worst {w[0]:.2f} ({w[1]})"))
+                     n_ok == len(q), f"{n_ok}/{len(q)} within; worst {w[0]:.3f} ({w[1]})"))
     # 3. moving targets: RMS at most half PX4's
     q = [(res.tracks[(0, r, t)].rms_deg / res.tracks[(1, r, t)].rms_deg, f"{t}, {r} dps")
          for r in RATES for t in TRACKS]
