@@ -72,13 +72,16 @@ class Dist:
     b: float = 0.0
 
     def draw(self, rng: np.random.Generator) -> float:
+        """One value: ``low + (high - low) u``, ``mean + std z`` or ``exp(log low + (log high -
+        log low) u)`` with ``u = rng.random()``, ``z = rng.standard_normal()``."""
         if self.kind == "fixed":
             return self.a
         if self.kind == "uniform":
-            return float(rng.uniform(self.a, self.b))
+            return self.a + (self.b - self.a) * rng.random()
         if self.kind == "normal":
-            return float(rng.normal(self.a, self.b))
-        return float(math.exp(rng.uniform(math.log(self.a), math.log(self.b))))
+            return self.a + self.b * rng.standard_normal()
+        la, lb = math.log(self.a), math.log(self.b)
+        return math.exp(la + (lb - la) * rng.random())
 
     @property
     def sampled(self) -> bool:
@@ -419,15 +422,15 @@ def run_values(spec: CampaignSpec, run: int) -> dict[str, float]:
     vals = {k: d.a for k, d in allf.items() if not d.sampled}
     for k in spec.sampled_fields:
         vals[k] = allf[k].draw(rng)
-    if spec.axis == "random":
-        a = rng.normal(size=3)
-        n = math.sqrt(float(a[0]) ** 2 + float(a[1]) ** 2 + float(a[2]) ** 2)
-        ax = (float(a[0]) / n, float(a[1]) / n, float(a[2]) / n)
+    if spec.axis == "random":  # isotropic: a normalized standard normal vector
+        x, y, z = (float(c) for c in rng.standard_normal(3))
+        n = math.sqrt(x * x + y * y + z * z)
+        ax = (x / n, y / n, z / n)
     else:
         ax = spec.axis  # type: ignore[assignment]
     vals["axis_x"], vals["axis_y"], vals["axis_z"] = ax
     if spec.weak_motor == "random":
-        vals["weak_motor"] = float(rng.integers(1, 5))
+        vals["weak_motor"] = float(min(4, 1 + int(4.0 * rng.random())))
     elif spec.weak_motor:
         vals["weak_motor"] = float(spec.weak_motor)
     return vals
@@ -446,7 +449,9 @@ def _plant(base: Vehicle, v: Mapping[str, float]) -> Vehicle:
     ts = v.get("tau_scale", 1.0)
     ox, oy = v.get("com_offset_x_m", 0.0), v.get("com_offset_y_m", 0.0)
     kf = v.get("kf_scale", 1.0)
-    return dataclasses.replace(
+    # every scale was range-checked by the spec, so the plant is valid by construction: skip
+    # the Vehicle validator (a tenth of a millisecond a run)
+    return _replace_unchecked(
         base,
         mass=base.mass * m,
         inertia=J,  # type: ignore[arg-type]
@@ -456,6 +461,13 @@ def _plant(base: Vehicle, v: Mapping[str, float]) -> Vehicle:
         tau_down=base.tau_down * ts * v.get("tau_down_scale", 1.0),
         rotor_positions=tuple((p[0] - ox, p[1] - oy, p[2]) for p in base.rotor_positions),
     )
+
+
+def _replace_unchecked(v: Vehicle, **fields: Any) -> Vehicle:
+    out = object.__new__(Vehicle)
+    for f in dataclasses.fields(Vehicle):
+        object.__setattr__(out, f.name, fields.get(f.name, getattr(v, f.name)))
+    return out
 
 
 # ------------------------------------------------------------------------------- metrics
@@ -517,10 +529,39 @@ class StepMetricsAccumulator:
         self.e_out = np.zeros(n)  # the error there
         self.e_next = np.zeros(n)  # and at the sample after it
         self.err = np.zeros(n)
+        self._kern: Any = None
+        self._G = self._A = np.zeros((0, 0))
+
+    def use_compiled(self) -> bool:
+        """Sample on the compiled kernel from now on (numba; the same arithmetic per vehicle,
+        with the C library's acos/atan2 for numpy's). Returns whether it is available."""
+        from fc.control.vector_compiled import _A_ROWS, compiled_metrics
+
+        kern = compiled_metrics()
+        if kern is None:
+            return False
+        n = self.start.shape[1]
+        G = np.empty((n, 15))
+        G[:, 0:4] = self.start.T
+        G[:, 4:8] = self.goal.T
+        G[:, 8], G[:, 9], G[:, 10] = self.axis
+        G[:, 11:15] = self.q_step.T
+        A = np.zeros((n, _A_ROWS))
+        A[:, 0] = 1.0
+        A[:, 1:5] = self.start.T
+        A[:, 5], A[:, 6] = -np.inf, np.inf
+        A[:, 9] = -1.0
+        self._kern, self._G, self._A = kern, G, A
+        return True
 
     def sample(self, q: F64, w: F64) -> None:
         """Add the sample at ``t = k dt`` (``k`` counts calls): ``q`` ``(4, N)``, ``w``
         ``(3, N)`` rad/s (true state)."""
+        if self._kern is not None:
+            self._kern(np.ascontiguousarray(q), np.ascontiguousarray(w), self.k, self._G,
+                       self._A, float(self.band), 0, self._G.shape[0])
+            self.k += 1
+            return
         p = self.prev
         flip = q[0] * p[0] + q[1] * p[1] + q[2] * p[2] + q[3] * p[3] < 0.0
         if self.k > 0:
@@ -561,6 +602,11 @@ class StepMetricsAccumulator:
 
     def result(self) -> dict[str, F64]:
         """The metrics (see :data:`METRICS`) after the last sample, ``(N,)`` each."""
+        if self._kern is not None:  # the compiled road's state, in this object's names
+            A = self._A
+            self.p_max, self.p_min, self.off_max = A[:, 5], A[:, 6], A[:, 7]
+            self.peak, self.last_out = A[:, 8], A[:, 9].astype(np.int64)
+            self.e_out, self.e_next, self.err = A[:, 10], A[:, 11], A[:, 12]
         n_s = self.k
         step = self.step_deg
         near = step >= 170.0
@@ -691,6 +737,8 @@ def fly_chunk(
     n_sub = round(dt / h)
     n_ctrl = round(spec.duration_s / dt)
     acc = StepMetricsAccumulator(bs.y[6:10].copy(), goal, dt)
+    if kern == "compiled":
+        acc.use_compiled()
     block = 250
     noise = np.zeros((block, 3, n))
     for k in range(n_ctrl):

@@ -405,10 +405,10 @@ def run_campaign(
         finally:
             close()
     wall = time.perf_counter() - t0
-    table = _gather(out, len(edges))
-    _, pq = _pa()
     results = out / "results.parquet"
-    _atomic_write(results, lambda tmp: pq.write_table(table, tmp))
+    _atomic_write(results, lambda tmp: _gather(out, len(edges), tmp))
+    _, pq = _pa()
+    table = pq.read_table(results)
     steps = spec.points * flown * round(spec.duration_s / spec.dt_ctrl_s)
     run_info = {
         "engine": engine, "workers": n_workers, "address": address, "kernel": kernel,
@@ -429,15 +429,23 @@ def run_campaign(
                           retried[0], wall, kernel, size, engine, n_workers, run_info)
 
 
-def _gather(out: Path, n: int) -> Any:
-    pa, pq = _pa()
-    parts = []
-    for k in range(n):
-        p = _chunk_path(out, k)
-        if not p.exists():
-            raise EngineError(f"{p}: missing after the run (a chunk was lost)")
-        parts.append(pq.read_table(p))
-    return pa.concat_tables(parts)
+def _gather(out: Path, n: int, dest: str) -> None:
+    """The chunks, in run order, into one Parquet file (one row group per chunk, streamed: the
+    driver never holds more than one chunk)."""
+    _, pq = _pa()
+    writer = None
+    try:
+        for k in range(n):
+            p = _chunk_path(out, k)
+            if not p.exists():
+                raise EngineError(f"{p}: missing after the run (a chunk was lost)")
+            t = pq.read_table(p)
+            if writer is None:
+                writer = pq.ParquetWriter(dest, t.schema)
+            writer.write_table(t)
+    finally:
+        if writer is not None:
+            writer.close()
 
 
 def _table_to_numpy(table: Any) -> dict[str, np.ndarray]:

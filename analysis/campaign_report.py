@@ -205,7 +205,12 @@ def write_report(spec: CampaignSpec, cols: Cols, summary: Mapping[str, Any]) -> 
               "<p>Sorted by the spread between the best and the worst bin.</p>",
               _table(rows, ["field", "spread", *[f"bin{i + 1}" for i in range(nb)]])]
     if plt is not None and fields:
-        ok = cols["pass"].astype(bool)
+        # at most 20,000 points per panel (every k-th row: deterministic), failures all kept
+        ok_all = cols["pass"].astype(bool)
+        stride = max(1, len(ok_all) // 20_000)
+        keep = (np.arange(len(ok_all)) % stride == 0) | ~ok_all
+        cols = {c: v[keep] for c, v in cols.items()}
+        ok = ok_all[keep]
         parts.append("<h2>Each metric against each sampled field</h2>")
         for m in _PLOTTED:
             fig, axs = plt.subplots(1, len(fields), figsize=(2.2 * len(fields), 2.2),

@@ -165,11 +165,15 @@ def test_vector_law_refuses_bad_quaternions_naming_the_vehicle():
 # ------------------------------------------------------------------------------- metrics
 
 
-def test_online_metrics_equal_step_metrics():
+@pytest.mark.parametrize("road", ["numpy", "compiled"])
+def test_online_metrics_equal_step_metrics(road):
     base, vs, ps, goals = _sample(8, 3, "iris")
     goals[0] = (math.cos(math.radians(176) / 2), 0.0, math.sin(math.radians(176) / 2), 0.0)
     qs, ws, _ = _fly("numpy", vs, ps, goals, 300)
     acc = StepMetricsAccumulator(qs[0].copy(), np.array(goals).T, DT)
+    if road == "compiled":
+        pytest.importorskip("numba")
+        assert acc.use_compiled()
     for k in range(qs.shape[0]):
         acc.sample(qs[k], ws[k])
     r = acc.result()

@@ -442,3 +442,70 @@ class CompiledLawMixer:
         if dt > 0.0 and bool(np.any(self._P[:, _AMIN] < 1.0)):
             self._w_seen = True
         return motors
+
+
+# ------------------------------------------------------------------------------- step metrics
+
+# rows of the metrics state A (vehicle-major, like S)
+_A_SIGN, _A_PREV, _A_PMAX, _A_PMIN, _A_OFF, _A_PEAK, _A_LAST, _A_EOUT, _A_ENEXT, _A_ERR = (
+    0, 1, 5, 6, 7, 8, 9, 10, 11, 12)
+_A_ROWS = 13
+_DEG = 180.0 / math.pi
+
+
+def _metrics_py(q: Any, w: Any, k: int, G: Any, A: Any, band: float, lo: int, hi: int) -> None:
+    """One sample (``t = k dt``) of :class:`analysis.campaign.StepMetricsAccumulator` for
+    vehicles ``lo:hi``: ``q`` (4, N) and ``w`` (3, N) the true state; ``G`` (N, 15) per vehicle
+    ``start (4), goal (4), axis (3), q_step (4)``; ``A`` (N, 13) the running state."""
+    for i in range(lo, hi):
+        qw, qx, qy, qz = q[0, i], q[1, i], q[2, i], q[3, i]
+        pw, px, py, pz = A[i, _A_PREV], A[i, _A_PREV + 1], A[i, _A_PREV + 2], A[i, _A_PREV + 3]
+        if k > 0 and qw * pw + qx * px + qy * py + qz * pz < 0.0:
+            A[i, _A_SIGN] = -A[i, _A_SIGN]
+        A[i, _A_PREV], A[i, _A_PREV + 1], A[i, _A_PREV + 2], A[i, _A_PREV + 3] = qw, qx, qy, qz
+        sg = A[i, _A_SIGN]
+        cw, cx, cy, cz = qw * sg, qx * sg, qy * sg, qz * sg
+        c = abs(cw * G[i, 4] + cx * G[i, 5] + cy * G[i, 6] + cz * G[i, 7])
+        c = 0.0 if c < 0.0 else (1.0 if c > 1.0 else c)
+        err = (2.0 * math.acos(c)) * _DEG
+        sw, sx, sy, sz = G[i, 0], -G[i, 1], -G[i, 2], -G[i, 3]
+        rw = cw * sw - cx * sx - cy * sy - cz * sz
+        rx = cw * sx + cx * sw + cy * sz - cz * sy
+        ry = cw * sy - cx * sz + cy * sw + cz * sx
+        rz = cw * sz + cx * sy - cy * sx + cz * sw
+        prog = (2.0 * math.atan2(rx * G[i, 8] + ry * G[i, 9] + rz * G[i, 10], rw)) * _DEG
+        if prog > A[i, _A_PMAX]:
+            A[i, _A_PMAX] = prog
+        if prog < A[i, _A_PMIN]:
+            A[i, _A_PMIN] = prog
+        u = cw * G[i, 0] + cx * G[i, 1] + cy * G[i, 2] + cz * G[i, 3]
+        v = cw * G[i, 11] + cx * G[i, 12] + cy * G[i, 13] + cz * G[i, 14]
+        o0 = cw - u * G[i, 0] - v * G[i, 11]
+        o1 = cx - u * G[i, 1] - v * G[i, 12]
+        o2 = cy - u * G[i, 2] - v * G[i, 13]
+        o3 = cz - u * G[i, 3] - v * G[i, 14]
+        off = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2 + o3 * o3)
+        if off > A[i, _A_OFF]:
+            A[i, _A_OFF] = off
+        r = math.sqrt(w[0, i] * w[0, i] + w[1, i] * w[1, i] + w[2, i] * w[2, i])
+        if r > A[i, _A_PEAK]:
+            A[i, _A_PEAK] = r
+        if A[i, _A_LAST] == k - 1:
+            A[i, _A_ENEXT] = err
+        if err > band:
+            A[i, _A_LAST] = k
+            A[i, _A_EOUT] = err
+        A[i, _A_ERR] = err
+
+
+_METRICS: Any = None
+
+
+def compiled_metrics() -> Any:
+    """The compiled :func:`_metrics_py` (None without numba)."""
+    global _METRICS
+    if _METRICS is None and _compiled() is not None:
+        import numba  # type: ignore[import-not-found, import-untyped, unused-ignore]
+
+        _METRICS = numba.njit(nogil=True, cache=True, error_model="numpy")(_metrics_py)
+    return _METRICS
