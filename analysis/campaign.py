@@ -859,13 +859,17 @@ def fly_batch_vector(jobs: Sequence[Any], duration: float, *, dt_ctrl: float = 0
     Raises:
         ValueError: a job whose parameters select another law than SLERP (ATT_CONTROLLER 1).
     """
+    import analysis.stepsim as stepsim
     from analysis.bounds import step_bound
     from analysis.steps import step_metrics
-    from analysis.stepsim import _IRIS_IXX, StepResult, _sim_vehicle, controller_rate_limit
+    from analysis.stepsim import _IRIS_IXX, StepResult, controller_rate_limit
     from sitl.disturbance import Scenario, draw_gyro_bias, measure
 
     n = len(jobs)
-    sims = [_sim_vehicle(j.vehicle, j.case) for j in jobs]
+    # the plant of a robustness case, as fly_batch builds it (public as sim_vehicle on the
+    # faithful-PX4 branch, private before)
+    sim_vehicle = getattr(stepsim, "sim_vehicle", None) or stepsim._sim_vehicle
+    sims = [sim_vehicle(j.vehicle, j.case) for j in jobs]
     bv = BatchVehicles(sims, share=False)
     ps = [j.params for j in jobs]
     hov = np.array([hover_thrust_fraction(p) for p in ps])
