@@ -261,7 +261,7 @@ def _dask(raw: Any, kernel: str, workers: int, address: str | None,
             client = Client(address, timeout=30)
         else:
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR)
+                                   dashboard_address=None, silence_logs=logging.CRITICAL)
             client = Client(cluster)
     except (OSError, TimeoutError) as e:
         raise EngineError(f"dask: cannot reach a scheduler at {address or 'a LocalCluster'}: {e}"
@@ -515,7 +515,7 @@ def map_tasks(
                               ) from None
         cluster = None if address else LocalCluster(
             n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-            silence_logs=logging.ERROR)
+            silence_logs=logging.CRITICAL)
         client = Client(address or cluster)
         try:
             futs = client.map(fn, items, pure=False, retries=MAX_ATTEMPTS - 1)

@@ -148,3 +148,14 @@ def test_dask_local_cluster_same_table_after_a_killed_worker(spec_and_ref, tmp_p
     assert res.chunks == 3
     assert_same_table(read_results(res.results), ref)
     assert res.report is not None and "Settling-time CDF" in res.report.read_text()
+
+
+def test_map_tasks_keeps_order_and_names_bad_engines():
+    import math
+
+    from analysis.campaign_engine import EngineError, map_tasks
+
+    xs = [float(i * i) for i in range(7)]
+    assert map_tasks(math.sqrt, xs, engine="local", workers=2) == [float(i) for i in range(7)]
+    with pytest.raises(EngineError, match="unknown engine 'spark'"):
+        map_tasks(math.sqrt, xs, engine="spark")

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -82,10 +83,27 @@ def scalar_baseline(n: int = 200, steps: int = 100) -> float:
 
 
 def campaign_rate(spec: object, engine: str, workers: int, chunk_runs: int) -> dict[str, float]:
+    """Wall-clock rate, and the rate per CPU-second of the workers (their user + system time,
+    which the load of other processes on a shared machine inflates far less than the wall)."""
+    import resource
+
+    def cpu() -> float:
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
+    c0 = cpu()
     with tempfile.TemporaryDirectory(prefix="bench_campaign_") as d:
         res = run_campaign(spec, d, engine=engine, workers=workers,  # type: ignore[arg-type]
                            chunk_runs=chunk_runs, report=False)
-    return {"wall_s": res.wall_s, "rate": float(res.extra["vehicle_control_steps_per_s"])}
+    rate = float(res.extra["vehicle_control_steps_per_s"])
+    c = cpu() - c0
+    return {"wall_s": res.wall_s, "rate": rate, "worker_cpu_s": c,
+            "rate_per_cpu_s": rate * res.wall_s / c if c > 0 else float("nan")}
+
+
+def _line(name: str, r: dict[str, float]) -> str:
+    return (f"  {name}: {r['rate'] / 1e6:8.3f} M/s  ({r['wall_s']:.1f} s wall; workers "
+            f"{r['worker_cpu_s']:.1f} CPU-s, {r['rate_per_cpu_s'] / 1e6:.3f} M per CPU-s)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,13 +132,15 @@ def main(argv: list[str] | None = None) -> int:
     out["scalar_law_rate"] = base
     print(f"  scalar law + mixer objects, batch physics: {base / 1e6:8.3f} M/s")
     one = campaign_rate(spec, "local", 1, chunk)
-    print(f"  local engine, 1 worker:  {one['rate'] / 1e6:8.3f} M/s  ({one['wall_s']:.1f} s)")
+    print(_line("local engine, 1 worker ", one))
     two = campaign_rate(spec, "local", 2, chunk)
-    print(f"  local engine, 2 workers: {two['rate'] / 1e6:8.3f} M/s  ({two['wall_s']:.1f} s)")
+    print(_line("local engine, 2 workers", two))
     out["local_1"], out["local_2"] = one, two
     out["speedup_1_to_2"] = two["rate"] / one["rate"]
     out["vector_over_scalar"] = one["rate"] / base
     print(f"  speed-up 1 -> 2 workers: {out['speedup_1_to_2']:.2f}x (target >= 1.8x)")
+    print("  load average (1, 5, 15 min) at the end: "
+          + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     print(f"  one worker over the scalar objects: {out['vector_over_scalar']:.1f}x")
     if not a.no_dask:
         try:
@@ -130,9 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             out["dask_2"] = dk
             out["dask_over_local"] = dk["rate"] / two["rate"]
-            print(f"  dask LocalCluster, 2 workers: {dk['rate'] / 1e6:8.3f} M/s "
-                  f"({dk['wall_s']:.1f} s); dask / local = {out['dask_over_local']:.2f} "
-                  f"(target >= 0.85)")
+            print(_line("dask LocalCluster, 2 workers", dk))
+            print(f"  dask / local = {out['dask_over_local']:.2f} (target >= 0.85)")
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
     return 0
