@@ -87,7 +87,7 @@ def test_local_engine_retries_a_killed_worker_and_matches(spec_and_ref, tmp_path
 
 
 def test_killed_campaign_resumes_skipping_finished_chunks(tmp_path):
-    path = _spec_file(tmp_path, duration=0.6)
+    path = _spec_file(tmp_path, duration=0.4)
     out = tmp_path / "out"
     cmd = [sys.executable, str(ROOT / "tools" / "campaign.py"), str(path), "--out", str(out),
            "--workers", "1", "--chunk-runs", "1", "--quiet", "--no-report"]
