@@ -7,7 +7,7 @@ step on the test stand (centre of mass pinned, free rotation, as :mod:`analysis.
 the law and the mixer of every vehicle stepped together (:mod:`fc.control.vector`) and the
 physics of all of them in :func:`sitl.batch.step_batch`. Every run flies every grid point of
 ``[params]`` (the same airframe, step and noise: paired comparisons). The spec format, with
-every key, is in docs/CAMPAIGNS.md; ``scenarios/campaign_iris.toml`` is an example.
+every key, is in docs/CAMPAIGNS.md; ``scenarios/campaigns/iris.toml`` is an example.
 
 Determinism: run ``i``'s values come from ``numpy.random.SeedSequence(seed, spawn_key=(i,))``
 alone (the sampled fields in alphabetical order of their names, then the step axis, then the

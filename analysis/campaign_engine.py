@@ -258,7 +258,7 @@ def _dask(raw: Any, kernel: str, workers: int, address: str | None,
     cluster = None
     try:
         if address:
-            client = Client(address, timeout=30)
+            client = Client(address, timeout=10)
         else:
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                    dashboard_address=None, silence_logs=logging.CRITICAL)

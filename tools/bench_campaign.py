@@ -6,7 +6,7 @@ control step, 1 ms physics step) of the campaign engine, with ratios measured in
     .venv/bin/python tools/bench_campaign.py --quick    # 2,000 runs of 1 s
     .venv/bin/python tools/bench_campaign.py --json FILE
 
-Measures, on scenarios/campaign_iris.toml with ``runs`` and ``duration_s`` replaced:
+Measures, on scenarios/campaigns/iris.toml with ``runs`` and ``duration_s`` replaced:
 
 1. the scalar baseline: the per-vehicle law and mixer objects (as tools/sweep_gains.py flew
    before the engine) with the same batch physics, on a small batch;
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     runs = a.runs or (2000 if a.quick else 10_000)
     duration = a.duration or (1.0 if a.quick else 3.0)
-    with open(ROOT / "scenarios" / "campaign_iris.toml", "rb") as f:
+    with open(ROOT / "scenarios" / "campaigns" / "iris.toml", "rb") as f:
         data = tomllib.load(f)
     data["campaign"]["runs"] = runs
     data["campaign"]["duration_s"] = duration

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Run a Monte Carlo campaign of attitude steps (spec: docs/CAMPAIGNS.md).
 
-    .venv/bin/python tools/campaign.py scenarios/campaign_iris.toml --out runs/iris
+    .venv/bin/python tools/campaign.py scenarios/campaigns/iris.toml --out runs/iris
     .venv/bin/python tools/campaign.py SPEC --engine dask [--address tcp://HOST:8786] --out DIR
     .venv/bin/python tools/campaign.py SPEC --engine ray [--address HOST:6379] --out DIR
 
@@ -94,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except EngineError as e:
         print(f"campaign: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:  # the output directory cannot be made or written
+        print(f"campaign: cannot write {a.out}: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("\ncampaign: interrupted; finished chunks are kept, rerun to resume",
