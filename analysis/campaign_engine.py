@@ -258,10 +258,10 @@ def _dask(raw: Any, kernel: str, workers: int, address: str | None,
     cluster = None
     try:
         if address:
-            client = Client(address, timeout=30)
+            client = Client(address, timeout=10)
         else:
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR)
+                                   dashboard_address=None, silence_logs=logging.CRITICAL)
             client = Client(cluster)
     except (OSError, TimeoutError) as e:
         raise EngineError(f"dask: cannot reach a scheduler at {address or 'a LocalCluster'}: {e}"
@@ -405,10 +405,10 @@ def run_campaign(
         finally:
             close()
     wall = time.perf_counter() - t0
-    table = _gather(out, len(edges))
-    _, pq = _pa()
     results = out / "results.parquet"
-    _atomic_write(results, lambda tmp: pq.write_table(table, tmp))
+    _atomic_write(results, lambda tmp: _gather(out, len(edges), tmp))
+    _, pq = _pa()
+    table = pq.read_table(results)
     steps = spec.points * flown * round(spec.duration_s / spec.dt_ctrl_s)
     run_info = {
         "engine": engine, "workers": n_workers, "address": address, "kernel": kernel,
@@ -429,15 +429,23 @@ def run_campaign(
                           retried[0], wall, kernel, size, engine, n_workers, run_info)
 
 
-def _gather(out: Path, n: int) -> Any:
-    pa, pq = _pa()
-    parts = []
-    for k in range(n):
-        p = _chunk_path(out, k)
-        if not p.exists():
-            raise EngineError(f"{p}: missing after the run (a chunk was lost)")
-        parts.append(pq.read_table(p))
-    return pa.concat_tables(parts)
+def _gather(out: Path, n: int, dest: str) -> None:
+    """The chunks, in run order, into one Parquet file (one row group per chunk, streamed: the
+    driver never holds more than one chunk)."""
+    _, pq = _pa()
+    writer = None
+    try:
+        for k in range(n):
+            p = _chunk_path(out, k)
+            if not p.exists():
+                raise EngineError(f"{p}: missing after the run (a chunk was lost)")
+            t = pq.read_table(p)
+            if writer is None:
+                writer = pq.ParquetWriter(dest, t.schema)
+            writer.write_table(t)
+    finally:
+        if writer is not None:
+            writer.close()
 
 
 def _table_to_numpy(table: Any) -> dict[str, np.ndarray]:
@@ -507,7 +515,7 @@ def map_tasks(
                               ) from None
         cluster = None if address else LocalCluster(
             n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-            silence_logs=logging.ERROR)
+            silence_logs=logging.CRITICAL)
         client = Client(address or cluster)
         try:
             futs = client.map(fn, items, pure=False, retries=MAX_ATTEMPTS - 1)

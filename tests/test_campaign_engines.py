@@ -87,7 +87,7 @@ def test_local_engine_retries_a_killed_worker_and_matches(spec_and_ref, tmp_path
 
 
 def test_killed_campaign_resumes_skipping_finished_chunks(tmp_path):
-    path = _spec_file(tmp_path, duration=0.6)
+    path = _spec_file(tmp_path, duration=0.4)
     out = tmp_path / "out"
     cmd = [sys.executable, str(ROOT / "tools" / "campaign.py"), str(path), "--out", str(out),
            "--workers", "1", "--chunk-runs", "1", "--quiet", "--no-report"]
@@ -148,3 +148,14 @@ def test_dask_local_cluster_same_table_after_a_killed_worker(spec_and_ref, tmp_p
     assert res.chunks == 3
     assert_same_table(read_results(res.results), ref)
     assert res.report is not None and "Settling-time CDF" in res.report.read_text()
+
+
+def test_map_tasks_keeps_order_and_names_bad_engines():
+    import math
+
+    from analysis.campaign_engine import EngineError, map_tasks
+
+    xs = [float(i * i) for i in range(7)]
+    assert map_tasks(math.sqrt, xs, engine="local", workers=2) == [float(i) for i in range(7)]
+    with pytest.raises(EngineError, match="unknown engine 'spark'"):
+        map_tasks(math.sqrt, xs, engine="spark")
