@@ -129,6 +129,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--stay", action="store_true", help="keep running after the scenario ends")
     p.add_argument(
+        "--esc-status",
+        action="store_true",
+        help="stream MAVLink ESC_STATUS (291) from the CAN ESCs at 10 Hz; off by default: "
+        "pymavlink's bundled dialects lack it, so its tools show it as UNKNOWN_291",
+    )
+    p.add_argument(
         "--can",
         default="none",
         help="CAN bus INTERFACE:CHANNEL for DroneCAN ESC commands, or 'none'",
@@ -193,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
         signing_key=signing_key,
         scenario=scenario,
         exit_after_scenario=not args.stay,
+        esc_status=args.esc_status,
         # as the simulator: no spinning when a CAN hub (a third process) shares the CPUs
         spin_wait_s=0.0 if bus_has_relay_process(args.can) else args.lockstep_spin_us / 1e6,
     )

@@ -79,6 +79,7 @@ class ControlStep:
     thrust_demand: float  # fraction of max total thrust
     mix: MixerOutput | None
     angle_error: float  # rad, remaining rotation to the target
+    rate_setpoint: qm.Vec3 = ZERO3  # rad/s body FRD, the rate the law steers toward
 
 
 @dataclass
@@ -336,6 +337,6 @@ class FlightCore:
         if link_delay is not None:
             link_delay.record(t_wall, mix.torque, self.controller.integral_torque, w_c)
         angle = out.angle_remaining if g >= 1.0 else out.angle_remaining / g
-        step = ControlStep(mix.motors, torque, thrust, mix, angle)
+        step = ControlStep(mix.motors, torque, thrust, mix, angle, out.rate_setpoint)
         self.last_step = step
         return step

@@ -83,6 +83,8 @@ class FcOptions:
     spin_wait_s: float = 0.0005
     #: real time only: compensate the link's transport delay (fc/link/latency.py); never in lockstep
     link_delay_comp: bool = True
+    #: stream ESC_STATUS (291) from the CAN ESCs; off: pymavlink's dialects do not decode it
+    esc_status: bool = False
     extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
         default_factory=list
     )
@@ -160,9 +162,11 @@ class FlightController:
             self.gcs_links.append(link)
             self.poller.register(link.fileno(), select.EPOLLIN)
         if self.opt.tlog_path is not None:
-            from protocol.tlog import TlogWriter
+            from protocol.tlog import SimClock, TlogWriter
 
-            self.tlog = TlogWriter(self.opt.tlog_path)
+            # lockstep: stamps on the simulated time from the start of the run (DESIGN.md)
+            clock = SimClock(lambda: self.t_sim) if self.opt.lockstep else None
+            self.tlog = TlogWriter(self.opt.tlog_path, clock_us=clock)
             self.tlog.open()
         self.running = True
 
@@ -306,7 +310,7 @@ class FlightController:
         for severity, text in self.can.service(t_sim, t_wall):
             log.warning("%s", text)
             self._gcs_broadcast(self.gcs.statustext(severity, text))
-        esc = self.can.esc_status_message(t_sim)
+        esc = self.can.esc_status_message(t_sim) if self.opt.esc_status else None
         if esc is not None:
             self._gcs_broadcast(esc)
 

@@ -2,7 +2,10 @@
 
 A .tlog is a plain concatenation of records ``[uint64 big-endian microseconds since the Unix
 epoch][one MAVLink 1 or MAVLink 2 packet]``, as pymavlink, MAVProxy and QGroundControl write it.
-The stamp is the wall clock when the record was written; the message inside carries its own time.
+The stamp is the wall clock when the record was written (in lockstep, our flight controller
+stamps the wall clock at the start of the run plus the simulated time instead, through
+:class:`SimClock`, so standard tools show the flight's own time axis); the message inside
+carries its own time.
 
 Writer: :class:`TlogWriter` (buffered, opened in :meth:`TlogWriter.open` or ``with``) and
 :func:`new_log_path` (one timestamped file per run).
@@ -112,6 +115,21 @@ def new_log_path(
         return path
 
 
+class SimClock:
+    """Record stamps for a lockstep run: the wall clock when the clock was made (us since the
+    Unix epoch) plus the simulated time (s) that ``t_sim()`` returns, so a 23 s flight spans
+    23 s in the tlog however fast it ran. Call it for the stamp (us)."""
+
+    __slots__ = ("base_us", "t_sim")
+
+    def __init__(self, t_sim: Callable[[], float], base_us: int | None = None) -> None:
+        self.base_us = time.time_ns() // 1000 if base_us is None else int(base_us)
+        self.t_sim = t_sim
+
+    def __call__(self) -> int:
+        return self.base_us + int(self.t_sim() * 1e6)
+
+
 class TlogWriter:
     """Buffered .tlog writer: one record per :meth:`write`, cheap enough for every packet.
 
@@ -120,6 +138,8 @@ class TlogWriter:
     last flush, on :meth:`flush` and on :meth:`close`. Not thread-safe: one writer per thread
     (or guard it). The file opens in :meth:`open` (or on entering ``with``), never in
     ``__init__``; ``append=True`` appends to an existing log instead of truncating it.
+    ``clock_us``: where a record's stamp comes from when :meth:`write` is given none (us since
+    the Unix epoch; default the wall clock; a :class:`SimClock` in lockstep).
     """
 
     def __init__(
@@ -130,6 +150,7 @@ class TlogWriter:
         flush_records: int = 256,
         flush_bytes: int = 64 * 1024,
         flush_interval_s: float = 1.0,
+        clock_us: Callable[[], int] | None = None,
     ) -> None:
         if flush_records < 1 or flush_bytes < 1 or flush_interval_s <= 0:
             raise ValueError("flush_records, flush_bytes and flush_interval_s must be positive")
@@ -144,6 +165,7 @@ class TlogWriter:
         self._last_flush_us = -1
         self._records_written = 0
         self._bytes_written = 0
+        self._clock_us = clock_us
 
     @property
     def path(self) -> Path:
@@ -175,12 +197,12 @@ class TlogWriter:
         return self
 
     def write(self, packet: bytes | bytearray | memoryview, t_us: int | None = None) -> None:
-        """Append one record: ``t_us`` (us since the Unix epoch; the wall clock if None) and
-        the raw packet bytes exactly as sent or received. Raises ValueError when closed."""
+        """Append one record: ``t_us`` (us since the Unix epoch; the writer's clock if None)
+        and the raw packet bytes exactly as sent or received. Raises ValueError when closed."""
         if self._file is None:
             raise ValueError(f"write to a closed TlogWriter ({self._path})")
         if t_us is None:
-            t_us = time.time_ns() // 1000
+            t_us = time.time_ns() // 1000 if self._clock_us is None else self._clock_us()
         buf = self._buf
         buf += _TS.pack(t_us)
         buf += packet

@@ -3,6 +3,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh test
-.venv/bin/ruff check geometry fc sitl protocol analysis tools tests
+.venv/bin/ruff check geometry fc sitl protocol analysis view tools tests
 .venv/bin/mypy
 .venv/bin/python -m pytest -q "$@"

@@ -113,7 +113,8 @@ def test_demo_flies_on_can_actuators(tmp_path: Path, bus: str) -> None:
         assert f"CAN node {node} online" in run.stderr
     assert "offline" not in run.stderr
     stats = read_tlog(run.tlog, {"HIL_ACTUATOR_CONTROLS"}).stats
-    assert stats.unknown_ids.get(291, 0) > 100  # ESC_STATUS at 10 Hz (not in this common.xml)
+    # every message decodes with pymavlink's bundled common (ESC_STATUS 291 only on --esc-status)
+    assert stats.unknown_message_ids == 0, stats.unknown_ids
 
 
 @pytest.mark.parametrize("bus", ["auto", "hub"])

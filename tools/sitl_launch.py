@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -215,6 +216,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall-clock limit in s (default: generous, from the scenario length)",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="relay the children's logs")
+    p.add_argument(
+        "--view",
+        nargs="?",
+        type=int,
+        const=0,
+        default=None,
+        metavar="PORT",
+        help="serve a live view of the flight on http://127.0.0.1:PORT/ (default: a free "
+        "port; the address is printed): the vehicle in 3-D, its target, rates, motors",
+    )
     return p
 
 
@@ -349,6 +360,44 @@ def _run(
         fc_argv += ["--can", can_spec, "--can-log", str(tlog.with_suffix(".asc"))]
 
     quiet = not args.verbose
+    view = progress = None
+    try:
+        view, progress = _start_view_and_progress(args, scenario, tlog)
+    except OSError as exc:
+        print(f"sitl_launch: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        code = _fly(args, scenario, lockstep, sim_port, gcs_ports, tlog, sim_argv, fc_argv,
+                    quiet, progress)
+        if view is not None and scenario is not None and code != EXIT_INTERRUPTED and (
+            sys.stdin.isatty()
+        ):
+            view.to_replay()
+            print(f"sitl_launch: the flight is over; {view.url} replays it (time slider) "
+                  "until Ctrl-C", file=sys.stderr, flush=True)
+            try:
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+                threading.Event().wait()
+            except KeyboardInterrupt:
+                print("sitl_launch: view closed", file=sys.stderr)
+        return code
+    finally:
+        if view is not None:
+            view.stop()
+
+
+def _fly(
+    args: argparse.Namespace,
+    scenario: Scenario | None,
+    lockstep: bool,
+    sim_port: int,
+    gcs_ports: list[str],
+    tlog: Path,
+    sim_argv: list[str],
+    fc_argv: list[str],
+    quiet: bool,
+    progress: Any,
+) -> int:
     sim = Child("sitl", sim_argv, quiet, marker="heard from the flight controller")
     fc = Child("fc", fc_argv, quiet)
     interrupted = threading.Event()
@@ -391,8 +440,17 @@ def _run(
         limit = args.timeout or (120.0 + 4.0 * sim_s / (args.speed if not lockstep else 1.0))
         while True:
             if interrupted.wait(0.05):
-                code = EXIT_INTERRUPTED
+                progress.end_line()
+                print(
+                    "sitl_launch: interrupted (Ctrl-C): stopping the flight controller and the "
+                    f"simulator; the tlog so far is {tlog}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                # --gcs runs until Ctrl-C: that is its normal end; a scenario was cut short
+                code = EXIT_OK if args.gcs else EXIT_INTERRUPTED
                 break
+            progress.tick()
             if fc.poll() is not None:
                 if fc.poll() != 0:
                     print(
@@ -415,10 +473,47 @@ def _run(
     finally:
         fc.stop()
         sim.stop()
+    if code == EXIT_OK:
+        progress.finish()
+    else:
+        progress.end_line()
+    if interrupted.is_set():
+        print("sitl_launch: stopped", file=sys.stderr)
     wall = time.monotonic() - started
     if code != EXIT_OK or scenario is None:
         return code
     return report(tlog, scenario.name, wall, args.json, args.vehicle, args.param)
+
+
+def _start_view_and_progress(
+    args: argparse.Namespace, scenario: Scenario | None, tlog: Path
+) -> tuple[Any, Any]:
+    """The live view (with --view) and the console progress, both following the tlog.
+
+    Raises:
+        OSError: the view's port cannot be bound (the message says which).
+    """
+    from view.console import ConsoleProgress
+
+    view = None
+    if args.view is not None:
+        from fc.params.table import default_params
+        from view.server import ViewServer
+
+        rate_max_dps = default_params().rate_max_dps
+        for item in args.param:
+            key, _, value = item.partition("=")
+            if key.strip().upper() == "ATT_RATE_MAX":
+                rate_max_dps = float(value)
+        title = scenario.name if scenario is not None else "ground-station mode (--gcs)"
+        view = ViewServer(tlog, follow=True, port=args.view, rate_max_dps=rate_max_dps,
+                          title=title).start()
+        print(f"sitl_launch: live view on {view.url} (open it in a browser)", file=sys.stderr,
+              flush=True)
+        progress = ConsoleProgress(tlog, args.gcs, sys.stderr, view.model, view.lock)
+    else:
+        progress = ConsoleProgress(tlog, args.gcs, sys.stderr)
+    return view, progress
 
 
 def _dump(*children: Child) -> None:

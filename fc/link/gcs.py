@@ -509,8 +509,12 @@ class GcsProtocol:
         if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET:
             tgt = core.target
             thrust = tgt.thrust if tgt.thrust is not None else core.hover
+            # body rates: the law's rate setpoint while armed, as PX4 streams
+            # vehicle_rates_setpoint here; the commanded feed-forward otherwise
+            st = core.last_step
+            w_sp = st.rate_setpoint if st is not None and core.armed else tgt.w_ff
             return mavlink.MAVLink_attitude_target_message(
-                t_ms, 0, list(tgt.q), tgt.w_ff[0], tgt.w_ff[1], tgt.w_ff[2], thrust
+                t_ms, 0, list(tgt.q), w_sp[0], w_sp[1], w_sp[2], thrust
             )
         if msg_id == mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET:
             step = core.last_step

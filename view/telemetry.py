@@ -1,0 +1,328 @@
+"""From tlog bytes to what the view draws: a record splitter and a telemetry model.
+
+Pure: no file, socket or clock. :class:`RecordSplitter` cuts a byte stream (a tlog read in
+pieces as it grows) into ``(stamp_us, packet)`` records; :class:`TelemetryModel` decodes the
+few message types the view needs (pymavlink's ``common`` codec) and keeps
+
+- the latest state: attitude, target, body rates, the rate setpoint, motor commands, torque
+  demand, mode, armed state, link health, ground stations heard, statustexts, parameters;
+- samples for the plots, one per :data:`SAMPLE_PERIOD_S` of the vehicle's clock (so a fast
+  lockstep run is decimated to the same 50 samples per simulated second as a real-time one).
+
+Sources in the flight controller's tlog (what it sent and received): the simulator's
+ATTITUDE_QUATERNION (component 51, every control period; decoded at most every
+:data:`SAMPLE_PERIOD_S`), else the flight controller's own ATTITUDE_QUATERNION stream;
+ATTITUDE_TARGET (``q`` = the commanded target, body rates = the law's rate setpoint, as PX4
+streams them); HIL_ACTUATOR_CONTROLS (motor commands 0..1, armed bit), else SERVO_OUTPUT_RAW;
+ACTUATOR_CONTROL_TARGET (torque demand per axis as a fraction of the axis's maximum, -1..1).
+Quaternions are Hamilton (w, x, y, z), body to world (NED); rates rad/s in FRD.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+SIM_COMPONENT_ID = 51
+SAMPLE_PERIOD_S = 0.02
+"""One plot sample per 20 ms of the vehicle's clock (50 Hz, the ground-station stream rate)."""
+
+GCS_TIMEOUT_S = 3.0
+"""A ground station is shown as connected while it was heard within this long (wall clock)."""
+
+MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+              7: "STABILIZED"}
+AUTO_SUB_MODES = {2: "TAKEOFF", 3: "HOLD", 4: "MISSION", 5: "RTL", 6: "LAND"}
+
+COLUMNS = (
+    "t", "qw", "qx", "qy", "qz", "tw", "tx", "ty", "tz", "p", "q", "r", "sp_p", "sp_q", "sp_r",
+    "m1", "m2", "m3", "m4", "tau_x", "tau_y", "tau_z", "thrust", "err_deg", "armed",
+)
+"""One sample row: time s (vehicle clock), attitude q, target q, body rates rad/s, rate
+setpoint rad/s, motor commands 0..1, torque demand -1..1 per axis, collective thrust 0..1,
+angle from the attitude to the target in degrees, armed (0/1)."""
+
+_WANTED = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET,
+    mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS,
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+    mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+    mavlink.MAVLINK_MSG_ID_PARAM_VALUE,
+    mavlink.MAVLINK_MSG_ID_STATUSTEXT,
+}
+# high-rate streams: decoded at most once per half sample period of their own clock
+_DECIMATED = {
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS,
+}
+_TS = struct.Struct(">Q")
+
+
+def mode_name(custom_mode: int) -> str:
+    """PX4's mode name for a HEARTBEAT ``custom_mode`` (main << 16 | sub << 24)."""
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    if main == 4:
+        return f"AUTO.{AUTO_SUB_MODES.get(sub, sub)}"
+    return MAIN_MODES.get(main, f"mode {main}")
+
+
+def angle_deg(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    """Angle of the rotation between unit quaternions ``a`` and ``b``, degrees in [0, 180]."""
+    d = abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3])
+    return math.degrees(2.0 * math.acos(min(1.0, d)))
+
+
+class RecordSplitter:
+    """Cuts tlog bytes, fed in arbitrary pieces, into ``(stamp_us, packet)`` records.
+
+    A record is an 8-byte big-endian stamp and one MAVLink 1 (0xFE) or 2 (0xFD) packet whose
+    length the header gives. A byte that cannot start a record is skipped (``skipped`` counts
+    them), so reading resumes after damage; an incomplete tail waits for the next piece.
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.skipped = 0
+
+    def feed(self, data: bytes) -> list[tuple[int, bytes]]:
+        buf = self._buf
+        buf += data
+        out: list[tuple[int, bytes]] = []
+        i, n = 0, len(buf)
+        while n - i >= 8 + 8:
+            magic = buf[i + 8]
+            if magic == 0xFD:
+                size = buf[i + 9] + 12 + (13 if buf[i + 10] & 1 else 0)
+            elif magic == 0xFE:
+                size = buf[i + 9] + 8
+            else:
+                i += 1
+                self.skipped += 1
+                continue
+            if n - i < 8 + size:
+                break
+            out.append((_TS.unpack_from(buf, i)[0], bytes(buf[i + 8 : i + 8 + size])))
+            i += 8 + size
+        del buf[:i]
+        return out
+
+
+def _msg_id(pkt: bytes) -> tuple[int, int, int]:
+    """(message id, system id, component id) from a packet's header."""
+    if pkt[0] == 0xFD:
+        return pkt[7] | (pkt[8] << 8) | (pkt[9] << 16), pkt[5], pkt[6]
+    return pkt[5], pkt[3], pkt[4]
+
+
+def _payload_time_us(pkt: bytes, msg_id: int) -> int:
+    """The message's own time, us, read from the payload without decoding it: the first wire
+    field of ATTITUDE_QUATERNION (``time_boot_ms``) and HIL_ACTUATOR_CONTROLS (``time_usec``)."""
+    start = 10 if pkt[0] == 0xFD else 6
+    end = start + pkt[1]
+    if msg_id == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+        raw = bytes(pkt[start : min(start + 8, end)]).ljust(8, b"\0")
+        return int(struct.unpack("<Q", raw)[0])
+    raw = bytes(pkt[start : min(start + 4, end)]).ljust(4, b"\0")
+    return int(struct.unpack("<I", raw)[0]) * 1000
+
+
+@dataclass
+class Frame:
+    """The latest state, as the page's status panel and 3-D view show it."""
+
+    t: float = 0.0  # s, vehicle clock
+    q: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    w: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    q_target: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    w_sp: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    motors: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    torque: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    thrust: float = 0.0
+    armed: bool = False
+    mode: str = "-"
+    system_status: int = 0
+    sensors_health_ok: bool | None = None
+    errors_comm: int = 0
+    attitude_source: str = "-"
+    seen_attitude: bool = False
+
+
+@dataclass
+class TelemetryModel:
+    """Decodes records and keeps :class:`Frame` and the plot samples (see the module doc).
+
+    ``vehicle_system``: the flight controller's system id (its HEARTBEATs give mode and armed
+    state; every other sender's HEARTBEAT is a ground station). ``max_samples``: the rolling
+    buffer (None: keep every sample, for a replay).
+    """
+
+    vehicle_system: int = 1
+    max_samples: int | None = 3000
+    frame: Frame = field(default_factory=Frame)
+    records: int = 0
+    decoded: int = 0
+    undecodable: int = 0
+
+    def __post_init__(self) -> None:
+        self._mav = mavlink.MAVLink(None)
+        self._mav.robust_parsing = True
+        self.samples: deque[list[float]] = deque(maxlen=self.max_samples)
+        self.seq = 0  # samples appended since the start
+        self.params: dict[str, float] = {}
+        self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=8)
+        self.gcs_seen: dict[tuple[int, int], tuple[float, int]] = {}  # -> (wall s, MAV_TYPE)
+        self._last_decoded_us: dict[tuple[int, int], int] = {}
+        self._next_sample_t = -math.inf
+        self._sim_attitude = False
+        self._hil_motors = False
+
+    # -- input ---------------------------------------------------------------------------------
+    def feed(self, stamp_us: int, pkt: bytes, t_wall: float = 0.0) -> None:
+        """One tlog record (``stamp_us`` its stamp, ``pkt`` the packet); ``t_wall`` (s) is when
+        it was read, for the ground stations' ages."""
+        self.records += 1
+        if len(pkt) < 10:
+            return
+        msg_id, sysid, compid = _msg_id(pkt)
+        if msg_id not in _WANTED:
+            return
+        if msg_id in _DECIMATED:
+            key = (msg_id, compid)
+            if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+                if compid != SIM_COMPONENT_ID and self._sim_attitude:
+                    return
+            elif msg_id == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS and sysid != (
+                self.vehicle_system
+            ):
+                return
+            t_us = _payload_time_us(pkt, msg_id)
+            last = self._last_decoded_us.get(key)
+            if last is not None and 0 <= t_us - last < SAMPLE_PERIOD_S * 1e6 * 0.5:
+                return
+            self._last_decoded_us[key] = t_us
+        try:
+            msg = self._mav.decode(bytearray(pkt))
+        except Exception:  # a bad CRC or a foreign layout: counted, never fatal
+            self.undecodable += 1
+            return
+        if msg is None or msg.get_type() == "BAD_DATA":
+            self.undecodable += 1
+            return
+        self.decoded += 1
+        self._on_message(msg, sysid, compid, t_wall)
+
+    def _on_message(self, msg: Any, sysid: int, compid: int, t_wall: float) -> None:
+        f = self.frame
+        mid = msg.get_msgId()
+        if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            if compid == SIM_COMPONENT_ID:
+                self._sim_attitude = True
+                f.attitude_source = "simulator (component 51)"
+            elif self._sim_attitude:
+                return
+            else:
+                f.attitude_source = f"system {sysid} component {compid}"
+            q = (msg.q1, msg.q2, msg.q3, msg.q4)
+            n = math.sqrt(sum(x * x for x in q))
+            if not (abs(n - 1.0) < 0.05):
+                return
+            f.q = (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+            f.w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            f.t = msg.time_boot_ms * 1e-3
+            f.seen_attitude = True
+            self._maybe_sample()
+        elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+            q = tuple(msg.q)
+            n = math.sqrt(sum(x * x for x in q))
+            if abs(n - 1.0) < 0.05:
+                qt = (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+                if angle_deg(qt, f.q_target) > 0.1:
+                    self._next_sample_t = -math.inf  # a new target: sample at once
+                f.q_target = qt
+            f.w_sp = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+            f.thrust = msg.thrust
+        elif mid == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+            self._hil_motors = True
+            c = msg.controls
+            f.motors = (c[0], c[1], c[2], c[3])
+            f.armed = bool(msg.mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        elif mid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            if not self._hil_motors:
+                pwm = (msg.servo1_raw, msg.servo2_raw, msg.servo3_raw, msg.servo4_raw)
+                f.motors = tuple(min(1.0, max(0.0, (x - 1000) / 1000.0)) for x in pwm)  # type: ignore[assignment]
+        elif mid == mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET:
+            c = msg.controls
+            f.torque = (c[0], c[1], c[2])
+        elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            if sysid == self.vehicle_system and compid == 1:
+                f.mode = mode_name(msg.custom_mode)
+                f.system_status = msg.system_status
+                if not self._hil_motors:
+                    f.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            elif sysid != self.vehicle_system:
+                self.gcs_seen[(sysid, compid)] = (t_wall, msg.type)
+        elif mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            if sysid == self.vehicle_system:
+                present = msg.onboard_control_sensors_present
+                f.sensors_health_ok = (msg.onboard_control_sensors_health & present) == present
+                f.errors_comm = msg.errors_comm
+        elif mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
+            self.params[str(msg.param_id)] = float(msg.param_value)
+        elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
+            if sysid == self.vehicle_system:
+                self.statustexts.append((f.t, msg.severity, str(msg.text)))
+
+    def _maybe_sample(self) -> None:
+        f = self.frame
+        if f.t < self._next_sample_t - 1.0:  # the clock went back: a restarted simulator
+            self._next_sample_t = -math.inf
+        if self.samples and f.t <= self.samples[-1][0] and self._next_sample_t > -math.inf:
+            return
+        if f.t < self._next_sample_t:
+            return
+        self._next_sample_t = f.t + SAMPLE_PERIOD_S * 0.999
+        row = [
+            round(f.t, 4), *f.q, *f.q_target, *f.w, *f.w_sp, *f.motors, *f.torque, f.thrust,
+            angle_deg(f.q, f.q_target), 1.0 if f.armed else 0.0,
+        ]
+        self.samples.append([round(x, 5) for x in row])
+        self.seq += 1
+
+    # -- output --------------------------------------------------------------------------------
+    def ground_stations(self, t_wall: float) -> list[str]:
+        """The senders other than the vehicle heard within :data:`GCS_TIMEOUT_S`, as
+        ``"sys/comp"`` with ``(GCS)`` for a ground-station type."""
+        out = []
+        for (s, c), (seen, typ) in sorted(self.gcs_seen.items()):
+            if t_wall - seen <= GCS_TIMEOUT_S:
+                out.append(f"{s}/{c}" + (" (GCS)" if typ == mavlink.MAV_TYPE_GCS else ""))
+        return out
+
+    def link_health(self) -> str:
+        """One word or phrase: ok, telemetry lost, sensors unhealthy, waiting."""
+        f = self.frame
+        if not f.seen_attitude:
+            return "waiting for telemetry"
+        if f.system_status == mavlink.MAV_STATE_CRITICAL:
+            return "telemetry lost"
+        if f.sensors_health_ok is False:
+            return "sensors unhealthy"
+        return "ok"
+
+    def samples_since(self, seq: int) -> list[list[float]]:
+        """The samples appended after sample number ``seq`` that are still buffered."""
+        n_new = self.seq - seq
+        if n_new <= 0:
+            return []
+        buf = self.samples
+        n_new = min(n_new, len(buf))
+        return list(buf)[len(buf) - n_new :]
