@@ -13,12 +13,19 @@ Sources, best first:
   mapped to 0..1); optional;
 - armed state: HIL_ACTUATOR_CONTROLS ``mode``, else the vehicle's HEARTBEAT ``base_mode``
   (placed in time by the attitude record nearest in the file); optional;
-- ground truth: HIL_STATE_QUATERNION (our simulator only); optional.
+- ground truth: HIL_STATE_QUATERNION (our simulator only); optional;
+- rate setpoint: ATTITUDE_TARGET's body rates (the law's rate setpoint while armed, as PX4
+  streams it; older logs of ours and other vehicles may carry the feed-forward there);
+- torque demand: ACTUATOR_CONTROL_TARGET controls 0..2 (fraction of each axis's maximum
+  torque, -1..1); optional;
+- parameters: PARAM_VALUE, the last value of each name (our flight controller logs all of them
+  at the start; other logs hold those a ground station asked for); optional.
 """
 
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +50,8 @@ MESSAGE_TYPES = (
     "SERVO_OUTPUT_RAW",
     "HIL_STATE_QUATERNION",
     "HEARTBEAT",
+    "ACTUATOR_CONTROL_TARGET",
+    "PARAM_VALUE",
 )
 """What :func:`load_flight` decodes (every record is still checked and counted)."""
 
@@ -72,6 +81,10 @@ class FlightLog:
     t_disarm: Array | None = None  # s, armed -> disarmed transitions
     motor_source: str = ""
     target_source: str = ""
+    w_sp: Array | None = None  # (M, 3) rate setpoint rad/s at t_target (ATTITUDE_TARGET)
+    t_torque: Array | None = None
+    torque: Array | None = None  # (L, 3) torque demand, fraction of each axis's max, -1..1
+    params: dict[str, float] | None = None  # PARAM_VALUE by name (last value)
 
     @property
     def duration_s(self) -> float:
@@ -193,8 +206,11 @@ def load_flight(
     t_target = at["time_boot_ms"][tsel].astype(float) * 1e-3
     q_target = np.asarray(at["q"][tsel], dtype=float)
     thrust = np.asarray(at["thrust"][tsel], dtype=float)
-    t_target, q_target, thrust = _unit_rows(t_target, q_target, thrust)
-    t_target, q_target, thrust = _sorted_unique(t_target, q_target, thrust)
+    w_sp = np.stack(
+        [at[k][tsel] for k in ("body_roll_rate", "body_pitch_rate", "body_yaw_rate")], axis=1
+    ).astype(float)
+    t_target, q_target, thrust, w_sp = _unit_rows(t_target, q_target, thrust, w_sp)
+    t_target, q_target, thrust, w_sp = _sorted_unique(t_target, q_target, thrust, w_sp)
     if not len(t_target):
         raise FlightLogError(f"{p}: no valid target quaternion in the ATTITUDE_TARGET messages")
 
@@ -229,6 +245,14 @@ def load_flight(
         t_tr, q_tr, w_tr = _unit_rows(t_tr, q_tr, w_tr.astype(float))
         t_tr, q_tr, w_tr = _sorted_unique(t_tr, q_tr, w_tr)
 
+    t_tq = tq = None
+    act = data.get("ACTUATOR_CONTROL_TARGET")
+    if act is not None and len(act):
+        asel = _best_source(act.compid, act.sysid, None)
+        t_tq = act["time_usec"][asel].astype(float) * 1e-6
+        tq = np.asarray(act["controls"][asel][:, :3], dtype=float)
+        t_tq, tq = _sorted_unique(t_tq, tq)
+
     if not math.isfinite(float(t[-1])):
         raise FlightLogError(f"{p}: attitude timestamps are not finite")
     return FlightLog(
@@ -249,7 +273,33 @@ def load_flight(
         t_disarm=t_disarm,
         motor_source=motor_source,
         target_source=_describe(at, tsel),
+        w_sp=w_sp,
+        t_torque=t_tq,
+        torque=tq,
+        params=_params(data),
     )
+
+
+_INT_PARAM_TYPES = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}  # MAV_PARAM_TYPE
+
+
+def _params(data: TlogData) -> dict[str, float] | None:
+    """PARAM_VALUE by name, the last of each; integers decoded bytewise (their bits in the
+    float field, as PX4 and our flight controller send them)."""
+    pv = data.get("PARAM_VALUE")
+    if pv is None or not len(pv):
+        return None
+    out: dict[str, float] = {}
+    order = np.argsort(pv.record_index, kind="stable")
+    for i in order:
+        name = str(pv["param_id"][i])
+        value = float(pv["param_value"][i])
+        fmt = _INT_PARAM_TYPES.get(int(pv["param_type"][i]))
+        if fmt is not None:
+            raw = struct.pack("<f", np.float32(value))
+            value = float(struct.unpack(fmt, raw[: struct.calcsize(fmt)])[0])
+        out[name] = value
+    return out
 
 
 def _heartbeat_disarms(data: TlogData, att_rec: NDArray[np.int64], t_att: Array) -> Array | None:

@@ -162,7 +162,7 @@ def test_the_flight_under_the_view_is_a_normal_run(flight: dict[str, Any]) -> No
     lines = [x for x in flight["stderr"].splitlines() if x.startswith("step ")]
     assert len(lines) == len(TARGETS), flight["stderr"]
     for line, (r, p, y) in zip(lines, TARGETS, strict=True):
-        assert f"to roll {r} pitch {p} yaw {y};" in line, line
+        assert f"to r {r} p {p} y {y};" in line, line
 
 
 def test_replay_serves_every_sample_of_the_flight(flight: dict[str, Any]) -> None:

@@ -89,6 +89,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", type=Path, metavar="DIR", help="write PNG plots to DIR")
     p.add_argument("--html", type=Path, metavar="FILE",
                    help="write one self-contained HTML report (table and embedded plots)")
+    p.add_argument("--export", type=Path, metavar="FILE",
+                   help="write one time-aligned table of the (first) tlog: attitude, target, "
+                        "rates, rate setpoint, motors, torque, estimator error; FILE.csv or "
+                        "FILE.parquet (pyarrow), parameters kept")
+    p.add_argument("--view", nargs="?", type=int, const=0, default=None, metavar="PORT",
+                   help="replay the (first) tlog in the live view's page with a time slider, "
+                        "on http://127.0.0.1:PORT/ (default: a free port), until Ctrl-C")
     p.add_argument("--vehicle", metavar="FILE",
                    help="vehicle TOML (or a name in sitl/vehicles) for the time-optimal bound "
                         "(default: the Iris-class default vehicle)")
@@ -226,12 +233,15 @@ def run(args: argparse.Namespace) -> int:
         for text in can_texts:
             print()
             print(text)
+    written: list[Path] = []
     try:
         if args.csv:
             write_csv(analyses, args.csv)
+            written.append(args.csv)
         images: list[Path] = []
         if args.plots:
             images = make_plots(analyses, args.plots, can_logs)
+            written += images
         if args.html:
             if not images and (analyses or can_logs):
                 with tempfile.TemporaryDirectory() as tmp:
@@ -239,10 +249,55 @@ def run(args: argparse.Namespace) -> int:
                     write_html(analyses, args.html, imgs, can_texts)
             else:
                 write_html(analyses, args.html, images, can_texts)
+            written.append(args.html)
+        if args.export:
+            from analysis.export import ExportError, write_table
+
+            if not analyses:
+                _err("error: --export needs a tlog that could be analysed")
+                return max(code, EXIT_ANALYSIS)
+            try:
+                written += write_table(analyses[0].flight, args.export)
+            except ExportError as exc:
+                _err(f"error: {exc}")
+                return EXIT_USAGE
     except OSError as exc:
         _err(f"error: cannot write the output: {exc}")
         return EXIT_USAGE
+    if written:
+        # on stderr with --json, so stdout stays one JSON object
+        out = sys.stderr if args.json else sys.stdout
+        print("\nwrote:", file=out)
+        for w in written:
+            print(f"  {w}", file=out)
+    if args.view is not None:
+        if not tlogs:
+            _err("error: --view needs a tlog")
+            return EXIT_USAGE
+        return max(code, _replay(tlogs[0], args.view))
     return code
+
+
+def _replay(tlog: Path, port: int) -> int:
+    """Serve the view's page replaying ``tlog`` until Ctrl-C."""
+    import threading
+
+    from view.server import ViewError, ViewServer
+
+    try:
+        server = ViewServer(tlog, follow=False, port=port).start()
+    except ViewError as exc:
+        _err(f"error: --view: {exc}")
+        return EXIT_USAGE
+    print(f"{PROG}: replaying {tlog.name} on {server.url} (time slider; Ctrl-C stops)",
+          file=sys.stderr, flush=True)
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        print(f"{PROG}: view closed", file=sys.stderr)
+    finally:
+        server.stop()
+    return EXIT_OK
 
 
 def main(argv: list[str] | None = None) -> int:

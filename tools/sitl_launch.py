@@ -217,6 +217,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-v", "--verbose", action="store_true", help="relay the children's logs")
     p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no step lines (scenario) or status line (--gcs) on stderr while it runs",
+    )
+    p.add_argument(
         "--view",
         nargs="?",
         type=int,
@@ -513,6 +518,8 @@ def _start_view_and_progress(
         progress = ConsoleProgress(tlog, args.gcs, sys.stderr, view.model, view.lock)
     else:
         progress = ConsoleProgress(tlog, args.gcs, sys.stderr)
+    if args.no_progress:
+        progress.enabled = False
     return view, progress
 
 

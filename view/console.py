@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
+from analysis.report import step_axis_name, target_text
 from view.follow import TlogFollower
 from view.telemetry import COLUMNS, TelemetryModel, angle_deg
 
@@ -39,28 +40,6 @@ def euler_deg(q: Sequence[float]) -> tuple[float, float, float]:
 def attitude_text(q: Sequence[float]) -> str:
     r, p, y = euler_deg(q)
     return f"roll {r:6.1f} pitch {p:6.1f} yaw {y:6.1f}"
-
-
-def step_axis_name(q_from: Sequence[float], q_to: Sequence[float]) -> str:
-    """The axis of the rotation from ``q_from`` to ``q_to`` seen in the body at the start:
-    ``roll+``/``pitch-``/``yaw+``... when within 15 degrees of a body axis, else the unit
-    vector (FRD) as ``x+0.50 y-0.20 z-0.84``."""
-    a, b = q_from, q_to
-    # body-frame rotation conj(a) * b, shortest way
-    w = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
-    x = a[0] * b[1] - a[1] * b[0] - a[2] * b[3] + a[3] * b[2]
-    y = a[0] * b[2] + a[1] * b[3] - a[2] * b[0] - a[3] * b[1]
-    z = a[0] * b[3] - a[1] * b[2] + a[2] * b[1] - a[3] * b[0]
-    if w < 0:
-        x, y, z = -x, -y, -z
-    n = math.sqrt(x * x + y * y + z * z)
-    if n < 1e-9:
-        return "-"
-    v = (x / n, y / n, z / n)
-    k = max(range(3), key=lambda i: abs(v[i]))
-    if abs(v[k]) >= math.cos(math.radians(15.0)):
-        return ("roll", "pitch", "yaw")[k] + ("+" if v[k] > 0 else "-")
-    return f"x{v[0]:+.2f} y{v[1]:+.2f} z{v[2]:+.2f}"
 
 
 def gcs_text(stations: list[str]) -> str:
@@ -122,7 +101,6 @@ class StepAnnouncer:
         self._count = 0
 
     def _line(self, s: _Step, t_end: float) -> str:
-        r, p, y = euler_deg(s.q_to)
         size = angle_deg(s.q_from, s.q_to)
         settle = s.last_outside - s.t_start
         within = (
@@ -132,7 +110,7 @@ class StepAnnouncer:
         )
         return (
             f"step {s.number} at {s.t_start:6.2f} s: {step_axis_name(s.q_from, s.q_to):<7} "
-            f"{size:5.1f} deg to roll {round(r)} pitch {round(p)} yaw {round(y)}; {within}"
+            f"{size:5.1f} deg to {target_text(s.q_to)}; {within}"
         )
 
     def poll(self) -> list[str]:
@@ -187,10 +165,11 @@ class ConsoleProgress:
         self.steps = None if gcs else StepAnnouncer(model)
         self._next = 0.0
         self._dirty = False  # a status line without its newline is on the terminal
+        self.enabled = True
 
     def tick(self, t_wall: float | None = None) -> None:
         now = time.monotonic() if t_wall is None else t_wall
-        if now < self._next:
+        if now < self._next or not self.enabled:
             return
         self._next = now + self.READ_PERIOD_S
         try:
@@ -210,6 +189,8 @@ class ConsoleProgress:
 
     def finish(self) -> None:
         """Read the rest; the last step's line; end the status line."""
+        if not self.enabled:
+            return
         try:
             if self.follower is not None:
                 self.follower.poll()

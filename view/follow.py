@@ -10,7 +10,7 @@ import threading
 import time
 from pathlib import Path
 
-from view.telemetry import RecordSplitter, TelemetryModel
+from view.telemetry import WANTED, RecordSplitter, TelemetryModel
 
 
 class TlogFollower:
@@ -40,7 +40,7 @@ class TlogFollower:
         if not data:
             return 0
         self.offset += len(data)
-        records = self._splitter.feed(data)
+        records = self._splitter.feed(data, WANTED)
         now = time.monotonic()
         with self.lock:
             feed = self.model.feed

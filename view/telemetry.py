@@ -28,6 +28,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from protocol.mavlink import crc16
+
 SIM_COMPONENT_ID = 51
 SAMPLE_PERIOD_S = 0.02
 """One plot sample per 20 ms of the vehicle's clock (50 Hz, the ground-station stream rate)."""
@@ -64,6 +66,9 @@ _DECIMATED = {
     mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS,
 }
 _TS = struct.Struct(">Q")
+_INT_TYPES = {5: "<I", 6: "<i"}  # MAV_PARAM_TYPE UINT32, INT32 (smaller ones: bytewise too)
+WANTED = frozenset(_WANTED)
+"""The message ids the model reads (for :meth:`RecordSplitter.feed`)."""
 
 
 def mode_name(custom_mode: int) -> str:
@@ -93,27 +98,93 @@ class RecordSplitter:
         self._buf = bytearray()
         self.skipped = 0
 
-    def feed(self, data: bytes) -> list[tuple[int, bytes]]:
+    def feed(
+        self, data: bytes, wanted: frozenset[int] | set[int] | None = None
+    ) -> list[tuple[int, bytes]]:
+        """The complete records in what was fed so far; ``wanted``: only records of these
+        message ids (the others are skipped without being copied)."""
         buf = self._buf
         buf += data
         out: list[tuple[int, bytes]] = []
         i, n = 0, len(buf)
-        while n - i >= 8 + 8:
+        unpack_ts = _TS.unpack_from
+        while n - i >= 8 + 10:
             magic = buf[i + 8]
             if magic == 0xFD:
                 size = buf[i + 9] + 12 + (13 if buf[i + 10] & 1 else 0)
+                msg_id = buf[i + 15] | (buf[i + 16] << 8) | (buf[i + 17] << 16)
             elif magic == 0xFE:
                 size = buf[i + 9] + 8
+                msg_id = buf[i + 13]
             else:
                 i += 1
                 self.skipped += 1
                 continue
             if n - i < 8 + size:
                 break
-            out.append((_TS.unpack_from(buf, i)[0], bytes(buf[i + 8 : i + 8 + size])))
+            if wanted is None or msg_id in wanted:
+                out.append((unpack_ts(buf, i)[0], bytes(buf[i + 8 : i + 8 + size])))
             i += 8 + size
         del buf[:i]
         return out
+
+
+class _Fields:
+    """A decoded message's fields as attributes (what :meth:`TelemetryModel._on_message`
+    reads from pymavlink's messages too)."""
+
+    def __init__(self, names: tuple[str, ...], values: tuple[Any, ...]) -> None:
+        self.__dict__.update(zip(names, values, strict=True))
+
+
+class _FastDecoder:
+    """Struct-unpacks one numeric message type's payload (zero-padded, as MAVLink 2 trims it)
+    after checking its CRC: a fifth of pymavlink's ``decode`` cost. Array fields come back as
+    tuples."""
+
+    def __init__(self, cls: Any) -> None:
+        self.unpack = cls.unpacker.unpack
+        self.size = cls.unpacker.size
+        self.crc_extra = bytes([cls.crc_extra])
+        self.groups = tuple(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        self.names = tuple(n for n, _ in self.groups)
+
+    def __call__(self, pkt: bytes) -> _Fields | None:
+        start = 10 if pkt[0] == 0xFD else 6
+        plen = pkt[1]
+        end = start + plen
+        if len(pkt) < end + 2 or plen > self.size:
+            return None
+        if crc16(pkt[1:end] + self.crc_extra) != pkt[end] | (pkt[end + 1] << 8):
+            return None
+        payload = pkt[start:end]
+        if plen < self.size:
+            payload += bytes(self.size - plen)
+        vals = self.unpack(payload)
+        out: list[Any] = []
+        i = 0
+        for _, n in self.groups:
+            if n:
+                out.append(vals[i : i + n])
+                i += n
+            else:
+                out.append(vals[i])
+                i += 1
+        return _Fields(self.names, tuple(out))
+
+
+_FAST = {
+    cls.id: _FastDecoder(cls)
+    for cls in (
+        mavlink.MAVLink_heartbeat_message,
+        mavlink.MAVLink_sys_status_message,
+        mavlink.MAVLink_attitude_quaternion_message,
+        mavlink.MAVLink_attitude_target_message,
+        mavlink.MAVLink_hil_actuator_controls_message,
+        mavlink.MAVLink_servo_output_raw_message,
+        mavlink.MAVLink_actuator_control_target_message,
+    )
+}
 
 
 def _msg_id(pkt: bytes) -> tuple[int, int, int]:
@@ -205,24 +276,37 @@ class TelemetryModel:
             ):
                 return
             t_us = _payload_time_us(pkt, msg_id)
-            last = self._last_decoded_us.get(key)
-            if last is not None and 0 <= t_us - last < SAMPLE_PERIOD_S * 1e6 * 0.5:
+            if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+                # the attitude makes the samples: decode it when the next one is due
+                t = t_us * 1e-6
+                if self._next_sample_t - 1.0 <= t < self._next_sample_t:
+                    return
+            elif (last := self._last_decoded_us.get(key)) is not None and (
+                0 <= t_us - last < SAMPLE_PERIOD_S * 1e6 * 0.9
+            ):
                 return
             self._last_decoded_us[key] = t_us
-        try:
-            msg = self._mav.decode(bytearray(pkt))
-        except Exception:  # a bad CRC or a foreign layout: counted, never fatal
-            self.undecodable += 1
+        if msg_id == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW and self._hil_motors:
             return
-        if msg is None or msg.get_type() == "BAD_DATA":
+        fast = _FAST.get(msg_id)
+        msg: Any
+        if fast is not None:
+            msg = fast(pkt)
+        else:
+            try:
+                msg = self._mav.decode(bytearray(pkt))
+            except Exception:  # a bad CRC or a foreign layout: counted, never fatal
+                msg = None
+            if msg is not None and msg.get_type() == "BAD_DATA":
+                msg = None
+        if msg is None:
             self.undecodable += 1
             return
         self.decoded += 1
-        self._on_message(msg, sysid, compid, t_wall)
+        self._on_message(msg_id, msg, sysid, compid, t_wall)
 
-    def _on_message(self, msg: Any, sysid: int, compid: int, t_wall: float) -> None:
+    def _on_message(self, mid: int, msg: Any, sysid: int, compid: int, t_wall: float) -> None:
         f = self.frame
-        mid = msg.get_msgId()
         if mid == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             if compid == SIM_COMPONENT_ID:
                 self._sim_attitude = True
@@ -276,7 +360,11 @@ class TelemetryModel:
                 f.sensors_health_ok = (msg.onboard_control_sensors_health & present) == present
                 f.errors_comm = msg.errors_comm
         elif mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
-            self.params[str(msg.param_id)] = float(msg.param_value)
+            value = float(msg.param_value)
+            if msg.param_type in _INT_TYPES:  # bytewise: the integer's bits in the float
+                raw = struct.pack("<f", value)
+                value = float(struct.unpack(_INT_TYPES[msg.param_type], raw)[0])
+            self.params[str(msg.param_id)] = value
         elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
             if sysid == self.vehicle_system:
                 self.statustexts.append((f.t, msg.severity, str(msg.text)))

@@ -1,0 +1,109 @@
+#!/usr/bin/env python3
+"""What the live view costs the flight: the default demo in lockstep, three ways, interleaved.
+
+- ``base``: ``sitl_launch.py --no-progress`` (no console progress, no view);
+- ``progress``: the default (one line per step on the console, from the tlog);
+- ``view``: ``--view`` with headless Chromium showing the page for the whole flight (it polls
+  ten times a second, as a person's browser does).
+
+Reports the median wall time of each (the launcher's own ``wall_time_s``, start-up included)
+and the ratios to ``base`` measured in the same run. The issue's budget: the view may slow the
+flight by at most 10 %.
+
+    python tools/bench_view.py [--rounds 3] [--scenario FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+LAUNCH = ROOT / "tools" / "sitl_launch.py"
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def run_once(mode: str, logs: Path, scenario: Path | None, chromium: str | None) -> float:
+    """One flight; returns the launcher's wall time, s."""
+    argv = [sys.executable, str(LAUNCH), "--json", "--log-dir", str(logs)]
+    if scenario is not None:
+        argv += ["--scenario", str(scenario)]
+    if mode == "base":
+        argv.append("--no-progress")
+    if mode == "view":
+        argv += ["--view", "0"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=str(ROOT))
+    browser: subprocess.Popen[bytes] | None = None
+    profile = tempfile.mkdtemp(prefix="bench_view_")
+
+    def watch_stderr() -> None:
+        nonlocal browser
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            if "live view on " in line and chromium is not None and browser is None:
+                url = line.split("live view on ")[1].split()[0]
+                browser = subprocess.Popen(
+                    [chromium, "--headless", "--no-sandbox", "--disable-gpu",
+                     "--disable-background-networking", "--disable-component-update",
+                     "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
+                     "--remote-debugging-port=0", "--window-size=1260,720", url],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                    start_new_session=True,
+                )
+
+    t = threading.Thread(target=watch_stderr, daemon=True)
+    t.start()
+    assert proc.stdout is not None
+    out = proc.stdout.read()
+    proc.wait(timeout=600)
+    t.join(timeout=5)
+    if browser is not None:
+        os.killpg(browser.pid, signal.SIGTERM)
+        browser.wait(timeout=10)
+    shutil.rmtree(profile, ignore_errors=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"bench_view: the {mode} run failed with {proc.returncode}")
+    return float(json.loads(out)["wall_time_s"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
+    p.add_argument("--scenario", type=Path, default=None, help="scenario (default: the demo)")
+    args = p.parse_args(argv)
+    chromium = _chromium()
+    if chromium is None:
+        print("bench_view: no chromium (bash scripts/browser.sh): the view runs without a "
+              "browser", file=sys.stderr)
+    times: dict[str, list[float]] = {"base": [], "progress": [], "view": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):
+            for mode in times:
+                times[mode].append(run_once(mode, Path(tmp), args.scenario, chromium))
+                time.sleep(0.5)
+            print(f"round {r + 1}: " + ", ".join(f"{m} {v[-1]:.2f} s" for m, v in times.items()),
+                  file=sys.stderr)
+    med = {m: statistics.median(v) for m, v in times.items()}
+    base = med["base"]
+    for m, v in med.items():
+        print(f"{m:<9} median {v:6.2f} s  ratio to base {v / base:5.3f}  "
+              f"(runs: {', '.join(f'{x:.2f}' for x in times[m])})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
