@@ -168,6 +168,14 @@ class FlightController:
             clock = SimClock(lambda: self.t_sim) if self.opt.lockstep else None
             self.tlog = TlogWriter(self.opt.tlog_path, clock_us=clock)
             self.tlog.open()
+            # the log names the parameters it was flown with (logged, not sent; a codec of
+            # its own, so the link's sequence numbers show no gap): reports list the ones that
+            # differ from the defaults
+            own = mavlink.MAVLink(None, srcSystem=self.opt.system_id, srcComponent=1)
+            for name in self.store.names:
+                pv = self.gcs.param_value(name)
+                if pv is not None:
+                    self._log(pv.pack(own))
         self.running = True
 
     def close(self) -> None:
