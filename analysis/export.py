@@ -150,7 +150,8 @@ def write_table(f: FlightLog, path: str | Path) -> list[Path]:
             import pyarrow.parquet as pq
         except ImportError:
             raise ExportError(
-                "Parquet needs pyarrow: pip install 'slerp-sitl[export]' (or use a .csv name)"
+                "Parquet needs pyarrow (the export extra): .venv/bin/pip install pyarrow, or "
+                "give a .csv name"
             ) from None
         table = pa.table(
             {k: pa.array(v, type=pa.float64(), from_pandas=True) for k, v in cols.items()}

@@ -157,7 +157,12 @@ def test_tlog_stamps_carry_the_simulated_time(flight: dict[str, Any]) -> None:
                          text=True, timeout=60).stdout
     m = re.search(r"Total time \(mm:ss\):\s+(\d+):(\d+)", out)
     assert m, out
-    assert int(m.group(1)) * 60 + int(m.group(2)) == pytest.approx(f.duration_s, abs=1.0)
+    total = int(m.group(1)) * 60 + int(m.group(2))
+    # mavsummarize spans the first to the last HEARTBEAT (1 Hz of wall time, and one at the
+    # disarm): on the simulated axis that is the flight up to its disarm, not the few wall
+    # seconds a lockstep run takes
+    assert f.t_disarm is not None and len(f.t_disarm) == 1
+    assert f.t_disarm[0] - 1.0 <= total <= f.duration_s + 1.0, (total, f.t_disarm, out)
 
 
 def test_every_record_decodes_with_pymavlinks_dialect(flight: dict[str, Any]) -> None:
@@ -240,3 +245,53 @@ def test_export_csv_and_parquet_hold_the_same_aligned_table(flight: dict[str, An
     with open(tmp / "x.params.csv") as fh:
         params = {r["name"]: float(r["value"]) for r in csv.DictReader(fh)}
     assert params == pytest.approx(f.params)
+
+
+def test_gcs_mode_shows_a_status_line_with_the_ground_station_and_stops_on_ctrl_c(
+    tmp_path: Path,
+) -> None:
+    """--gcs: the status line names the ground station that talks to the flight controller;
+    Ctrl-C (SIGINT) gets a word and exit code 0 (the way --gcs is meant to end)."""
+    import signal
+    import socket
+    import threading
+    import time
+
+    from tools.procs import free_udp_port
+
+    gcs_rx, fc_rx, sim = free_udp_port(), free_udp_port(), free_udp_port()
+    proc = subprocess.Popen(
+        [sys.executable, str(LAUNCH), "--gcs", "--can", "none", "--sim-port", str(sim),
+         "--gcs-port", f"{gcs_rx}:{fc_rx}", "--log-dir", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(ROOT),
+    )
+    err: list[str] = []
+    seen = threading.Event()
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            err.append(line)
+            if "ground stations: 255/190 (GCS)" in line:
+                seen.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, 8, 0, 0, 0, 3)
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", gcs_rx))
+            deadline = time.monotonic() + 40
+            while not seen.is_set() and time.monotonic() < deadline:
+                s.sendto(hb.pack(mav), ("127.0.0.1", fc_rx))
+                time.sleep(0.5)
+        assert seen.is_set(), "".join(err)
+        status = next(x for x in err if "ground stations: 255/190" in x)
+        assert "STABILIZED disarmed" in status and "link ok" in status, status
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+    time.sleep(0.2)
+    text = "".join(err)
+    assert proc.returncode == 0, text
+    assert "interrupted (Ctrl-C)" in text and "sitl_launch: stopped" in text

@@ -10,7 +10,7 @@ Reports the median wall time of each (the launcher's own ``wall_time_s``, start-
 and the ratios to ``base`` measured in the same run. The issue's budget: the view may slow the
 flight by at most 10 %.
 
-    python tools/bench_view.py [--rounds 3] [--scenario FILE]
+    python tools/bench_view.py [--rounds 3] [--modes base,progress,view] [--scenario FILE]
 """
 
 from __future__ import annotations
@@ -50,10 +50,13 @@ def run_once(mode: str, logs: Path, scenario: Path | None, chromium: str | None)
     browser: subprocess.Popen[bytes] | None = None
     profile = tempfile.mkdtemp(prefix="bench_view_")
 
+    err: list[str] = []
+
     def watch_stderr() -> None:
         nonlocal browser
         assert proc.stderr is not None
         for line in proc.stderr:
+            err.append(line)
             if "live view on " in line and chromium is not None and browser is None:
                 url = line.split("live view on ")[1].split()[0]
                 browser = subprocess.Popen(
@@ -76,7 +79,8 @@ def run_once(mode: str, logs: Path, scenario: Path | None, chromium: str | None)
         browser.wait(timeout=10)
     shutil.rmtree(profile, ignore_errors=True)
     if proc.returncode != 0:
-        raise SystemExit(f"bench_view: the {mode} run failed with {proc.returncode}")
+        tail = "".join(err[-20:]) + out[-3000:]
+        raise SystemExit(f"bench_view: the {mode} run failed with {proc.returncode}:\n{tail}")
     return float(json.loads(out)["wall_time_s"])
 
 
@@ -84,12 +88,17 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
     p.add_argument("--scenario", type=Path, default=None, help="scenario (default: the demo)")
+    p.add_argument("--modes", default="base,progress,view",
+                   help="comma-separated, base first (default %(default)s)")
     args = p.parse_args(argv)
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if not modes or modes[0] != "base" or not set(modes) <= {"base", "progress", "view"}:
+        p.error("--modes: base first, then any of progress, view")
     chromium = _chromium()
     if chromium is None:
         print("bench_view: no chromium (bash scripts/browser.sh): the view runs without a "
               "browser", file=sys.stderr)
-    times: dict[str, list[float]] = {"base": [], "progress": [], "view": []}
+    times: dict[str, list[float]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
             for mode in times:
@@ -100,8 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     med = {m: statistics.median(v) for m, v in times.items()}
     base = med["base"]
     for m, v in med.items():
-        print(f"{m:<9} median {v:6.2f} s  ratio to base {v / base:5.3f}  "
-              f"(runs: {', '.join(f'{x:.2f}' for x in times[m])})")
+        # each round's ratio to the base run next to it: the machine's load drifts slowly
+        paired = statistics.median(x / b for x, b in zip(times[m], times["base"], strict=True))
+        print(f"{m:<9} median {v:6.2f} s  ratio of medians {v / base:5.3f}  median of paired "
+              f"ratios {paired:5.3f}  (runs: {', '.join(f'{x:.2f}' for x in times[m])})")
     return 0
 
 

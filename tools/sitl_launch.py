@@ -6,8 +6,9 @@ test stand, prints a table per step, writes the tlog under logs/ and exits 0 onl
 settled within 2 degrees. With ``--gcs``: starts both in real time and stays up for ground
 stations (QGroundControl/MAVProxy on UDP 14550, MAVSDK on 14540) until Ctrl-C.
 
-Exit codes: 0 success; 1 a step did not settle (or the analysis failed); 2 bad arguments or
-files; 3 a child process died or failed; 4 timed out; 130 interrupted.
+Exit codes: 0 success (with ``--gcs``: stopped by Ctrl-C, its normal end); 1 a step did not
+settle (or the analysis failed); 2 bad arguments or files; 3 a child process died or failed;
+4 timed out; 130 a scenario interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -217,6 +218,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-v", "--verbose", action="store_true", help="relay the children's logs")
     p.add_argument(
+        "--view-wait",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="with --view and a scenario: start the flight when the page is first open, at "
+        "most S seconds after the address is printed (default %(default)g; 0: at once)",
+    )
+    p.add_argument(
         "--no-progress",
         action="store_true",
         help="no step lines (scenario) or status line (--gcs) on stderr while it runs",
@@ -372,6 +381,15 @@ def _run(
         print(f"sitl_launch: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
+        if view is not None and scenario is not None and args.view_wait > 0:
+            # a lockstep demo is over in seconds: let the page be there from the start
+            print(f"sitl_launch: the flight starts when the page is open (at most "
+                  f"{args.view_wait:g} s)", file=sys.stderr, flush=True)
+            try:
+                view.page_polled.wait(args.view_wait)
+            except KeyboardInterrupt:
+                print("sitl_launch: interrupted (Ctrl-C) before the flight", file=sys.stderr)
+                return EXIT_INTERRUPTED
         code = _fly(args, scenario, lockstep, sim_port, gcs_ports, tlog, sim_argv, fc_argv,
                     quiet, progress)
         if view is not None and scenario is not None and code != EXIT_INTERRUPTED and (
@@ -423,7 +441,9 @@ def _fly(
             dead = [c for c in (sim, fc) if c.poll() is not None]
             if dead or time.monotonic() > link_deadline or interrupted.is_set():
                 if interrupted.is_set():
-                    return EXIT_INTERRUPTED
+                    print("sitl_launch: interrupted (Ctrl-C) before the link was up; stopped",
+                          file=sys.stderr)
+                    return EXIT_OK if args.gcs else EXIT_INTERRUPTED
                 why = (
                     ", ".join(f"{c.name} exited with {c.poll()}" for c in dead)
                     or "timed out after 20 s"

@@ -25,13 +25,28 @@ from typing import Any
 from urllib.parse import parse_qs, urlparse
 
 from view.follow import TlogFollower
-from view.telemetry import COLUMNS, TelemetryModel
+from view.telemetry import COLUMNS, SAMPLE_PERIOD_S, TelemetryModel
 
 log = logging.getLogger(__name__)
 
 PAGE = Path(__file__).with_name("page.html")
 POLL_S = 0.05
 MAX_REPLAY_SAMPLES = 60_000
+
+
+BYTES_PER_SIM_S = 60_000
+"""About what our flight controller's tlog grows by per simulated second (87 kB measured for
+the default demo; taken low, so a replay errs toward fewer samples)."""
+
+
+def replay_period_s(tlog: Path) -> float:
+    """The sample period for a replay of ``tlog``: 20 ms, longer for a log so long that it
+    would give more than :data:`MAX_REPLAY_SAMPLES` samples (estimated from its size)."""
+    try:
+        size = tlog.stat().st_size
+    except OSError:
+        return SAMPLE_PERIOD_S
+    return max(SAMPLE_PERIOD_S, size / BYTES_PER_SIM_S / MAX_REPLAY_SAMPLES)
 
 
 class ViewError(OSError):
@@ -66,7 +81,8 @@ class ViewServer:
         self.rate_max_dps = rate_max_dps
         self.title = title or self.tlog.name
         self.model = TelemetryModel(
-            vehicle_system=vehicle_system, max_samples=3000 if follow else None
+            vehicle_system=vehicle_system, max_samples=3000 if follow else None,
+            sample_period_s=SAMPLE_PERIOD_S if follow else replay_period_s(self.tlog),
         )
         self.lock = threading.Lock()
         self.requests = 0
@@ -76,6 +92,7 @@ class ViewServer:
         self._follower = TlogFollower(self.tlog, self.model, self.lock)
         self._history: deque[tuple[float, float]] = deque(maxlen=int(3.0 / POLL_S))
         self.finished = False  # replay: the whole file has been read
+        self.page_polled = threading.Event()  # a page asked for data at least once
 
     @property
     def url(self) -> str:
@@ -138,7 +155,8 @@ class ViewServer:
         self._stop.set()
         for t in [t for t in self._threads if t.name == "view-tlog"]:
             t.join(timeout=2.0)
-        model = TelemetryModel(vehicle_system=self.model.vehicle_system, max_samples=None)
+        model = TelemetryModel(vehicle_system=self.model.vehicle_system, max_samples=None,
+                               sample_period_s=replay_period_s(self.tlog))
         follower = TlogFollower(self.tlog, model, threading.Lock())
         try:
             follower.poll()
@@ -225,6 +243,7 @@ class _Handler(BaseHTTPRequestHandler):
             if url.path in ("/", "/index.html"):
                 self._send(PAGE.read_bytes(), "text/html; charset=utf-8")
             elif url.path == "/data":
+                self.view.page_polled.set()
                 qs = parse_qs(url.query)
                 try:
                     since = int(qs.get("since", ["0"])[0])

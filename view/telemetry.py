@@ -233,11 +233,13 @@ class TelemetryModel:
 
     ``vehicle_system``: the flight controller's system id (its HEARTBEATs give mode and armed
     state; every other sender's HEARTBEAT is a ground station). ``max_samples``: the rolling
-    buffer (None: keep every sample, for a replay).
+    buffer (None: keep every sample, for a replay). ``sample_period_s``: one sample per this
+    much of the vehicle's clock (a replay of a long log takes a longer one).
     """
 
     vehicle_system: int = 1
     max_samples: int | None = 3000
+    sample_period_s: float = SAMPLE_PERIOD_S
     frame: Frame = field(default_factory=Frame)
     records: int = 0
     decoded: int = 0
@@ -282,7 +284,7 @@ class TelemetryModel:
                 if self._next_sample_t - 1.0 <= t < self._next_sample_t:
                     return
             elif (last := self._last_decoded_us.get(key)) is not None and (
-                0 <= t_us - last < SAMPLE_PERIOD_S * 1e6 * 0.9
+                0 <= t_us - last < self.sample_period_s * 1e6 * 0.9
             ):
                 return
             self._last_decoded_us[key] = t_us
@@ -377,7 +379,7 @@ class TelemetryModel:
             return
         if f.t < self._next_sample_t:
             return
-        self._next_sample_t = f.t + SAMPLE_PERIOD_S * 0.999
+        self._next_sample_t = f.t + self.sample_period_s * 0.999
         row = [
             round(f.t, 4), *f.q, *f.q_target, *f.w, *f.w_sp, *f.motors, *f.torque, f.thrust,
             angle_deg(f.q, f.q_target), 1.0 if f.armed else 0.0,
