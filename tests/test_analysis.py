@@ -213,11 +213,12 @@ def test_cli_table_json_csv_html_plots(flight: tuple[Path, Path | None], tmp_pat
         assert float(row["settling_time_s"]) == pytest.approx(s["settling_time_s"])
         assert float(row["step_deg"]) == pytest.approx(s["step_deg"])
     names = sorted(p.name for p in plots.glob("*.png"))
-    assert names == ["attitude.png", "error.png", "motors.png", "rates.png", "steps.png"]
+    assert names == ["attitude.png", "error.png", "motors.png", "rates.png", "steps.png",
+                     "torque.png"]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in plots.glob("*.png"))
     page = out_html.read_text()
     srcs = re.findall(r"src='([^']*)'", page)
-    assert len(srcs) == 5 and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert len(srcs) == len(names) and all(s.startswith("data:image/png;base64,") for s in srcs)
     assert "<link" not in page and "<script" not in page and "http" not in page
     assert page.count("<tr>") == len(steps) + 1
 
