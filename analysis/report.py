@@ -89,9 +89,12 @@ def analyze(
     rate_max_rad_s: float = math.inf,
     band_deg: float = SETTLE_BAND_DEG,
     min_step_deg: float = 0.5,
+    params: dict[str, float] | None = None,
 ) -> LogAnalysis:
     """Step metrics of ``flight`` and, when a vehicle is given (and analysis.bounds is
-    available), the time-optimal bound of every step (rate limit ``rate_max_rad_s``)."""
+    available), the time-optimal bound of every step (rate limit ``rate_max_rad_s``).
+    ``params``: the flight controller's parameters when the caller knows them (the launcher
+    does); default: the PARAM_VALUEs in the log, if a ground station asked for them."""
     steps = step_metrics(
         flight.t, flight.q, flight.t_target, flight.q_target, flight.w, flight.t_motors,
         flight.motors, t_stops=flight.t_disarm, min_change_deg=min_step_deg, band_deg=band_deg,
@@ -140,7 +143,8 @@ def analyze(
     return LogAnalysis(
         label=label, flight=flight, steps=steps, bounds=bounds, notes=tuple(notes),
         vehicle_name=getattr(vehicle, "name", None) if vehicle is not None else None,
-        params_changed=params_changed(flight.params), rate_max_rad_s=rate_max_rad_s,
+        params_changed=params_changed(params if params is not None else flight.params),
+        rate_max_rad_s=rate_max_rad_s,
     )
 
 
@@ -450,7 +454,7 @@ def _rate_text(rate_max_rad_s: float) -> str:
 def params_text(changed: dict[str, tuple[float | None, float]] | None) -> str:
     """The parameters that differ from the defaults, as ``NAME value (default d)``."""
     if changed is None:
-        return "not in the log (no PARAM_VALUE)"
+        return "not in the log (no ground station asked for them)"
     if not changed:
         return "all at their defaults"
     parts = []

@@ -107,6 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", help="tlog file path (default: a new timestamped file in --log-dir)")
     p.add_argument("--no-tlog", action="store_true", help="do not write a tlog")
     p.add_argument(
+        "--tlog-wall-clock",
+        action="store_true",
+        help="lockstep: stamp tlog records with the wall clock (default: the run's start plus "
+        "the simulated time, so standard tools show the flight's own time axis)",
+    )
+    p.add_argument(
         "--params",
         default="fc.parm",
         help="parameter file (MAVProxy .parm), loaded at start and saved on every "
@@ -200,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         scenario=scenario,
         exit_after_scenario=not args.stay,
         esc_status=args.esc_status,
+        tlog_wall_clock=args.tlog_wall_clock,
         # as the simulator: no spinning when a CAN hub (a third process) shares the CPUs
         spin_wait_s=0.0 if bus_has_relay_process(args.can) else args.lockstep_spin_us / 1e6,
     )

@@ -85,6 +85,8 @@ class FcOptions:
     link_delay_comp: bool = True
     #: stream ESC_STATUS (291) from the CAN ESCs; off: pymavlink's dialects do not decode it
     esc_status: bool = False
+    #: stamp tlog records with the wall clock in lockstep too (to compare two processes' logs)
+    tlog_wall_clock: bool = False
     extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
         default_factory=list
     )
@@ -165,17 +167,10 @@ class FlightController:
             from protocol.tlog import SimClock, TlogWriter
 
             # lockstep: stamps on the simulated time from the start of the run (DESIGN.md)
-            clock = SimClock(lambda: self.t_sim) if self.opt.lockstep else None
+            sim_clock = self.opt.lockstep and not self.opt.tlog_wall_clock
+            clock = SimClock(lambda: self.t_sim) if sim_clock else None
             self.tlog = TlogWriter(self.opt.tlog_path, clock_us=clock)
             self.tlog.open()
-            # the log names the parameters it was flown with (logged, not sent; a codec of
-            # its own, so the link's sequence numbers show no gap): reports list the ones that
-            # differ from the defaults
-            own = mavlink.MAVLink(None, srcSystem=self.opt.system_id, srcComponent=1)
-            for name in self.store.names:
-                pv = self.gcs.param_value(name)
-                if pv is not None:
-                    self._log(pv.pack(own))
         self.running = True
 
     def close(self) -> None:

@@ -174,17 +174,24 @@ def test_every_record_decodes_with_pymavlinks_dialect(flight: dict[str, Any]) ->
         types[m.get_type()] = types.get(m.get_type(), 0) + 1
     conn.close()
     assert not [t for t in types if t.startswith("UNKNOWN") or t == "BAD_DATA"], types
-    assert types.get("PARAM_VALUE", 0) > 10  # the parameters it flew with
+    assert types.get("ATTITUDE_TARGET", 0) > 100 and types.get("HIL_ACTUATOR_CONTROLS", 0) > 1000
 
 
 def test_report_names_axes_targets_params_and_verdict(flight: dict[str, Any]) -> None:
     from analysis.flightlog import load_flight
     from analysis.report import _COLUMNS, COLUMN_LEGEND, analyze, format_report, step_rows
+    from fc.params.store import ParamStore
     from sitl.vehicle import default_vehicle
 
     f = load_flight(flight["tlog"])
-    assert f.params is not None and f.params["ATT_RATE_MAX"] == pytest.approx(200.0)
-    a = analyze(f, "three", vehicle=default_vehicle(), rate_max_rad_s=math.radians(200))
+    # no ground station asked for the parameters: the log does not hold them
+    assert f.params is None
+    assert "parameters: not in the log" in format_report([analyze(f, "x")])
+    # the launcher knows them: its report names the one it changed
+    assert "parameters: ATT_RATE_MAX 200 (default 220)" in flight["run"].stdout
+    flown = ParamStore(None).values() | {"ATT_RATE_MAX": 200.0}
+    a = analyze(f, "five", vehicle=default_vehicle(), rate_max_rad_s=math.radians(200),
+                params=flown)
     assert a.params_changed is not None and set(a.params_changed) == {"ATT_RATE_MAX"}
     rows = step_rows(a)
     assert [r["axis"] for r in rows] == NAMES
@@ -208,11 +215,11 @@ def test_analyze_log_writes_and_lists_plots_html_and_export(flight: dict[str, An
     )
     assert out.returncode == 0, out.stderr
     listed = [Path(x.strip()) for x in out.stdout.split("wrote:")[1].splitlines() if x.strip()]
-    assert {p.name for p in listed} >= {"steps.png", "rates.png", "torque.png", "motors.png",
-                                        "error.png", "r.html", "t.csv", "t.params.csv"}
+    assert {p.name for p in listed} == {"attitude.png", "steps.png", "rates.png", "torque.png",
+                                        "motors.png", "error.png", "r.html", "t.csv"}
     assert all(p.is_file() and p.stat().st_size > 0 for p in listed)
     html = (tmp / "r.html").read_text()
-    assert "<dl class='legend'>" in html and "PASS" in html and "ATT_RATE_MAX" in html
+    assert "<dl class='legend'>" in html and "PASS" in html and "Vehicle: iris" in html
 
 
 def test_export_csv_and_parquet_hold_the_same_aligned_table(flight: dict[str, Any]) -> None:
@@ -227,7 +234,7 @@ def test_export_csv_and_parquet_hold_the_same_aligned_table(flight: dict[str, An
     cols = aligned_table(f)
     t = pq.read_table(tmp / "x.parquet")
     assert t.column_names == list(cols)
-    assert json.loads(t.schema.metadata[b"slerp_sitl.params"]) == f.params
+    assert json.loads(t.schema.metadata[b"slerp_sitl.params"]) == (f.params or {})
     with open(tmp / "x.csv") as fh:
         rows = list(csv.reader(fh))
     assert rows[0] == list(cols) and len(rows) - 1 == len(f.t)
@@ -242,9 +249,14 @@ def test_export_csv_and_parquet_hold_the_same_aligned_table(flight: dict[str, An
     k = np.searchsorted(f.t_target, f.t[i], side="right") - 1
     expect = math.degrees(qm.angle_between(tuple(q), tuple(f.q_target[k])))
     assert cols["error_deg"][i] == pytest.approx(expect, abs=1e-6)
-    with open(tmp / "x.params.csv") as fh:
+    # parameters a ground station fetched are kept beside the table
+    from dataclasses import replace
+
+    fetched = {"ATT_RATE_MAX": 200.0, "MC_ROLL_P": 6.5}
+    write_table(replace(f, params=fetched), tmp / "y.csv")
+    with open(tmp / "y.params.csv") as fh:
         params = {r["name"]: float(r["value"]) for r in csv.DictReader(fh)}
-    assert params == pytest.approx(f.params)
+    assert params == fetched
 
 
 def test_gcs_mode_shows_a_status_line_with_the_ground_station_and_stops_on_ctrl_c(

@@ -280,9 +280,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _replay(tlog: Path, port: int) -> int:
     """Serve the view's page replaying ``tlog`` until Ctrl-C."""
-    import threading
-
-    from view.server import ViewError, ViewServer
+    from view.server import ViewError, ViewServer, serve_until_interrupted
 
     try:
         server = ViewServer(tlog, follow=False, port=port).start()
@@ -292,7 +290,7 @@ def _replay(tlog: Path, port: int) -> int:
     print(f"{PROG}: replaying {tlog.name} on {server.url} (time slider; Ctrl-C stops)",
           file=sys.stderr, flush=True)
     try:
-        threading.Event().wait()
+        serve_until_interrupted()
     except KeyboardInterrupt:
         print(f"{PROG}: view closed", file=sys.stderr)
     finally:

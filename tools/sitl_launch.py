@@ -398,9 +398,10 @@ def _run(
             view.to_replay()
             print(f"sitl_launch: the flight is over; {view.url} replays it (time slider) "
                   "until Ctrl-C", file=sys.stderr, flush=True)
+            from view.server import serve_until_interrupted
+
             try:
-                signal.signal(signal.SIGINT, signal.default_int_handler)
-                threading.Event().wait()
+                serve_until_interrupted()
             except KeyboardInterrupt:
                 print("sitl_launch: view closed", file=sys.stderr)
         return code
@@ -507,7 +508,7 @@ def _fly(
     wall = time.monotonic() - started
     if code != EXIT_OK or scenario is None:
         return code
-    return report(tlog, scenario.name, wall, args.json, args.vehicle, args.param)
+    return report(tlog, scenario.name, wall, args.json, args.vehicle, args.param, args.params)
 
 
 def _start_view_and_progress(
@@ -549,8 +550,26 @@ def _dump(*children: Child) -> None:
             print(f"[{c.name}] {line}", file=sys.stderr)
 
 
+def _flown_params(items: list[str], params_file: str) -> dict[str, float] | None:
+    """The flight controller's parameters as the launcher gave them: the defaults, the file
+    (``--params``, unless none) and the ``--param`` items; None if they cannot be known."""
+    from fc.params.store import ParamStore
+
+    try:
+        store = ParamStore(None if params_file == "none" else Path(params_file))
+        if params_file != "none" and store.load():
+            return None  # a bad file: the flight controller refused it anyway
+        for item in items:
+            key, _, value = item.partition("=")
+            store.set(key.strip().upper(), float(value))
+    except (OSError, ValueError):
+        return None
+    return store.values()
+
+
 def report(
-    tlog: Path, name: str, wall_s: float, as_json: bool, vehicle: str | None, params: list[str]
+    tlog: Path, name: str, wall_s: float, as_json: bool, vehicle: str | None, params: list[str],
+    params_file: str = "none",
 ) -> int:
     """Analyse the run's tlog (steps, metrics, time-optimal bounds) and print the table."""
     from analysis.report import analyze, format_report, to_json_obj
@@ -568,7 +587,8 @@ def report(
     except (TlogError, FlightLogError, VehicleError) as exc:
         print(f"sitl_launch: cannot analyse {tlog}: {exc}", file=sys.stderr)
         return EXIT_NOT_SETTLED
-    result = analyze(flight, name, vehicle=veh, rate_max_rad_s=math.radians(rate_max_dps))
+    result = analyze(flight, name, vehicle=veh, rate_max_rad_s=math.radians(rate_max_dps),
+                     params=_flown_params(params, params_file))
     steps = result.steps
     sim_s = float(flight.t[-1] - flight.t[0]) if len(flight.t) else 0.0
     settled = all(s.settling_time_s is not None for s in steps) and len(steps) > 0

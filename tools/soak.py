@@ -227,7 +227,8 @@ def run_soak(duration_s: float, seed: int, out: Path, warmup_s: float | None = N
         time.sleep(0.3)
         fc = spawn(["-m", "fc", "--sim", f"udpout:127.0.0.1:{sim_port}", "--lockstep",
                      "--gcs", f"{gcs_port}:0", "--tlog", str(fc_tlog), "--params", "none",
-                     "--scenario", str(scen)], out / "fc.log")
+                     # wall-clock stamps: the checks compare the two processes' logs by time
+                     "--tlog-wall-clock", "--scenario", str(scen)], out / "fc.log")
         p_fc, p_sim = psutil.Process(fc.pid), psutil.Process(sim.pid)
         limit = 120.0 + 2.0 * duration_s
         next_print = 0.0

@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
 from pathlib import Path
 
-from view.server import ViewError, ViewServer
+from view.server import ViewError, ViewServer, serve_until_interrupted
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"view: {server.url} (Ctrl-C stops)", file=sys.stderr, flush=True)
     try:
-        threading.Event().wait()
+        serve_until_interrupted()
     except KeyboardInterrupt:
         print("view: stopped", file=sys.stderr)
     finally:

@@ -49,6 +49,20 @@ def replay_period_s(tlog: Path) -> float:
     return max(SAMPLE_PERIOD_S, size / BYTES_PER_SIM_S / MAX_REPLAY_SAMPLES)
 
 
+def serve_until_interrupted() -> None:
+    """Block until Ctrl-C (SIGINT) or SIGTERM, both turned into KeyboardInterrupt (also when
+    the shell that started us ignores SIGINT, as it does for background jobs)."""
+    import signal
+
+    def stop(_sig: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    while True:
+        time.sleep(3600)
+
+
 class ViewError(OSError):
     """The view cannot start (port in use, page missing, log unreadable)."""
 
