@@ -92,6 +92,10 @@ class FcOptions:
     spin_wait_s: float = 0.0
     #: real time only: compensate the link's transport delay (fc/link/latency.py); never in lockstep
     link_delay_comp: bool = True
+    #: stream ESC_STATUS (291) from the CAN ESCs; off: pymavlink's dialects do not decode it
+    esc_status: bool = False
+    #: stamp tlog records with the wall clock in lockstep too (to compare two processes' logs)
+    tlog_wall_clock: bool = False
     extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
         default_factory=list
     )
@@ -179,9 +183,12 @@ class FlightController:
             self.gcs_links.append(link)
             self.poller.register(link.fileno(), select.EPOLLIN)
         if self.opt.tlog_path is not None:
-            from protocol.tlog import TlogWriter
+            from protocol.tlog import SimClock, TlogWriter
 
-            self.tlog = TlogWriter(self.opt.tlog_path)
+            # lockstep: stamps on the simulated time from the start of the run (DESIGN.md)
+            sim_clock = self.opt.lockstep and not self.opt.tlog_wall_clock
+            clock = SimClock(lambda: self.t_sim) if sim_clock else None
+            self.tlog = TlogWriter(self.opt.tlog_path, clock_us=clock)
             self.tlog.open()
             # the flight's record: log only, from the logger's component (never on a link)
             rec_codec = MavCodec(self.opt.system_id, RECORD_COMPONENT_ID)
@@ -350,7 +357,7 @@ class FlightController:
         for severity, text in self.can.service(t_sim, t_wall, read):
             log.warning("%s", text)
             self._gcs_broadcast(self.gcs.statustext(severity, text))
-        esc = self.can.esc_status_message(t_sim)
+        esc = self.can.esc_status_message(t_sim) if self.opt.esc_status else None
         if esc is not None:
             self._gcs_broadcast(esc)
 

@@ -6,8 +6,9 @@ test stand, prints a table per step, writes the tlog under logs/ and exits 0 onl
 settled within 2 degrees. With ``--gcs``: starts both in real time and stays up for ground
 stations (QGroundControl/MAVProxy on UDP 14550, MAVSDK on 14540) until Ctrl-C.
 
-Exit codes: 0 success; 1 a step did not settle (or the analysis failed); 2 bad arguments or
-files; 3 a child process died or failed; 4 timed out; 130 interrupted.
+Exit codes: 0 success (with ``--gcs``: stopped by Ctrl-C, its normal end); 1 a step did not
+settle (or the analysis failed); 2 bad arguments or files; 3 a child process died or failed;
+4 timed out; 130 a scenario interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -256,6 +258,29 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall-clock limit in s (default: generous, from the scenario length)",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="relay the children's logs")
+    p.add_argument(
+        "--view-wait",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="with --view and a scenario: start the flight when the page is first open, at "
+        "most S seconds after the address is printed (default %(default)g; 0: at once)",
+    )
+    p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no step lines (scenario) or status line (--gcs) on stderr while it runs",
+    )
+    p.add_argument(
+        "--view",
+        nargs="?",
+        type=int,
+        const=0,
+        default=None,
+        metavar="PORT",
+        help="serve a live view of the flight on http://127.0.0.1:PORT/ (default: a free "
+        "port; the address is printed): the vehicle in 3-D, its target, rates, motors",
+    )
     return p
 
 
@@ -450,6 +475,54 @@ def _run(
         fc_argv += ["--can", can_spec, "--can-log", str(tlog.with_suffix(".asc"))]
 
     quiet = not args.verbose
+    view = progress = None
+    try:
+        view, progress = _start_view_and_progress(args, scenario, tlog)
+    except OSError as exc:
+        print(f"sitl_launch: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        if view is not None and scenario is not None and args.view_wait > 0:
+            # a lockstep demo is over in seconds: let the page be there from the start
+            print(f"sitl_launch: the flight starts when the page is open (at most "
+                  f"{args.view_wait:g} s)", file=sys.stderr, flush=True)
+            try:
+                view.page_polled.wait(args.view_wait)
+            except KeyboardInterrupt:
+                print("sitl_launch: interrupted (Ctrl-C) before the flight", file=sys.stderr)
+                return EXIT_INTERRUPTED
+        code = _fly(args, scenario, lockstep, sim_port, gcs_ports, tlog, sim_argv, fc_argv,
+                    quiet, progress)
+        if view is not None and scenario is not None and code != EXIT_INTERRUPTED and (
+            sys.stdin.isatty()
+        ):
+            view.to_replay()
+            print(f"sitl_launch: the flight is over; {view.url} replays it (time slider) "
+                  "until Ctrl-C", file=sys.stderr, flush=True)
+            from view.server import serve_until_interrupted
+
+            try:
+                serve_until_interrupted()
+            except KeyboardInterrupt:
+                print("sitl_launch: view closed", file=sys.stderr)
+        return code
+    finally:
+        if view is not None:
+            view.stop()
+
+
+def _fly(
+    args: argparse.Namespace,
+    scenario: Scenario | None,
+    lockstep: bool,
+    sim_port: int,
+    gcs_ports: list[str],
+    tlog: Path,
+    sim_argv: list[str],
+    fc_argv: list[str],
+    quiet: bool,
+    progress: Any,
+) -> int:
     sim = Child("sitl", sim_argv, quiet, marker="heard from the flight controller")
     fc = Child("fc", fc_argv, quiet)
     interrupted = threading.Event()
@@ -471,7 +544,9 @@ def _run(
             dead = [c for c in (sim, fc) if c.poll() is not None]
             if dead or time.monotonic() > link_deadline or interrupted.is_set():
                 if interrupted.is_set():
-                    return EXIT_INTERRUPTED
+                    print("sitl_launch: interrupted (Ctrl-C) before the link was up; stopped",
+                          file=sys.stderr)
+                    return EXIT_OK if args.gcs else EXIT_INTERRUPTED
                 why = (
                     ", ".join(f"{c.name} exited with {c.poll()}" for c in dead)
                     or "timed out after 20 s"
@@ -494,8 +569,17 @@ def _run(
         limit = args.timeout or (120.0 + 4.0 * sim_s / (args.speed if not lockstep else 1.0))
         while True:
             if interrupted.wait(0.05):
-                code = EXIT_INTERRUPTED
+                progress.end_line()
+                print(
+                    "sitl_launch: interrupted (Ctrl-C): stopping the flight controller and the "
+                    f"simulator; the tlog so far is {tlog}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                # --gcs runs until Ctrl-C: that is its normal end; a scenario was cut short
+                code = EXIT_OK if args.gcs else EXIT_INTERRUPTED
                 break
+            progress.tick()
             if fc.poll() is not None:
                 if fc.poll() != 0:
                     print(
@@ -518,10 +602,49 @@ def _run(
     finally:
         fc.stop()
         sim.stop()
+    if code == EXIT_OK:
+        progress.finish()
+    else:
+        progress.end_line()
+    if interrupted.is_set():
+        print("sitl_launch: stopped", file=sys.stderr)
     wall = time.monotonic() - started
     if code != EXIT_OK or scenario is None:
         return code
-    return report(tlog, scenario.name, wall, args.json, args.vehicle, args.param)
+    return report(tlog, scenario.name, wall, args.json, args.vehicle, args.param, args.params)
+
+
+def _start_view_and_progress(
+    args: argparse.Namespace, scenario: Scenario | None, tlog: Path
+) -> tuple[Any, Any]:
+    """The live view (with --view) and the console progress, both following the tlog.
+
+    Raises:
+        OSError: the view's port cannot be bound (the message says which).
+    """
+    from view.console import ConsoleProgress
+
+    view = None
+    if args.view is not None:
+        from fc.params.table import default_params
+        from view.server import ViewServer
+
+        rate_max_dps = default_params().rate_max_dps
+        for item in args.param:
+            key, _, value = item.partition("=")
+            if key.strip().upper() == "ATT_RATE_MAX":
+                rate_max_dps = float(value)
+        title = scenario.name if scenario is not None else "ground-station mode (--gcs)"
+        view = ViewServer(tlog, follow=True, port=args.view, rate_max_dps=rate_max_dps,
+                          title=title).start()
+        print(f"sitl_launch: live view on {view.url} (open it in a browser)", file=sys.stderr,
+              flush=True)
+        progress = ConsoleProgress(tlog, args.gcs, sys.stderr, view.model, view.lock)
+    else:
+        progress = ConsoleProgress(tlog, args.gcs, sys.stderr)
+    if args.no_progress:
+        progress.enabled = False
+    return view, progress
 
 
 def _dump(*children: Child) -> None:
@@ -530,8 +653,26 @@ def _dump(*children: Child) -> None:
             print(f"[{c.name}] {line}", file=sys.stderr)
 
 
+def _flown_params(items: list[str], params_file: str) -> dict[str, float] | None:
+    """The flight controller's parameters as the launcher gave them: the defaults, the file
+    (``--params``, unless none) and the ``--param`` items; None if they cannot be known."""
+    from fc.params.store import ParamStore
+
+    try:
+        store = ParamStore(None if params_file == "none" else Path(params_file))
+        if params_file != "none" and store.load():
+            return None  # a bad file: the flight controller refused it anyway
+        for item in items:
+            key, _, value = item.partition("=")
+            store.set(key.strip().upper(), float(value))
+    except (OSError, ValueError):
+        return None
+    return store.values()
+
+
 def report(
-    tlog: Path, name: str, wall_s: float, as_json: bool, vehicle: str | None, params: list[str]
+    tlog: Path, name: str, wall_s: float, as_json: bool, vehicle: str | None, params: list[str],
+    params_file: str = "none",
 ) -> int:
     """Analyse the run's tlog (steps, metrics, time-optimal bounds) and print the table.
 
@@ -556,7 +697,8 @@ def report(
         print(f"sitl_launch: cannot analyse {tlog}: {exc}", file=sys.stderr)
         return EXIT_NOT_SETTLED
     rate_max_dps = record.params.get("ATT_RATE_MAX", default_params().rate_max_dps)
-    result = analyze(flight, name, vehicle=veh, rate_max_rad_s=math.radians(rate_max_dps))
+    result = analyze(flight, name, vehicle=veh, rate_max_rad_s=math.radians(rate_max_dps),
+                     params=record.params or _flown_params(params, params_file))
     steps = result.steps
     # the flight controller's own word first; the motors' armed flag for older logs
     not_flown = record.not_flown or _steps_not_flown(flight, [s.t_start_s for s in steps])
