@@ -129,6 +129,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--stay", action="store_true", help="keep running after the scenario ends")
     p.add_argument(
+        "--attitude-source",
+        choices=("truth", "estimator"),
+        default="truth",
+        help="steer on the simulator's ATTITUDE_QUATERNION (truth, default) or on the onboard "
+        "estimator fed by HIL_SENSOR (estimator: run the simulator with --sensors)",
+    )
+    p.add_argument(
         "--can",
         default="none",
         help="CAN bus INTERFACE:CHANNEL for DroneCAN ESC commands, or 'none'",
@@ -193,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         signing_key=signing_key,
         scenario=scenario,
         exit_after_scenario=not args.stay,
+        attitude_source=args.attitude_source,
         # as the simulator: no spinning when a CAN hub (a third process) shares the CPUs
         spin_wait_s=0.0 if bus_has_relay_process(args.can) else args.lockstep_spin_us / 1e6,
     )

@@ -113,6 +113,8 @@ class FlightCore:
         self.last_step: ControlStep | None = None
         self.latency_config: LatencyConfig | None = None  # None: no link-delay compensation
         self.link_delay: LinkDelayCompensator | None = None
+        #: why the attitude is invalid (the estimator path's sensor fault), or None
+        self.attitude_fault: str | None = None
 
     # -- configuration -----------------------------------------------------------------------
     def _build(self) -> None:
@@ -227,6 +229,8 @@ class FlightCore:
         if self.armed:
             return True, "already armed"
         if not force:
+            if self.attitude_fault is not None:  # the estimator path (fc/estimation/)
+                return False, f"Arming denied: {self.attitude_fault}"
             if self.last_q is None or self.telemetry_lost:
                 return False, "Arming denied: no attitude telemetry"
             assert self.last_telemetry_wall is not None

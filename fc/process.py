@@ -86,6 +86,9 @@ class FcOptions:
     extra_outputs: list[Callable[[tuple[float, float, float, float], bool, float], None]] = field(
         default_factory=list
     )
+    #: "truth": steer on the simulator's ATTITUDE_QUATERNION; "estimator": on the onboard
+    #: estimate from HIL_SENSOR (fc/estimation/, ticked by the simulator's SYSTEM_TIME)
+    attitude_source: str = "truth"
 
 
 class FlightController:
@@ -133,6 +136,14 @@ class FlightController:
         self._next_sim_heartbeat = 0.0
         self.errors: list[str] = []
         self.can: Any = None  # fc.link.can_output.CanOutput when a CAN bus is configured
+        self.sensor_path: Any = None  # fc/estimation/fc_link.py SensorPath (estimator source)
+        if options.attitude_source == "estimator":
+            from fc.estimation.fc_link import SensorPath
+
+            self.sensor_path = SensorPath(self.codec_sim, self.core)
+        elif options.attitude_source != "truth":
+            raise ValueError(f"attitude source must be truth or estimator, got "
+                             f"{options.attitude_source!r}")
 
     # -- life cycle ----------------------------------------------------------------------------
     def start(self) -> None:
@@ -227,6 +238,16 @@ class FlightController:
 
     # -- the hot path --------------------------------------------------------------------------
     def _on_sim_datagram(self, data: bytes, t_wall: float) -> None:
+        sp = self.sensor_path
+        if sp is not None:  # the estimator path: HIL_SENSOR samples, SYSTEM_TIME ticks
+            tick = sp.on_datagram(data)
+            if tick is not None:
+                self._log(data)
+                if tick:
+                    t_ms, q, w = sp.answer
+                    self._on_attitude(t_ms, q, w, t_wall)
+                self._flush_events()
+                return
         fast = self._aq_unpacker.unpack(data)
         if fast is not None:  # the hot path: one ATTITUDE_QUATERNION per datagram
             self._log(data)

@@ -159,6 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "times, s (auto fails over to MAVLink and back)")
     c.add_argument("--can-log", default=None, metavar="FILE",
                    help="log the simulator's CAN frames to this .asc or .blf file")
+    v.add_argument("--sensors", action="store_true",
+                   help="the sensor path: send HIL_SENSOR at the IMU rate (the vehicle file's "
+                        "[sensors], sitl/sensors.py) and a SYSTEM_TIME tick per period instead "
+                        "of ATTITUDE_QUATERNION (the FC's --attitude-source estimator)")
     d = p.add_argument_group("disturbances and logging")
     d.add_argument("--scenario", default=None, metavar="FILE",
                    help="disturbance scenario TOML (external force/torque, wind, sensor noise "
@@ -241,6 +245,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _fail(f"--tlog: cannot open {args.tlog}: {exc.strerror or exc}")
     try:
         core = SimulatorCore(vehicle, config, environment)
+        if args.sensors:
+            from sitl.sensors import SensorError, sensor_model_for
+
+            try:
+                core.attach_sensors(sensor_model_for(args.vehicle, vehicle,
+                                                     config.physics_rate_hz, args.seed))
+            except SensorError as exc:
+                return _fail(f"--sensors: {exc}")
         proc = SimulatorProcess(
             core,
             endpoint,

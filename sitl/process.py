@@ -286,6 +286,10 @@ class SimulatorCore:
         self._esc_stopped = True
         self._v_prev: Vec3 = self.state.velocity
         self._tel: Telemetry | None = None
+        #: The sensor path (sitl/sensors.py SensorModel, see `attach_sensors`): the IMU samples
+        #: of the current period, sent as HIL_SENSOR instead of ATTITUDE_QUATERNION.
+        self.sensors: Any = None
+        self.sensor_samples: list[Any] = []
         #: Optional source selection (sitl/can_escs.py ActuatorSelector.select): called with
         #: (t_us, MAVLink command, MAVLink armed, sim time of the last MAVLink command or None)
         #: and returns the (commands, armed) the rotors get; it applies its own ESC timeout.
@@ -386,7 +390,9 @@ class SimulatorCore:
         stand = self._stand
         env = self.environment
         n = self._steps
-        if env is None:
+        if self.sensors is not None:
+            state = self._steps_with_sensors(state, cmd, armed)
+        elif env is None:
             for _ in range(n):
                 state = fn(state, cmd, armed, stand, ZERO3, ZERO3, ZERO3)
         else:
@@ -399,6 +405,34 @@ class SimulatorCore:
         self.stats.physics_steps += n
         self.period_index += 1
         self._tel = None
+
+    # -- the sensor path (sitl/sensors.py) ----------------------------------------------------
+    def attach_sensors(self, model: Any) -> None:
+        """Sample ``model`` (a SensorModel) after every physics step from now on; the first
+        sample is the current state's."""
+        s = self.state
+        self.sensors = model
+        model.reset_velocity(s.velocity)
+        first = model.sample(self.time_us, s.q, s.w_body, s.velocity, s.position, s.rotor_speed)
+        self.sensor_samples = [first] if first is not None else []
+
+    def _steps_with_sensors(self, state: State, cmd: Command4, armed: bool) -> State:
+        fn, stand, env, sensors = self._stepper, self._stand, self.environment, self.sensors
+        base = self.period_index * self._steps
+        rate = self._physics_rate
+        samples = []
+        for i in range(self._steps):
+            if env is None:
+                state = fn(state, cmd, armed, stand, ZERO3, ZERO3, ZERO3)
+            else:
+                force, torque, wind = env.wrench((base + i) * self._dt, state)
+                state = fn(state, cmd, armed, stand, force, torque, wind)
+            s = sensors.sample(((base + i + 1) * 1_000_000) // rate, state.q, state.w_body,
+                               state.velocity, state.position, state.rotor_speed)
+            if s is not None:
+                samples.append(s)
+        self.sensor_samples = samples
+        return state
 
     # -- output ------------------------------------------------------------------------------
     def telemetry(self) -> Telemetry:
@@ -607,6 +641,12 @@ class SimulatorProcess:
         self.codec = MavCodec(SIM_SYSTEM_ID, SIM_COMPONENT_ID)
         self._actuators = FastUnpacker(self.codec, mavlink.MAVLink_hil_actuator_controls_message)
         self.encoder = TelemetryEncoder(self.codec)
+        #: sitl/sensors.py SensorEncoder when the core has a sensor model (the sensor path)
+        self.sensor_encoder: Any = None
+        if core.sensors is not None:
+            from sitl.sensors import SensorEncoder
+
+            self.sensor_encoder = SensorEncoder(self.codec)
         self.stats = ProcessStats()
         self.link: UdpLink | None = None
         self.peer: Address | None = None
@@ -686,6 +726,9 @@ class SimulatorProcess:
                 tlog.write(p)
 
     def _send_telemetry(self, heartbeat: bool = True) -> None:
+        if self.sensor_encoder is not None:  # the sensor path: HIL_SENSOR + SYSTEM_TIME tick
+            self._send(self.sensor_encoder.encode(self.core, self.encoder, heartbeat))
+            return
         self._send(self.encoder.encode(self.core.telemetry(), heartbeat))
 
     def _handle_datagram(self, data: bytes, addr: Address) -> int:

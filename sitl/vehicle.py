@@ -179,7 +179,8 @@ def vehicle_from_dict(
     def err(field: str, msg: str) -> VehicleError:
         return VehicleError(f"{source}: field '{field}': {msg}")
 
-    _check_keys(data, {"name", "mass", "inertia", "motor", "drag", "rotor"}, "", err)
+    _check_keys(data, {"name", "mass", "inertia", "motor", "drag", "rotor", "sensors"}, "",
+                err)  # [sensors]: sitl/sensors.py
     name = data.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise err("name", "must be a non-empty string")

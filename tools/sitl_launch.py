@@ -214,6 +214,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="wall-clock limit in s (default: generous, from the scenario length)",
     )
+    p.add_argument(
+        "--attitude-source",
+        choices=("truth", "estimator"),
+        default="truth",
+        help="what the FC steers on: the simulator's attitude (truth, default) or its onboard "
+        "estimator on the simulated IMU, magnetometer and barometer (HIL_SENSOR)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="relay the children's logs")
     return p
 
@@ -321,6 +328,8 @@ def _run(
         sim_argv += ["--cut-mavlink-actuators-at", str(args.cut_mavlink_actuators_at)]
     if args.cut_can_actuators is not None:
         sim_argv += ["--cut-can-actuators", args.cut_can_actuators]
+    if args.attitude_source == "estimator":
+        sim_argv.append("--sensors")  # HIL_SENSOR at the IMU rate (sitl/sensors.py)
 
     fc_argv = [
         py,
@@ -343,6 +352,8 @@ def _run(
         fc_argv += ["--scenario", str(args.scenario)]
     for item in args.param:
         fc_argv += ["--param", item]
+    if args.attitude_source != "truth":
+        fc_argv += ["--attitude-source", args.attitude_source]
     if args.autopilot != "generic":
         fc_argv += ["--autopilot", args.autopilot]
     if can_spec != "none":

@@ -1,0 +1,78 @@
+"""The estimator path's wire side in the flight controller (fc/process.py calls it).
+
+On ``--attitude-source estimator`` the simulator sends, per control period, one HIL_SENSOR per
+IMU sample and then SYSTEM_TIME (``time_boot_ms`` = the period's time): the tick the flight
+controller answers with HIL_ACTUATOR_CONTROLS, as it answers ATTITUDE_QUATERNION on the truth
+path (docs/PROTOCOL.md). `SensorPath.on_datagram` decodes both (one packet per datagram, the
+fast path) and feeds fc/estimation/sensor_input.py; at a tick it leaves the attitude and rates
+to steer on in `answer`, and applies the sensor failsafe to the core: while the estimate is
+invalid the vehicle is disarmed (motors off, as for a dead link) and arming is refused.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fc.estimation.params import EstimatorParams
+from fc.estimation.sensor_input import SensorInput
+from protocol.mavlink import FastUnpacker, mavlink
+
+SIM_COMPONENT_ID = 51
+
+
+class SensorPath:
+    """HIL_SENSOR and SYSTEM_TIME from the simulator -> `SensorInput` -> the core's inputs.
+
+    Args:
+        codec: the flight controller's simulator-side codec (counts the packets).
+        core: the FlightCore (its ``attitude_fault``, ``disarm`` and events are used).
+        params: estimator tuning.
+    """
+
+    def __init__(self, codec: Any, core: Any, params: EstimatorParams | None = None) -> None:
+        self.input = SensorInput(params)
+        self.core = core
+        self._hil = FastUnpacker(codec, mavlink.MAVLink_hil_sensor_message)
+        self._tick = FastUnpacker(codec, mavlink.MAVLink_system_time_message)
+        self.answer: tuple[int, tuple[float, float, float, float], tuple[float, float, float]] \
+            = (0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        self._q_last: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+        self.foreign_ids = 0  # HIL_SENSOR of another sensor id (only id 0 is used)
+
+    def on_datagram(self, data: bytes) -> bool | None:
+        """None: not a sensor-path datagram. False: a sample (consumed). True: a tick; the
+        control step's inputs are in `answer` ``(t_ms, q, rates)``."""
+        got = self._hil.unpack(data)
+        if got is not None:
+            if got[1] == SIM_COMPONENT_ID:
+                f = got[2]
+                if f[15] != 0:
+                    self.foreign_ids += 1
+                else:
+                    self.input.on_hil_sensor(f[0], (f[1], f[2], f[3]), (f[4], f[5], f[6]),
+                                             (f[7], f[8], f[9]), f[14])
+                    self._events()
+            return False
+        got = self._tick.unpack(data)
+        if got is None or got[1] != SIM_COMPONENT_ID:
+            return None
+        t_ms = int(got[2][1])
+        est = self.input.tick(t_ms * 1000)
+        core = self.core
+        fault = self.input.fault
+        if est is None:
+            core.attitude_fault = f"attitude estimate invalid ({fault})"
+            if core.armed:
+                core.disarm(f"Failsafe: {fault}: disarmed")
+            self.answer = (t_ms, self._q_last, (0.0, 0.0, 0.0))
+        else:
+            core.attitude_fault = None
+            self._q_last = est[0]
+            self.answer = (t_ms, est[0], est[1])
+        self._events()
+        return True
+
+    def _events(self) -> None:
+        if self.input.stats.events:
+            for severity, text in self.input.take_events():
+                self.core._say(severity, text)
