@@ -6,9 +6,9 @@ the sensor models of sitl/sensors.py attached) steered by the flight controller'
 gyro, accel, magnetometer (with its update flag) and the true attitude at each sample.
 
 Streams (`STREAMS`): ``hover`` (free flight, level, 20 s), ``steps220`` (the default demo on
-the stand: its steps reach about 220 deg/s), ``steps720`` (scenarios/big_steps.toml, about
-720 deg/s), ``freeflight`` (free flight with 35 deg tilts and collective pulses between 0.25
-and 0.85 of full thrust: large horizontal and vertical accelerations).
+the stand: its steps reach about 220 deg/s), ``steps720`` (scenarios/big_steps.toml with
+``ATT_RATE_MAX`` 720 deg/s), ``freeflight`` (free flight with 35 deg tilts and collective
+pulses between 0.25 and 0.85 of full thrust: large horizontal and vertical accelerations).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from fc.core import FlightCore
-from fc.params.table import default_params
+from fc.params.table import default_params, with_param
 from fc.scenario import Scenario, ScenarioEvent, load_scenario
 from geometry import quaternion as qm
 from sitl.process import SimConfig, SimulatorCore
@@ -125,7 +125,10 @@ def make_stream(name: str, seed: int = 1, spec: SensorSpec | None = None,
     model = SensorModel(spec, vehicle, config.physics_rate_hz, np.random.default_rng([seed, 15]))
     rec = _Recorder(model)
     core.attach_sensors(rec)
-    fc = FlightCore(default_params())
+    params = default_params()
+    if name == "steps720":  # the big steps at ATT_RATE_MAX 720 deg/s
+        params = with_param(params, "ATT_RATE_MAX", 720.0)
+    fc = FlightCore(params)
     events = sorted(scenario.events, key=lambda e: e.t)
     i_ev = 0
     end = duration_s if duration_s is not None else scenario.duration_s

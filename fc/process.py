@@ -240,9 +240,8 @@ class FlightController:
     def _on_sim_datagram(self, data: bytes, t_wall: float) -> None:
         sp = self.sensor_path
         if sp is not None:  # the estimator path: HIL_SENSOR samples, SYSTEM_TIME ticks
-            tick = sp.on_datagram(data)
+            tick = sp.on_datagram(data, self._log)
             if tick is not None:
-                self._log(data)
                 if tick:
                     t_ms, q, w = sp.answer
                     self._on_attitude(t_ms, q, w, t_wall)

@@ -725,9 +725,25 @@ class SimulatorProcess:
             if tlog is not None:
                 tlog.write(p)
 
+    def _send_bundle(self, packets: list[bytes]) -> None:
+        """Several packets in one datagram (the tlog still gets one record per packet)."""
+        peer, link, tlog = self.peer, self.link, self.tlog
+        if peer is None or link is None or link.sock is None:
+            return
+        try:
+            link.sock.sendto(b"".join(packets), peer)
+            self.stats.packets_out += len(packets)
+        except OSError:
+            self.stats.send_errors += 1
+        if tlog is not None:
+            for p in packets:
+                tlog.write(p)
+
     def _send_telemetry(self, heartbeat: bool = True) -> None:
         if self.sensor_encoder is not None:  # the sensor path: HIL_SENSOR + SYSTEM_TIME tick
-            self._send(self.sensor_encoder.encode(self.core, self.encoder, heartbeat))
+            bundle, others = self.sensor_encoder.encode(self.core, self.encoder, heartbeat)
+            self._send_bundle(bundle)
+            self._send(others)
             return
         self._send(self.encoder.encode(self.core.telemetry(), heartbeat))
 

@@ -488,15 +488,18 @@ class SensorEncoder:
         """SYSTEM_TIME for the period ``t_k`` (us)."""
         return self._st(self.epoch_us + time_us, (time_us // 1000) & 0xFFFFFFFF)
 
-    def encode(self, core: Any, encoder: Any, heartbeat: bool = True) -> list[bytes]:
-        """The period's packets: HIL_SENSOR for each sample of ``core.sensor_samples``, the
-        SYSTEM_TIME tick, then HIL_STATE_QUATERNION and HEARTBEAT when due (``encoder`` is the
-        simulator's TelemetryEncoder, ``core`` its SimulatorCore)."""
+    def encode(self, core: Any, encoder: Any,
+               heartbeat: bool = True) -> tuple[list[bytes], list[bytes]]:
+        """The period's packets as (bundle, others): the bundle (HIL_SENSOR for each sample of
+        ``core.sensor_samples``, then the SYSTEM_TIME tick) goes out as one datagram, the
+        others (HIL_STATE_QUATERNION and HEARTBEAT when due) one per datagram. ``encoder`` is
+        the simulator's TelemetryEncoder, ``core`` its SimulatorCore."""
         tel = core.telemetry()
-        out = [self.hil_sensor(s) for s in core.sensor_samples]
-        out.append(self.tick(tel.time_us))
+        bundle = [self.hil_sensor(s) for s in core.sensor_samples]
+        bundle.append(self.tick(tel.time_us))
+        others = []
         if tel.truth is not None:
-            out.append(encoder.truth(tel.truth, tel.time_us))
+            others.append(encoder.truth(tel.truth, tel.time_us))
         if heartbeat and tel.heartbeat:
-            out.append(encoder.heartbeat())
-        return out
+            others.append(encoder.heartbeat())
+        return bundle, others

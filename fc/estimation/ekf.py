@@ -50,6 +50,8 @@ Quat = tuple[float, float, float, float]
 GRAVITY = 9.80665
 _DIAG = (np.arange(9), np.arange(9))
 #: the magnetic heading corrects heading and gyro bias only, never tilt or accelerometer bias
+#: the heading needs the tilt: no magnetometer fusion while the tilt is this uncertain (rad^2)
+_MAG_TILT_VAR_MAX = math.radians(5.0) ** 2
 _HEADING_ONLY = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 #: ... and the gyro bias as well while gravity is fused in the same window (the tilt is known,
 #: so a heading residual is not a tilt error in disguise)
@@ -91,6 +93,18 @@ def _from_euler(roll: float, pitch: float, yaw: float) -> Quat:
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
+def _left_turn(dq: Quat, q: Quat) -> Quat:
+    """``dq * q`` (a world-frame turn of ``q``), normalized."""
+    aw, ax, ay, az = dq
+    bw, bx, by, bz = q
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    k = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return (w * k, x * k, y * k, z * k)
+
+
 class AttitudeEkf:
     """The estimator (module docstring). Pure: no clock, no socket; time comes as ``dt``.
 
@@ -117,9 +131,11 @@ class AttitudeEkf:
         self.accel_rejections = 0
         self.mag_rejections = 0
         self.numeric_resets = 0
-        self.gate_resets = 0
-        self._gate_failing = 0.0  # s of consecutive gate failures (accelerometer near g)
-        self.mag_ref: tuple[float, float] | None = None  # (strength gauss, inclination rad)
+        self.alignments = 0  # exact re-alignments of tilt or heading (start, clipped gyro)
+        self.clipped_samples = 0
+        self._realign = False  # a clipped gyro: align tilt and heading at the next chance
+        self.mag_strength_ref: float | None = None  # gauss, from the first reading
+        self.mag_inclination_ref: float | None = None  # rad, once the tilt is known
         self._clear_window()
         self._t_window = 0.0
         self._fuse_period = self.p.predict_us * 1e-6
@@ -157,8 +173,7 @@ class AttitudeEkf:
     def _learn_mag_ref(self, mag: Vec3) -> None:
         s = math.sqrt(mag[0] ** 2 + mag[1] ** 2 + mag[2] ** 2)
         if s > 0.0:
-            mw = self._to_world(mag)
-            self.mag_ref = (s, math.atan2(mw[2], math.hypot(mw[0], mw[1])))
+            self.mag_strength_ref = s  # the inclination waits for a known tilt (`_fuse`)
 
     def _to_world(self, v: Vec3) -> Vec3:
         w, x, y, z = self.q
@@ -171,13 +186,27 @@ class AttitudeEkf:
 
     # -- every IMU sample --------------------------------------------------------------------
     def update_imu(self, gyro: Vec3, accel: Vec3 | None, dt: float, mag: Vec3 | None = None,
-                   accel_clipped: bool = False) -> bool:
+                   accel_clipped: bool = False, gyro_clipped: bool = False) -> bool:
         """One IMU sample (finite values, checked by the caller): gyro rad/s, accel m/s^2,
         optional magnetometer gauss, all body FRD; ``dt`` s since the previous sample.
         ``accel`` None: the accelerometer sample is missing (gyro only).
 
+        ``gyro_clipped``: the gyro sat at its full scale; the true rate may have been anything
+        beyond, so the next fusion whose accelerometer reads about g aligns tilt and heading
+        afresh (the gate would refuse the truth after a large unseen rotation).
+
         Returns True when a fusion ran with this sample (see ``status``).
         """
+        if gyro_clipped:
+            # the true rate may have been anything beyond full scale: the attitude is not
+            # known any more; the next fusion aligns tilt (and then heading) afresh
+            self.clipped_samples += 1
+            self._realign = True
+            # the window so far was seen with an attitude error that the unseen rotation has
+            # changed: start a fresh one after the clipped samples
+            T = self._t_window
+            self._clear_window()
+            self._t_window = T
         bg = self.bg
         wx = gyro[0] - bg[0]
         wy = gyro[1] - bg[1]
@@ -266,45 +295,55 @@ class AttitudeEkf:
         st = FusionStatus()
         meas: list[tuple[np.ndarray, float, float]] = []  # (h, innovation, noise variance)
         mag_meas: tuple[np.ndarray, float, float] | None = None
+        align: tuple[float, float, float] | None = None  # bias-corrected mean specific force
+        yaw_turn: float | None = None
         g = GRAVITY
         # gravity: z = mean(R_i f_i) against (0, 0, -g) + R_mean b_a
         if self._na > 0:
             na = self._na
             zx, zy, zz = self._fx / na, self._fy / na, self._fz / na
-            zn = math.sqrt(zx * zx + zy * zy + zz * zz)
             ba = self.ba
             rm = Rmean.tolist()
             y = (zx - (rm[0][0] * ba[0] + rm[0][1] * ba[1] + rm[0][2] * ba[2]),
                  zy - (rm[1][0] * ba[0] + rm[1][1] * ba[1] + rm[1][2] * ba[2]),
                  zz + g - (rm[2][0] * ba[0] + rm[2][1] * ba[1] + rm[2][2] * ba[2]))
+            # magnitude of the bias-corrected specific force: g when only gravity is felt
+            zn = math.sqrt(y[0] * y[0] + y[1] * y[1] + (y[2] - g) ** 2)
             r_acc = (p.acc_noise_sample ** 2) / na + (p.grav_noise * g) ** 2
             H = np.zeros((3, 9))
             H[0, 1] = g  # [g_f]x with g_f = (0, 0, -g)
             H[1, 0] = -g
             H[:, 6:9] = Rmean
             S_diag = np.einsum("ij,jk,ik->i", H, P, H) + r_acc
+            # the vertical component sees a tilt error only to second order (g theta^2 / 2):
+            # without this term a large error (a bad start) would never pass the gate
+            tilt_var = P[0, 0] + P[1, 1]
+            S_diag[2] += 0.5 * (g * tilt_var) ** 2
             gate = p.grav_gate
-            if self._clipped:
-                st.accel_reason = "accelerometer clipping"
+            tilt_unknown = tilt_var > _MAG_TILT_VAR_MAX
+            if self._realign and not self._clipped and abs(zn - g) <= p.acc_rej:
+                st.accel_reason = "gyro clipped: realigned"
+                align = (y[0], y[1], y[2] - g)
+                self._realign = False
+                P[2, :] = 0.0
+                P[:, 2] = 0.0
+                P[2, 2] = 1.0  # heading unknown: the magnetometer aligns it next
+            elif self._clipped:
+                st.accel_reason = "accel clipping"
             elif abs(zn - g) > p.acc_rej:
-                st.accel_reason = (f"accelerometer reads {zn:.2f} m/s^2, not gravity "
-                                   f"({g:.2f})")
+                st.accel_reason = f"accel {zn:.1f} m/s^2, not g"
             elif (y[0] * y[0] > gate * gate * S_diag[0] or y[1] * y[1] > gate * gate * S_diag[1]
                   or y[2] * y[2] > gate * gate * S_diag[2]):
-                st.accel_reason = "gravity innovation outside the gate"
-                self._gate_failing += T
-                if self._gate_failing >= p.gate_reset_s:
-                    # the accelerometer has looked like gravity for a long time but disagrees
-                    # with the estimate: the estimate is wrong (a bad start, a long gyro-only
-                    # stretch), not the world. Reopen the tilt uncertainty and reconverge.
-                    self._gate_failing = 0.0
-                    self._reset_tilt_covariance(P)
-                    self.gate_resets += 1
-                    st.accel_reason = "gravity innovation outside the gate: tilt reset"
+                st.accel_reason = "gravity gate"
             else:
-                self._gate_failing = 0.0
                 st.accel_used = True
-                meas.extend(((H[0], y[0], r_acc), (H[1], y[1], r_acc), (H[2], y[2], r_acc)))
+                if tilt_unknown:
+                    # aligning: turn the estimate so that the measured gravity is vertical,
+                    # exactly (a linear update from a large error leaves a residual that the
+                    # accelerometer bias would then absorb); the bias is learned afterwards
+                    align = (y[0], y[1], y[2] - g)
+                else:
+                    meas.extend(((H[0], y[0], r_acc), (H[1], y[1], r_acc), (H[2], y[2], r_acc)))
         # magnetic heading
         if self._nm > 0:
             nm = self._nm
@@ -312,17 +351,22 @@ class AttitudeEkf:
             h2 = mx * mx + my * my
             strength = math.sqrt(h2 + mz * mz)
             inc = math.atan2(mz, math.sqrt(h2))
-            if self.mag_ref is None:
-                self.mag_ref = (strength, inc)
-            ref_s, ref_i = self.mag_ref
-            if h2 < 1e-8:
+            tilt_known = P[0, 0] + P[1, 1] <= _MAG_TILT_VAR_MAX
+            if self.mag_strength_ref is None:
+                self.mag_strength_ref = strength
+            if self.mag_inclination_ref is None and tilt_known and st.accel_used:
+                self.mag_inclination_ref = inc
+            ref_s = self.mag_strength_ref
+            ref_i = inc if self.mag_inclination_ref is None else self.mag_inclination_ref
+            if not tilt_known:
+                st.mag_reason = "tilt not known yet"
+            elif h2 < 1e-8:
                 st.mag_reason = "no horizontal field"
             elif abs(strength - ref_s) > p.mag_chk_str:
-                st.mag_reason = (f"magnetic field {strength:.3f} G, expected {ref_s:.3f} G "
-                                 f"(disturbance)")
+                st.mag_reason = f"field {strength:.2f} G, not {ref_s:.2f}"
             elif abs(inc - ref_i) > math.radians(p.mag_chk_inc_deg):
-                st.mag_reason = (f"magnetic inclination {math.degrees(inc):.1f} deg, expected "
-                                 f"{math.degrees(ref_i):.1f} deg (disturbance)")
+                st.mag_reason = (f"inclination {math.degrees(inc):.0f} deg, not "
+                                 f"{math.degrees(ref_i):.0f}")
             else:
                 yh = math.atan2(my, mx) - math.radians(p.mag_decl_deg)
                 yh = (yh + math.pi) % (2.0 * math.pi) - math.pi
@@ -339,11 +383,27 @@ class AttitudeEkf:
                 r_mag = (p.mag_noise ** 2) / (h2 * nm) + p.head_noise ** 2
                 s_m = float(hm @ P @ hm) + r_mag
                 if yh * yh > p.mag_gate * p.mag_gate * s_m:
-                    st.mag_reason = (f"magnetic heading innovation {math.degrees(yh):.1f} deg "
-                                     f"outside the gate (disturbance)")
+                    st.mag_reason = f"heading off {math.degrees(yh):.0f} deg"
+                elif P[2, 2] > _MAG_TILT_VAR_MAX:
+                    # heading unknown (a start without magnetometer, a clipped gyro): align it
+                    # exactly, as the tilt is aligned to gravity
+                    st.mag_used = True
+                    yaw_turn = -yh
                 else:
                     st.mag_used = True
                     mag_meas = (hm, yh, r_mag)
+        if align is not None:
+            self.alignments += 1
+            self._align_tilt(align, P)
+            mag_meas = yaw_turn = None  # their innovation was taken before the turn
+        if yaw_turn is not None:
+            self.alignments += 1
+            half = 0.5 * yaw_turn
+            self.q = _left_turn((math.cos(half), 0.0, 0.0, math.sin(half)), self.q)
+            P[2, :] = 0.0
+            P[:, 2] = 0.0
+            P[2, 2] = (p.mag_noise / math.sqrt(h2)) ** 2 + p.head_noise ** 2
+            mag_meas = None
         if meas or mag_meas is not None:
             # sequential scalar updates (the noises are uncorrelated), all innovations taken
             # at the same linearization point: dx accumulates, P shrinks per observation
@@ -382,12 +442,29 @@ class AttitudeEkf:
             self.numeric_resets += 1
         self._clear_window()
 
-    def _reset_tilt_covariance(self, P: np.ndarray) -> None:
-        """Tilt (N, E) uncertainty back to its initial value, its correlations cleared."""
+    def _align_tilt(self, f_world: Vec3, P: np.ndarray) -> None:
+        """Turn the estimate (about a horizontal axis) so that ``f_world`` (the mean specific
+        force in the estimated world frame, bias removed) points straight up, as ``(0, 0,
+        -g)``; the tilt uncertainty becomes what one accelerometer reading leaves (its
+        bias), correlations cleared."""
+        fx, fy, fz = f_world
+        n = math.sqrt(fx * fx + fy * fy + fz * fz)
+        if n <= 0.0:
+            return
+        ux, uy, uz = fx / n, fy / n, fz / n  # where -z (up) is seen now
+        # rotation taking u to (0, 0, -1): axis u x (0, 0, -1) = (-uy, ux, 0)
+        sin_a = math.hypot(ux, uy)
+        ang = math.atan2(sin_a, -uz)
+        if sin_a > 1e-12:
+            ax, ay = -uy / sin_a, ux / sin_a
+            h = 0.5 * ang
+            sh = math.sin(h)
+            self.q = _left_turn((math.cos(h), ax * sh, ay * sh, 0.0), self.q)
+        var = (self.p.abias_init / GRAVITY) ** 2
         for i in (0, 1):
             P[i, :] = 0.0
             P[:, i] = 0.0
-            P[i, i] = self._sigma0 ** 2 * 100.0
+            P[i, i] = var
 
     def _apply(self, dx: np.ndarray) -> None:
         """Inject the error estimate: q <- exp(d_theta) * q, biases += d_b (clamped)."""
@@ -395,13 +472,7 @@ class AttitudeEkf:
         a = math.sqrt(tx * tx + ty * ty + tz * tz)
         if a > 1e-12:
             s = math.sin(0.5 * a) / a
-            dq = (math.cos(0.5 * a), tx * s, ty * s, tz * s)
-            aw, ax, ay, az = dq
-            bw, bx, by, bz = self.q
-            q = (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                 aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
-            k = 1.0 / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-            self.q = (q[0] * k, q[1] * k, q[2] * k, q[3] * k)
+            self.q = _left_turn((math.cos(0.5 * a), tx * s, ty * s, tz * s), self.q)
         lg, la = self.p.gyr_b_lim, self.p.abl_lim
         for i in range(3):
             self.bg[i] = min(lg, max(-lg, self.bg[i] + float(dx[3 + i])))

@@ -11,6 +11,7 @@ invalid the vehicle is disarmed (motors off, as for a dead link) and arming is r
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from fc.estimation.params import EstimatorParams
@@ -18,6 +19,7 @@ from fc.estimation.sensor_input import SensorInput
 from protocol.mavlink import FastUnpacker, mavlink
 
 SIM_COMPONENT_ID = 51
+_IDS = (mavlink.MAVLINK_MSG_ID_HIL_SENSOR, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME)  # both < 256
 
 
 class SensorPath:
@@ -38,12 +40,44 @@ class SensorPath:
             = (0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         self._q_last: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
         self.foreign_ids = 0  # HIL_SENSOR of another sensor id (only id 0 is used)
+        self.bad_packets = 0  # packets in a bundle that failed their checks (CRC, length)
 
-    def on_datagram(self, data: bytes) -> bool | None:
-        """None: not a sensor-path datagram. False: a sample (consumed). True: a tick; the
-        control step's inputs are in `answer` ``(t_ms, q, rates)``."""
+    def on_datagram(self, data: bytes, log: Callable[[bytes], None]) -> bool | None:
+        """One datagram from the simulator: the period's HIL_SENSOR packets and its SYSTEM_TIME
+        tick, concatenated (or any of them alone). Each packet goes to ``log`` (the tlog keeps
+        one record per packet). None: not a sensor-path datagram (nothing consumed). False:
+        samples only. True: a tick came; the control step's inputs are in `answer`
+        ``(t_ms, q, rates)``."""
+        n = len(data)
+        if n < 12 or data[0] != 253:
+            return None
+        first = 12 + data[1] + (13 if data[2] & 1 else 0)
+        if first == n:
+            return self._packet(data, log)
+        parts = []
+        i = 0
+        while i < n:
+            if n - i < 12 or data[i] != 253:
+                return None
+            j = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+            parts.append(data[i:j])
+            i = j
+        if i != n or not all(p[7] in _IDS and p[8] == 0 and p[9] == 0 for p in parts):
+            return None  # something else in the bundle: the generic decoder takes it all
+        ticked = False
+        for p in parts:
+            r = self._packet(p, log)
+            if r is None:
+                log(p)  # a bad packet inside a bundle: logged, not used
+                self.bad_packets += 1
+            elif r:
+                ticked = True
+        return ticked
+
+    def _packet(self, data: bytes, log: Callable[[bytes], None]) -> bool | None:
         got = self._hil.unpack(data)
         if got is not None:
+            log(data)
             if got[1] == SIM_COMPONENT_ID:
                 f = got[2]
                 if f[15] != 0:
@@ -56,12 +90,13 @@ class SensorPath:
         got = self._tick.unpack(data)
         if got is None or got[1] != SIM_COMPONENT_ID:
             return None
+        log(data)
         t_ms = int(got[2][1])
         est = self.input.tick(t_ms * 1000)
         core = self.core
         fault = self.input.fault
         if est is None:
-            core.attitude_fault = f"attitude estimate invalid ({fault})"
+            core.attitude_fault = f"no attitude ({fault})"
             if core.armed:
                 core.disarm(f"Failsafe: {fault}: disarmed")
             self.answer = (t_ms, self._q_last, (0.0, 0.0, 0.0))

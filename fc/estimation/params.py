@@ -24,7 +24,7 @@ class EstimatorParams:
     acc_noise_sample: float = 0.02  # m/s^2 per sample
     grav_noise: float = 0.005  # g0
     grav_gate: float = 4.0  # SD
-    acc_rej: float = 0.3  # m/s^2
+    acc_rej: float = 0.5  # m/s^2
     mag_decl_deg: float = 3.2  # deg
     mag_noise: float = 0.003  # gauss per sample
     head_noise: float = 0.005  # rad
@@ -33,10 +33,9 @@ class EstimatorParams:
     mag_chk_inc_deg: float = 20.0  # deg
     gyr_b_lim: float = 0.15  # rad/s
     abl_lim: float = 0.4  # m/s^2
-    predict_us: int = 10000  # us
+    predict_us: int = 40000  # us
     imu_loss_s: float = 0.1  # s (simulation time)
     frozen_samples: int = 50  # samples
-    gate_reset_s: float = 1.0  # s
 
     def __post_init__(self) -> None:
         validate_table(self, ESTIMATOR_PARAMS)
@@ -59,7 +58,7 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "Floor of the gravity observation's noise (scale, misalignment, vibration)"),
     ParamSpec("EKF2_GRAV_GATE", "grav_gate", 4.0, 1.0, 100.0, "SD",
               "(ours) Gate of the gravity observation, standard deviations"),
-    ParamSpec("ATT_ACC_REJ", "acc_rej", 0.3, 0.01, 10.0, "m/s^2",
+    ParamSpec("ATT_ACC_REJ", "acc_rej", 0.5, 0.01, 10.0, "m/s^2",
               "(ours) Reject the accelerometer when its magnitude leaves g by more than this"),
     ParamSpec("EKF2_MAG_DECL", "mag_decl_deg", 3.2, -180.0, 180.0, "deg",
               "Magnetic declination (PX4 looks it up from the position; here the home's)"),
@@ -77,16 +76,13 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
               "Gyro bias learning limit"),
     ParamSpec("EKF2_ABL_LIM", "abl_lim", 0.4, 0.0, 0.8, "m/s^2",
               "Accelerometer bias learning limit"),
-    ParamSpec("EKF2_PREDICT_US", "predict_us", 10000, 1000, 100000, "us",
+    ParamSpec("EKF2_PREDICT_US", "predict_us", 40000, 1000, 100000, "us",
               "Fusion period: covariance prediction and observations", is_int=True),
     ParamSpec("COM_IMU_LOSS_T", "imu_loss_s", 0.1, 0.005, 5.0, "s",
               "(ours) IMU stream stale after this much simulation time: fail safe"),
     ParamSpec("SENS_IMU_FROZEN", "frozen_samples", 50, 5, 10000, "",
               "(ours) Identical consecutive IMU samples that declare the sensor frozen",
               is_int=True),
-    ParamSpec("ATT_GATE_RESET", "gate_reset_s", 1.0, 0.1, 60.0, "s",
-              "(ours) Gravity gate failing this long while the accelerometer reads about g: "
-              "tilt uncertainty reset so the estimate reconverges"),
 )
 
 check_table_specs(EstimatorParams, ESTIMATOR_PARAMS)

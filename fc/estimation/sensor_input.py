@@ -44,6 +44,7 @@ FIELDS_MAG = 0b111000000
 SEVERITY_CRITICAL = 2
 SEVERITY_WARNING = 4
 SEVERITY_INFO = 6
+REPORT_AFTER_S = 0.5  # s of continuous rejection before an event says so
 
 
 @dataclass
@@ -82,8 +83,8 @@ class SensorInput:
         self._last_raw: tuple[float, ...] | None = None
         self._same = 0
         self._mag: Vec3 | None = None
-        self._accel_reason = ""
-        self._mag_reason = ""
+        self._acc_rej_s = self._mag_rej_s = 0.0  # how long each has been rejected
+        self._acc_told = self._mag_told = False
         self._frozen = False
 
     def _say(self, severity: int, text: str) -> None:
@@ -114,8 +115,7 @@ class SensorInput:
         if bad:
             st.non_finite += 1
             if st.non_finite == 1 or st.non_finite % 1000 == 0:
-                self._say(SEVERITY_WARNING, f"IMU sample with NaN/inf dropped "
-                                            f"({st.non_finite} so far)")
+                self._say(SEVERITY_WARNING, f"IMU NaN/inf sample dropped ({st.non_finite})")
             return
         if has_mag and not math.isfinite(mag[0] + mag[1] + mag[2]):
             st.non_finite += 1
@@ -126,7 +126,7 @@ class SensorInput:
             self._same += 1
             if self._same + 1 >= self.params.frozen_samples and not self._frozen:
                 self._frozen = True
-                self._declare_stale(f"IMU frozen ({self._same + 1} identical samples)")
+                self._declare_stale(f"IMU frozen ({self._same + 1} samples)")
             return
         self._last_raw = raw
         if self._frozen:
@@ -143,8 +143,7 @@ class SensorInput:
             elif dt > 1.5 * nominal:
                 st.gaps += 1
                 if st.gaps == 1 or st.gaps % 100 == 0:
-                    self._say(SEVERITY_WARNING, f"IMU dropout: {dt * 1000:.0f} ms without "
-                                                f"samples ({st.gaps} gaps so far)")
+                    self._say(SEVERITY_WARNING, f"IMU dropout: {dt * 1000:.0f} ms gap ({st.gaps})")
         self._last_us = time_usec
         clipped_g = abs(g0) >= GYRO_CLIP or abs(g1) >= GYRO_CLIP or abs(g2) >= GYRO_CLIP
         clipped_a = has_acc and (abs(accel[0]) >= ACCEL_CLIP or abs(accel[1]) >= ACCEL_CLIP
@@ -152,12 +151,11 @@ class SensorInput:
         if clipped_g:
             st.gyro_clipped += 1
             if st.gyro_clipped == 1 or st.gyro_clipped % 1000 == 0:
-                self._say(SEVERITY_WARNING, f"gyro saturated ({st.gyro_clipped} samples)")
+                self._say(SEVERITY_WARNING, f"Gyro saturated ({st.gyro_clipped} samples)")
         if clipped_a:
             st.accel_clipped += 1
             if st.accel_clipped == 1 or st.accel_clipped % 1000 == 0:
-                self._say(SEVERITY_WARNING, f"accelerometer saturated "
-                                            f"({st.accel_clipped} samples)")
+                self._say(SEVERITY_WARNING, f"Accel saturated ({st.accel_clipped} samples)")
         m = mag if has_mag else None
         if m is not None:
             self._mag = m
@@ -174,10 +172,10 @@ class SensorInput:
             ekf.initialize(accel, self._mag)
             was = self.fault
             self.fault = None
-            self._say(SEVERITY_INFO, "Attitude estimator initialized" if was == "no IMU data yet"
-                      else f"IMU back ({was} cleared): attitude estimator restarted")
+            self._say(SEVERITY_INFO, "EKF: attitude initialized" if was == "no IMU data yet"
+                      else "IMU back: EKF restarted")
         st.samples += 1
-        fused = ekf.update_imu(gyro, accel if has_acc else None, dt, m, clipped_a)
+        fused = ekf.update_imu(gyro, accel if has_acc else None, dt, m, clipped_a, clipped_g)
         w = ekf.rates(gyro)
         f = self.control_gyro_filter
         self.rates = f(w, dt) if f is not None else w
@@ -185,26 +183,31 @@ class SensorInput:
             self._report(ekf)
 
     def _report(self, ekf: AttitudeEkf) -> None:
+        """Events on lasting changes only: a rejection is announced once it has lasted
+        `REPORT_AFTER_S` of fusions (a manoeuvre's brief rejections stay quiet, counted in the
+        estimator), and its end only if it was announced."""
         s = ekf.status
-        if s.accel_reason != self._accel_reason:
-            if s.accel_reason and not self._accel_reason:
-                self._say(SEVERITY_INFO, f"Estimator: accelerometer rejected: {s.accel_reason}")
-            elif not s.accel_reason:
-                self._say(SEVERITY_INFO, "Estimator: accelerometer used again")
-            self._accel_reason = s.accel_reason
-        mr = s.mag_reason
-        if bool(mr) != bool(self._mag_reason):
-            if mr:
-                self._say(SEVERITY_WARNING, f"Estimator: magnetometer rejected: {mr}")
-            else:
-                self._say(SEVERITY_INFO, "Estimator: magnetometer used again")
-        self._mag_reason = mr
+        period = self.params.predict_us * 1e-6
+        self._acc_rej_s = self._acc_rej_s + period if s.accel_reason else 0.0
+        if s.accel_reason and self._acc_rej_s >= REPORT_AFTER_S and not self._acc_told:
+            self._acc_told = True
+            self._say(SEVERITY_INFO, f"EKF: accel rejected: {s.accel_reason}")
+        elif not s.accel_reason and self._acc_told:
+            self._acc_told = False
+            self._say(SEVERITY_INFO, "EKF: accel used again")
+        self._mag_rej_s = self._mag_rej_s + period if s.mag_reason else 0.0
+        if s.mag_reason and self._mag_rej_s >= REPORT_AFTER_S and not self._mag_told:
+            self._mag_told = True
+            self._say(SEVERITY_WARNING, f"EKF: mag rejected: {s.mag_reason}")
+        elif not s.mag_reason and self._mag_told:
+            self._mag_told = False
+            self._say(SEVERITY_INFO, "EKF: mag used again")
 
     def _declare_stale(self, why: str) -> None:
         if self.fault is None:
             self.fault = why
             self.stats.stale += 1
-            self._say(SEVERITY_CRITICAL, f"Sensor failure: {why}: attitude invalid")
+            self._say(SEVERITY_CRITICAL, f"Sensor failure: {why}")
 
     # -- the period tick ---------------------------------------------------------------------
     def tick(self, time_us: int) -> tuple[Quat, Vec3] | None:
@@ -214,7 +217,7 @@ class SensorInput:
         if self.fault is None and (last is None or
                                    time_us - last > self.params.imu_loss_s * 1e6):
             age = math.inf if last is None else (time_us - last) * 1e-3
-            self._declare_stale(f"IMU stream stale ({age:.0f} ms without a valid sample)")
+            self._declare_stale(f"IMU stale ({age:.0f} ms)")
         if self.fault is not None:
             return None
         return self.ekf.q, self.rates
