@@ -72,6 +72,10 @@ class FlightLog:
     t_disarm: Array | None = None  # s, armed -> disarmed transitions
     motor_source: str = ""
     target_source: str = ""
+    #: the estimator path (docs/ESTIMATION.md): the attitude series is the simulator's ground
+    #: truth, and the flight controller's own ATTITUDE_QUATERNION (its estimate) is kept here
+    t_estimate: Array | None = None
+    q_estimate: Array | None = None
 
     @property
     def duration_s(self) -> float:
@@ -231,6 +235,16 @@ def load_flight(
 
     if not math.isfinite(float(t[-1])):
         raise FlightLogError(f"{p}: attitude timestamps are not finite")
+    t_est = q_est = None
+    if (prefer_component == SIM_COMPONENT_ID and aq is not None and len(aq)
+            and not np.any(aq.compid == SIM_COMPONENT_ID) and t_tr is not None
+            and q_tr is not None and w_tr is not None and len(t_tr) > 1):
+        # our estimator path: the simulator sent no attitude, only HIL_SENSOR and the truth.
+        # Steps are judged on what the vehicle did (the truth); the estimate is kept beside it
+        t_est, q_est = t, q
+        t, q, w = t_tr, q_tr, w_tr
+        source = (f"HIL_STATE_QUATERNION (ground truth; the flight controller's estimate: "
+                  f"{source})")
     return FlightLog(
         path=p,
         t=t,
@@ -249,6 +263,8 @@ def load_flight(
         t_disarm=t_disarm,
         motor_source=motor_source,
         target_source=_describe(at, tsel),
+        t_estimate=t_est,
+        q_estimate=q_est,
     )
 
 

@@ -433,13 +433,17 @@ class SensorModel:
 
 def sensor_model_for(vehicle_path: str | Path | None, vehicle: Vehicle, physics_rate_hz: int,
                      seed: int) -> SensorModel:
-    """A `SensorModel` from a vehicle file's ``[sensors]`` (defaults if None or no table),
-    on ``numpy.random.default_rng([seed, 15])`` (its own stream, apart from disturbances).
+    """A `SensorModel` from a vehicle file's ``[sensors]`` (None: the default vehicle's file,
+    sitl/vehicles/iris.toml; the SensorSpec defaults for what the table leaves out), on
+    ``numpy.random.default_rng([seed, 15])`` (its own stream, apart from disturbances).
 
     Raises:
         SensorError: invalid table or rates.
     """
-    spec = SensorSpec() if vehicle_path is None else load_sensor_spec(_vehicle_file(vehicle_path))
+    from sitl.vehicle import VEHICLES_DIR
+
+    path = VEHICLES_DIR / "iris.toml" if vehicle_path is None else _vehicle_file(vehicle_path)
+    spec = load_sensor_spec(path)
     return SensorModel(spec, vehicle, physics_rate_hz, np.random.default_rng([seed, 15]))
 
 
@@ -491,15 +495,15 @@ class SensorEncoder:
     def encode(self, core: Any, encoder: Any,
                heartbeat: bool = True) -> tuple[list[bytes], list[bytes]]:
         """The period's packets as (bundle, others): the bundle (HIL_SENSOR for each sample of
-        ``core.sensor_samples``, then the SYSTEM_TIME tick) goes out as one datagram, the
-        others (HIL_STATE_QUATERNION and HEARTBEAT when due) one per datagram. ``encoder`` is
+        ``core.sensor_samples``, HIL_STATE_QUATERNION when due, then the SYSTEM_TIME tick) goes
+        out as one datagram, the others (the HEARTBEAT when due) one per datagram. ``encoder`` is
         the simulator's TelemetryEncoder, ``core`` its SimulatorCore."""
         tel = core.telemetry()
         bundle = [self.hil_sensor(s) for s in core.sensor_samples]
+        if tel.truth is not None:  # before the tick: the FC logs it, never steers on it
+            bundle.append(encoder.truth(tel.truth, tel.time_us))
         bundle.append(self.tick(tel.time_us))
         others = []
-        if tel.truth is not None:
-            others.append(encoder.truth(tel.truth, tel.time_us))
         if heartbeat and tel.heartbeat:
             others.append(encoder.heartbeat())
         return bundle, others

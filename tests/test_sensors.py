@@ -204,7 +204,10 @@ def test_hil_sensor_on_the_wire_in_px4_units() -> None:
     bundle, others = SensorEncoder(codec).encode(core, TelemetryEncoder(codec))
     rx = MavCodec(1, 1)
     msgs = rx.decode(b"".join(bundle))
-    assert [m.get_type() for m in msgs] == ["HIL_SENSOR", "HIL_SENSOR", "SYSTEM_TIME"]
+    types = [m.get_type() for m in msgs]
+    assert types in (["HIL_SENSOR", "HIL_SENSOR", "SYSTEM_TIME"],
+                     ["HIL_SENSOR", "HIL_SENSOR", "HIL_STATE_QUATERNION", "SYSTEM_TIME"])
+    assert [m.get_type() for m in rx.decode(b"".join(others))] == []  # no heartbeat due
     for m, s in zip(msgs[:2], core.sensor_samples, strict=True):
         assert m.time_usec == s.time_us
         assert (m.xacc, m.yacc, m.zacc) == pytest.approx(s.accel, abs=1e-5)  # float32
@@ -213,26 +216,27 @@ def test_hil_sensor_on_the_wire_in_px4_units() -> None:
         assert m.abs_pressure == pytest.approx(s.abs_pressure_pa / 100.0)  # hPa
         assert m.pressure_alt == pytest.approx(s.pressure_alt_m)
         assert m.fields_updated == s.fields_updated and m.id == 0
-    assert msgs[2].time_boot_ms == core.time_us // 1000
+    assert msgs[-1].time_boot_ms == core.time_us // 1000
     assert msgs[1].time_usec == core.time_us  # the last sample is the tick's instant
     assert mavlink.MAVLINK_MSG_ID_HIL_SENSOR == msgs[0].get_msgId()
 
 
 def test_sensors_table_in_the_vehicle_file(tmp_path: Path) -> None:
-    src = Path(__file__).resolve().parent.parent / "sitl" / "vehicles" / "iris.toml"
+    text = (Path(__file__).resolve().parent.parent / "sitl" / "vehicles" / "iris.toml").read_text()
+    base = text[:text.index("[sensors]")]  # the vehicle without its own table
     f = tmp_path / "v.toml"
-    f.write_text(src.read_text() + "\n[sensors]\nimu_rate_hz = 500\ngyro_noise_dps_rthz = 0.01\n")
+    f.write_text(base + "\n[sensors]\nimu_rate_hz = 500\ngyro_noise_dps_rthz = 0.01\n")
     load_vehicle(f)  # the vehicle loader accepts the table
     spec = load_sensor_spec(f)
     assert spec.imu_rate_hz == 500 and spec.gyro_noise_dps_rthz == 0.01
     assert spec.accel_noise_ug_rthz == SensorSpec().accel_noise_ug_rthz
-    f.write_text(src.read_text() + "\n[sensors]\ngyro_noize = 1\n")
+    f.write_text(base + "\n[sensors]\ngyro_noize = 1\n")
     with pytest.raises(SensorError, match="unknown field.*gyro_noize"):
         load_sensor_spec(f)
-    f.write_text(src.read_text() + "\n[sensors]\nmag_rate_hz = 300\n")
+    f.write_text(base + "\n[sensors]\nmag_rate_hz = 300\n")
     with pytest.raises(SensorError, match="mag_rate_hz.*divide"):
         load_sensor_spec(f)
-    f.write_text(src.read_text() + "\n[sensors]\naccel_bias_mg = -1\n")
+    f.write_text(base + "\n[sensors]\naccel_bias_mg = -1\n")
     with pytest.raises(SensorError, match="accel_bias_mg.*>= 0"):
         load_sensor_spec(f)
     with pytest.raises(SensorError, match="must divide the physics rate"):

@@ -180,8 +180,11 @@ def run(args: argparse.Namespace) -> int:
         rate_max = math.radians(args.rate_max_dps) if args.rate_max_dps > 0 else math.inf
 
     show = (sys.stderr.isatty() or args.progress) and not args.quiet
+    from analysis.estimation import estimator_error
+
     code = EXIT_OK
     analyses = []
+    estimators: list[tuple[str, Any]] = []
     labels = _labels(tlogs, args.label)
     prefer = SIM_COMPONENT_ID if args.component is None else args.component
     for path, label in zip(tlogs, labels, strict=True):
@@ -203,6 +206,9 @@ def run(args: argparse.Namespace) -> int:
             analyze(flight, label, vehicle=vehicle, rate_max_rad_s=rate_max,
                     min_step_deg=args.min_step_deg)
         )
+        est = estimator_error(flight)  # the estimator path: its estimate against the truth
+        if est is not None:
+            estimators.append((label, est))
     can_logs = []
     for path in can_paths:
         bar = Progress(sys.stderr, show, path.name)
@@ -219,10 +225,14 @@ def run(args: argparse.Namespace) -> int:
     can_texts = [format_can_summary(c) for c in can_logs]
     if args.json:
         obj = to_json_obj(analyses, can=[can_summary_dict(c) for c in can_logs])
+        if estimators:
+            obj["estimator"] = {label: e.as_dict() for label, e in estimators}
         print(json.dumps(obj, indent=1, allow_nan=False))
     else:
         if analyses:
             print(format_report(analyses))
+        for label, e in estimators:
+            print(f"\n[{label}] {e.text()}")
         for text in can_texts:
             print()
             print(text)

@@ -329,7 +329,8 @@ def _run(
     if args.cut_can_actuators is not None:
         sim_argv += ["--cut-can-actuators", args.cut_can_actuators]
     if args.attitude_source == "estimator":
-        sim_argv.append("--sensors")  # HIL_SENSOR at the IMU rate (sitl/sensors.py)
+        # HIL_SENSOR at the IMU rate (sitl/sensors.py); the truth every period, for the log
+        sim_argv += ["--sensors", "--truth-divider", "1"]
 
     fc_argv = [
         py,
@@ -461,10 +462,14 @@ def report(
     steps = result.steps
     sim_s = float(flight.t[-1] - flight.t[0]) if len(flight.t) else 0.0
     settled = all(s.settling_time_s is not None for s in steps) and len(steps) > 0
+    from analysis.estimation import estimator_error
+
+    est = estimator_error(flight)  # the estimator path: its estimate against the truth
     if as_json:
+        extra = {} if est is None else {"estimator": est.as_dict()}
         obj = to_json_obj(
             [result], scenario=name, tlog=str(tlog), sim_time_s=sim_s, wall_time_s=wall_s,
-            settled=settled,
+            settled=settled, **extra,
         )
         print(json.dumps(obj, indent=1))
     else:
@@ -473,6 +478,8 @@ def report(
             f"({sim_s / max(wall_s, 1e-9):.1f}x real time, including start-up)\n"
         )
         print(format_report([result]))
+        if est is not None:
+            print(f"\n{est.text()}")
         print(f"\ntlog: {tlog}")
         print("every step settled within 2 degrees" if settled else "NOT every step settled")
     return EXIT_OK if settled else EXIT_NOT_SETTLED

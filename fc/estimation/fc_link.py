@@ -19,7 +19,10 @@ from fc.estimation.sensor_input import SensorInput
 from protocol.mavlink import FastUnpacker, mavlink
 
 SIM_COMPONENT_ID = 51
-_IDS = (mavlink.MAVLINK_MSG_ID_HIL_SENSOR, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME)  # both < 256
+#: what a bundle may hold (all ids < 256): samples, the tick, the ground truth (logged only)
+_IDS = (mavlink.MAVLINK_MSG_ID_HIL_SENSOR, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+        mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION)
+_TRUTH_ID = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 
 
 class SensorPath:
@@ -66,6 +69,9 @@ class SensorPath:
             return None  # something else in the bundle: the generic decoder takes it all
         ticked = False
         for p in parts:
+            if p[7] == _TRUTH_ID:
+                log(p)  # ground truth: for the log only, the estimator never sees it
+                continue
             r = self._packet(p, log)
             if r is None:
                 log(p)  # a bad packet inside a bundle: logged, not used
