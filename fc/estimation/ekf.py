@@ -154,6 +154,7 @@ class AttitudeEkf:
         self._nm = 0
         self._dt_sum = 0.0
         self._n_r = 0
+        self._rot = 0.0  # rad turned through in the window (scale-factor uncertainty)
 
     # -- start-up ----------------------------------------------------------------------------
     def initialize(self, accel: Vec3, mag: Vec3 | None) -> None:
@@ -217,6 +218,7 @@ class AttitudeEkf:
         a2 = ax * ax + ay * ay + az * az
         if a2 > 1e-12:
             a = math.sqrt(a2)
+            self._rot += a
             s = math.sin(0.5 * a) / a
             c = math.cos(0.5 * a)
         else:  # series: sin(a/2)/a = 1/2 - a^2/48
@@ -288,7 +290,9 @@ class AttitudeEkf:
         A = Rmean * (-T)
         P[0:3, :] += A @ P[3:6, :]
         P[:, 0:3] += P[:, 3:6] @ A.T
-        q_g = p.gyr_noise ** 2 * T
+        # gyro noise, and its scale-factor error: an uncertainty proportional to the angle
+        # turned through (0.5 % of a 90 deg step is 0.45 deg)
+        q_g = p.gyr_noise ** 2 * T + (p.gyr_scale * self._rot) ** 2
         q_bg = p.gyr_b_noise ** 2 * T
         q_ba = p.acc_b_noise ** 2 * T
         P[_DIAG] += np.array([q_g, q_g, q_g, q_bg, q_bg, q_bg, q_ba, q_ba, q_ba])

@@ -17,10 +17,11 @@ class EstimatorParams:
     """Tuning of fc/estimation/ekf.py and fc/estimation/sensor_input.py (units per field)."""
 
     gyr_noise: float = 1.0e-4  # rad/s/rtHz
-    gyr_b_noise: float = 1.0e-4  # rad/s/rt(s)
-    acc_b_noise: float = 1.0e-3  # m/s^2/rt(s)
+    gyr_b_noise: float = 2.0e-5  # rad/s/rt(s)
+    gyr_scale: float = 0.0  # fraction
+    acc_b_noise: float = 2.0e-4  # m/s^2/rt(s)
     gbias_init: float = 0.02  # rad/s, 1 sigma
-    abias_init: float = 0.2  # m/s^2, 1 sigma
+    abias_init: float = 0.02  # m/s^2, 1 sigma
     acc_noise_sample: float = 0.02  # m/s^2 per sample
     grav_noise: float = 0.005  # g0
     grav_gate: float = 4.0  # SD
@@ -44,13 +45,16 @@ class EstimatorParams:
 ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("EKF2_GYR_NOISE", "gyr_noise", 1.0e-4, 1e-6, 0.1, "rad/s/rtHz",
               "Gyro white-noise density for the attitude prediction (PX4: rad/s per step)"),
-    ParamSpec("EKF2_GYR_B_NOISE", "gyr_b_noise", 1.0e-4, 0.0, 0.01, "rad/s/rts",
+    ParamSpec("ATT_GYR_SCALE", "gyr_scale", 0.0, 0.0, 0.1, "",
+              "(ours) Gyro scale-factor uncertainty (1 sigma, fraction): attitude uncertainty "
+              "grows by this times the angle turned through"),
+    ParamSpec("EKF2_GYR_B_NOISE", "gyr_b_noise", 2.0e-5, 0.0, 0.01, "rad/s/rts",
               "Gyro bias random walk (process noise of the bias states)"),
-    ParamSpec("EKF2_ACC_B_NOISE", "acc_b_noise", 1.0e-3, 0.0, 0.1, "m/s^2/rts",
+    ParamSpec("EKF2_ACC_B_NOISE", "acc_b_noise", 2.0e-4, 0.0, 0.1, "m/s^2/rts",
               "Accelerometer bias random walk (process noise of the bias states)"),
     ParamSpec("EKF2_GBIAS_INIT", "gbias_init", 0.02, 0.0, 0.2, "rad/s",
               "1-sigma gyro switch-on bias (initial uncertainty)"),
-    ParamSpec("EKF2_ABIAS_INIT", "abias_init", 0.2, 0.0, 0.5, "m/s^2",
+    ParamSpec("EKF2_ABIAS_INIT", "abias_init", 0.02, 0.0, 0.5, "m/s^2",
               "1-sigma accelerometer switch-on bias (initial uncertainty)"),
     ParamSpec("EKF2_ACC_NOISE", "acc_noise_sample", 0.02, 1e-4, 1.0, "m/s^2",
               "Accelerometer noise of one IMU sample (standard deviation)"),
