@@ -1,0 +1,1 @@
+"""The flight controller's estimation: gyro filters (PX4 mathlib), attitude estimation."""
