@@ -359,16 +359,28 @@ class SensorModel:
         gb, ab = self._gb, self._ab
         gm, am = self._gm, self._am
         sg, sa = self._sg, self._sa
-        gyro = self._finish(
-            (gm[0][0] * w[0] + gm[0][1] * w[1] + gm[0][2] * w[2] + gb[0] + sg * n[0],
-             gm[1][0] * w[0] + gm[1][1] * w[1] + gm[1][2] * w[2] + gb[1] + sg * n[1],
-             gm[2][0] * w[0] + gm[2][1] * w[1] + gm[2][2] * w[2] + gb[2] + sg * n[2]),
-            self._g_range, self._g_lsb)
-        accel = self._finish(
-            (am[0][0] * f[0] + am[0][1] * f[1] + am[0][2] * f[2] + ab[0] + sa * n[3],
-             am[1][0] * f[0] + am[1][1] * f[1] + am[1][2] * f[2] + ab[1] + sa * n[4],
-             am[2][0] * f[0] + am[2][1] * f[1] + am[2][2] * f[2] + ab[2] + sa * n[5]),
-            self._a_range, self._a_lsb)
+        w0, w1, w2 = w
+        f0, f1, f2 = f
+        gr, glsb, ar, alsb = self._g_range, self._g_lsb, self._a_range, self._a_lsb
+        # scale and misalignment, bias, noise; then saturation at +-range and the LSB
+        g0 = gm[0][0] * w0 + gm[0][1] * w1 + gm[0][2] * w2 + gb[0] + sg * n[0]
+        g1 = gm[1][0] * w0 + gm[1][1] * w1 + gm[1][2] * w2 + gb[1] + sg * n[1]
+        g2 = gm[2][0] * w0 + gm[2][1] * w1 + gm[2][2] * w2 + gb[2] + sg * n[2]
+        a0 = am[0][0] * f0 + am[0][1] * f1 + am[0][2] * f2 + ab[0] + sa * n[3]
+        a1 = am[1][0] * f0 + am[1][1] * f1 + am[1][2] * f2 + ab[1] + sa * n[4]
+        a2 = am[2][0] * f0 + am[2][1] * f1 + am[2][2] * f2 + ab[2] + sa * n[5]
+        g0 = gr if g0 > gr else -gr if g0 < -gr else g0
+        g1 = gr if g1 > gr else -gr if g1 < -gr else g1
+        g2 = gr if g2 > gr else -gr if g2 < -gr else g2
+        a0 = ar if a0 > ar else -ar if a0 < -ar else a0
+        a1 = ar if a1 > ar else -ar if a1 < -ar else a1
+        a2 = ar if a2 > ar else -ar if a2 < -ar else a2
+        if glsb > 0.0:
+            g0, g1, g2 = round(g0 / glsb) * glsb, round(g1 / glsb) * glsb, round(g2 / glsb) * glsb
+        if alsb > 0.0:
+            a0, a1, a2 = round(a0 / alsb) * alsb, round(a1 / alsb) * alsb, round(a2 / alsb) * alsb
+        gyro = (g0, g1, g2)
+        accel = (a0, a1, a2)
         sgw, saw = self._sgw, self._saw
         for i in range(3):
             gb[i] += sgw * n[6 + i]
@@ -394,20 +406,6 @@ class SensorModel:
                           spec.temperature_c, fields_updated)
         self.last = s_
         return s_
-
-    @staticmethod
-    def _finish(v: Vec3, rng: float, lsb: float) -> Vec3:
-        """Saturate at +-rng, then round to the LSB."""
-        out = []
-        for c in v:
-            if c > rng:
-                c = rng
-            elif c < -rng:
-                c = -rng
-            if lsb > 0.0:
-                c = round(c / lsb) * lsb
-            out.append(c)
-        return (out[0], out[1], out[2])
 
     def _vibrate(self, f: Vec3, w: Vec3, rotor_speed: tuple[float, ...]) -> tuple[Vec3, Vec3]:
         """Add each rotor's vibration at its rotation angle (phase advanced by omega * dt)."""

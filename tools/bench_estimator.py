@@ -14,7 +14,8 @@ the same samples; the error is the total rotation angle between its attitude and
 RMS after the first 2 s (each filter's start-up excluded). The anchors get the declination
 (their heading is turned by it) and, where they take one, the home field:
 
-- ours: fc/estimation/ekf.py with its default parameters (nothing tuned per stream);
+- ours: fc/estimation/ekf.py with its default parameters (nothing tuned per stream; on the
+  raw IMU ``EKF2_ABIAS_INIT`` = 0.2 m/s^2, PX4's default, for an uncalibrated accelerometer);
 - imufusion (x-io Fusion, C): NED convention, gyro range 2000 deg/s, rejection 10 deg, gain
   the best of a grid per stream (generous to it);
 - ahrs Madgwick (MARG, NWU earth: data given in FLU), gain the best of a grid;
@@ -44,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from analysis.imu_streams import STREAMS, ImuStream, attitude_error_deg, make_stream  # noqa: E402
 from fc.estimation.ekf import AttitudeEkf, attitude_from_accel_mag  # noqa: E402
+from fc.estimation.params import EstimatorParams  # noqa: E402
 from geometry import quaternion as qm  # noqa: E402
 from sitl.sensors import SensorSpec, load_sensor_spec  # noqa: E402
 from sitl.vehicle import VEHICLES_DIR  # noqa: E402
@@ -69,8 +71,8 @@ def initial_attitude(s: ImuStream) -> qm.Quat:
                                    math.radians(s.spec.mag_declination_deg))
 
 
-def run_ours(s: ImuStream) -> np.ndarray:
-    ekf = AttitudeEkf()
+def run_ours(s: ImuStream, params: EstimatorParams | None = None) -> np.ndarray:
+    ekf = AttitudeEkf(params)
     ekf.initialize(tuple(s.accel[0]), tuple(s.mag[0]))
     out = np.empty((len(s.t), 4))
     g, a, m, mn, dt = s.gyro.tolist(), s.accel.tolist(), s.mag.tolist(), s.mag_new.tolist(), s.dt
@@ -209,6 +211,9 @@ def main(argv: list[str] | None = None) -> int:
                   accel_misalignment=SensorSpec().accel_misalignment,
                   gyro_misalignment=SensorSpec().gyro_misalignment)
     imus = {"calibrated": cal, "raw": raw}
+    # ours: the defaults (a calibrated IMU); on the raw part EKF2_ABIAS_INIT back to PX4's
+    # default 0.2 m/s^2, the prior for an accelerometer nobody calibrated
+    params = {"calibrated": EstimatorParams(), "raw": EstimatorParams(abias_init=0.2)}
     if args.imu != "both":
         imus = {args.imu: imus[args.imu]}
     duration = 8.0 if args.quick else None
@@ -230,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
             s = make_stream(name, seed=args.seed, spec=spec, duration_s=duration)
             b_h = math.hypot(s.accel_bias[0], s.accel_bias[1])
             row = {"peak_dps": s.peak_rate_dps, "bias_tilt_deg": math.degrees(b_h / G),
-                   "ours": _rms(s, run_ours(s))}
+                   "ours": _rms(s, run_ours(s, params[imu]))}
             row["imufusion"], row["imufusion_gain"] = best_of(
                 s, lambda k, s=s: run_imufusion(s, k), grids["imufusion"])
             for kind in ("madgwick", "mahony", "ekf"):

@@ -49,6 +49,7 @@ Quat = tuple[float, float, float, float]
 
 GRAVITY = 9.80665
 _DIAG = (np.arange(9), np.arange(9))
+_DIAG3 = (np.arange(3), np.arange(3))
 #: the magnetic heading corrects heading and gyro bias only, never tilt or accelerometer bias
 #: the heading needs the tilt: no magnetometer fusion while the tilt is this uncertain (rad^2)
 _MAG_TILT_VAR_MAX = math.radians(5.0) ** 2
@@ -282,7 +283,6 @@ class AttitudeEkf:
             return
         q_before, bg_before, ba_before = self.q, list(self.bg), list(self.ba)
         P = self.P
-        P_before = P.copy()
         rs = self._r
         k = 1.0 / n_r
         Rmean = np.array(rs).reshape(3, 3) * k
@@ -297,7 +297,8 @@ class AttitudeEkf:
         q_ba = p.acc_b_noise ** 2 * T
         P[_DIAG] += np.array([q_g, q_g, q_g, q_bg, q_bg, q_bg, q_ba, q_ba, q_ba])
         st = FusionStatus()
-        meas: list[tuple[np.ndarray, float, float]] = []  # (h, innovation, noise variance)
+        grav: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float, float],
+                    float] | None = None  # (H, P H^T, H P H^T, innovation, noise variance)
         mag_meas: tuple[np.ndarray, float, float] | None = None
         align: tuple[float, float, float] | None = None  # bias-corrected mean specific force
         yaw_turn: float | None = None
@@ -318,7 +319,9 @@ class AttitudeEkf:
             H[0, 1] = g  # [g_f]x with g_f = (0, 0, -g)
             H[1, 0] = -g
             H[:, 6:9] = Rmean
-            S_diag = np.einsum("ij,jk,ik->i", H, P, H) + r_acc
+            PHt = P @ H.T
+            S = H @ PHt
+            S_diag = S.diagonal() + r_acc
             # the vertical component sees a tilt error only to second order (g theta^2 / 2):
             # without this term a large error (a bad start) would never pass the gate
             tilt_var = P[0, 0] + P[1, 1]
@@ -347,7 +350,7 @@ class AttitudeEkf:
                     # accelerometer bias would then absorb); the bias is learned afterwards
                     align = (y[0], y[1], y[2] - g)
                 else:
-                    meas.extend(((H[0], y[0], r_acc), (H[1], y[1], r_acc), (H[2], y[2], r_acc)))
+                    grav = (H, PHt, S, y, r_acc)
         # magnetic heading
         if self._nm > 0:
             nm = self._nm
@@ -408,16 +411,16 @@ class AttitudeEkf:
             P[:, 2] = 0.0
             P[2, 2] = (p.mag_noise / math.sqrt(h2)) ** 2 + p.head_noise ** 2
             mag_meas = None
-        if meas or mag_meas is not None:
-            # sequential scalar updates (the noises are uncorrelated), all innovations taken
-            # at the same linearization point: dx accumulates, P shrinks per observation
+        if grav is not None or mag_meas is not None:
+            # gravity (a 3-vector), then the heading, both innovations taken at the same
+            # linearization point: dx accumulates, P shrinks per observation
             dx = np.zeros(9)
-            for h, y0, r in meas:
-                ph = P @ h
-                s_ = float(h @ ph) + r
-                kk = ph / s_
-                dx += kk * (y0 - float(h @ dx))
-                P -= np.outer(kk, ph)
+            if grav is not None:
+                H, PHt, S, y, r_acc = grav
+                S[_DIAG3] += r_acc
+                K = np.linalg.solve(S, PHt.T).T
+                dx = K @ np.array(y)
+                P -= K @ PHt.T
             if mag_meas is not None:
                 h, y0, r = mag_meas
                 ph = P @ h
@@ -442,7 +445,6 @@ class AttitudeEkf:
                 and P[0, 0] > 0.0 and P[1, 1] > 0.0 and P[2, 2] > 0.0):
             self.q, self.bg, self.ba = q_before, bg_before, ba_before
             self.P = self._initial_covariance()
-            del P_before
             self.numeric_resets += 1
         self._clear_window()
 

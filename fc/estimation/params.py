@@ -37,6 +37,9 @@ class EstimatorParams:
     predict_us: int = 40000  # us
     imu_loss_s: float = 0.1  # s (simulation time)
     frozen_samples: int = 50  # samples
+    gyro_cutoff_hz: float = 40.0  # Hz
+    gyro_nf0_hz: float = 0.0  # Hz
+    gyro_nf0_bw_hz: float = 20.0  # Hz
 
     def __post_init__(self) -> None:
         validate_table(self, ESTIMATOR_PARAMS)
@@ -87,6 +90,12 @@ ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("SENS_IMU_FROZEN", "frozen_samples", 50, 5, 10000, "",
               "(ours) Identical consecutive IMU samples that declare the sensor frozen",
               is_int=True),
+    ParamSpec("IMU_GYRO_CUTOFF", "gyro_cutoff_hz", 40.0, 0.0, 1000.0, "Hz",
+              "Low pass of the control rates on the sensor path (0: off), PX4's default"),
+    ParamSpec("IMU_GYRO_NF0_FRQ", "gyro_nf0_hz", 0.0, 0.0, 1000.0, "Hz",
+              "Notch of the control rates (0: off)"),
+    ParamSpec("IMU_GYRO_NF0_BW", "gyro_nf0_bw_hz", 20.0, 0.0, 100.0, "Hz",
+              "Notch bandwidth"),
 )
 
 check_table_specs(EstimatorParams, ESTIMATOR_PARAMS)

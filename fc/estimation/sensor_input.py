@@ -22,9 +22,9 @@ period tick the attitude and body rates the controller steers on.
 The attitude it returns is never NaN: the estimator discards non-finite fusions, and without
 an initialized estimate `tick` returns None.
 
-Gyro filtering for control (PX4's IMU_GYRO_CUTOFF low-pass and IMU_GYRO_NF0 notch) belongs to
-fc/estimation/gyro_filters.py (issue 14); `control_gyro_filter` is the hook it plugs into:
-a callable ``(rates rad/s, dt s) -> rates`` applied to the bias-corrected gyro at each sample.
+Gyro filtering for control: `control_gyro_filter`, a callable ``(rates rad/s, dt s) -> rates``
+applied to the bias-corrected gyro at each sample; by default fc/estimation/control_gyro.py
+(PX4's IMU_GYRO_CUTOFF low pass and IMU_GYRO_NF0 notch, on issue 14's filters).
 """
 
 from __future__ import annotations
@@ -78,6 +78,12 @@ class SensorInput:
         self.imu_period_s = imu_period_s
         self.fault: str | None = "no IMU data yet"
         self.control_gyro_filter: Callable[[Vec3, float], Vec3] | None = None
+        p = self.params
+        if p.gyro_cutoff_hz > 0.0 or p.gyro_nf0_hz > 0.0:
+            from fc.estimation.control_gyro import ControlGyroFilter
+
+            self.control_gyro_filter = ControlGyroFilter(p.gyro_cutoff_hz, p.gyro_nf0_hz,
+                                                         p.gyro_nf0_bw_hz)
         self.rates: Vec3 = (0.0, 0.0, 0.0)
         self._last_us: int | None = None  # time of the last valid sample
         self._last_raw: tuple[float, ...] | None = None
