@@ -155,7 +155,7 @@ class AttitudeEkf:
         self._nm = 0
         self._dt_sum = 0.0
         self._n_r = 0
-        self._rot = 0.0  # rad turned through in the window (scale-factor uncertainty)
+        self._rot = 0.0  # rad turned about the world vertical in the window (scale factor)
 
     # -- start-up ----------------------------------------------------------------------------
     def initialize(self, accel: Vec3, mag: Vec3 | None) -> None:
@@ -219,7 +219,6 @@ class AttitudeEkf:
         a2 = ax * ax + ay * ay + az * az
         if a2 > 1e-12:
             a = math.sqrt(a2)
-            self._rot += a
             s = math.sin(0.5 * a) / a
             c = math.cos(0.5 * a)
         else:  # series: sin(a/2)/a = 1/2 - a^2/48
@@ -240,6 +239,9 @@ class AttitudeEkf:
         r00, r01, r02 = 1 - 2 * (yy + zz), 2 * (xy - wz_), 2 * (xz + wy_)
         r10, r11, r12 = 2 * (xy + wz_), 1 - 2 * (xx + zz), 2 * (yz - wx_)
         r20, r21, r22 = 2 * (xz - wy_), 2 * (yz + wx_), 1 - 2 * (xx + yy)
+        # the turn about the world vertical: a gyro scale-factor error becomes heading error
+        d = r20 * ax + r21 * ay + r22 * az
+        self._rot += d if d > 0.0 else -d
         r = self._r
         r[0] += r00
         r[1] += r01
@@ -290,12 +292,13 @@ class AttitudeEkf:
         A = Rmean * (-T)
         P[0:3, :] += A @ P[3:6, :]
         P[:, 0:3] += P[:, 3:6] @ A.T
-        # gyro noise, and its scale-factor error: an uncertainty proportional to the angle
-        # turned through (0.5 % of a 90 deg step is 0.45 deg)
-        q_g = p.gyr_noise ** 2 * T + (p.gyr_scale * self._rot) ** 2
+        q_g = p.gyr_noise ** 2 * T
         q_bg = p.gyr_b_noise ** 2 * T
         q_ba = p.acc_b_noise ** 2 * T
-        P[_DIAG] += np.array([q_g, q_g, q_g, q_bg, q_bg, q_bg, q_ba, q_ba, q_ba])
+        # the gyro's scale-factor error: a heading uncertainty proportional to the angle turned
+        # about the vertical (0.5 % of a 180 deg yaw step is 0.9 deg)
+        q_h = q_g + (p.gyr_scale * self._rot) ** 2
+        P[_DIAG] += np.array([q_g, q_g, q_h, q_bg, q_bg, q_bg, q_ba, q_ba, q_ba])
         st = FusionStatus()
         grav: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float, float],
                     float] | None = None  # (H, P H^T, H P H^T, innovation, noise variance)

@@ -18,7 +18,7 @@ class EstimatorParams:
 
     gyr_noise: float = 1.0e-4  # rad/s/rtHz
     gyr_b_noise: float = 2.0e-5  # rad/s/rt(s)
-    gyr_scale: float = 0.0  # fraction
+    gyr_scale: float = 0.01  # fraction
     acc_b_noise: float = 2.0e-4  # m/s^2/rt(s)
     gbias_init: float = 0.02  # rad/s, 1 sigma
     abias_init: float = 0.02  # m/s^2, 1 sigma
@@ -48,9 +48,9 @@ class EstimatorParams:
 ESTIMATOR_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("EKF2_GYR_NOISE", "gyr_noise", 1.0e-4, 1e-6, 0.1, "rad/s/rtHz",
               "Gyro white-noise density for the attitude prediction (PX4: rad/s per step)"),
-    ParamSpec("ATT_GYR_SCALE", "gyr_scale", 0.0, 0.0, 0.1, "",
-              "(ours) Gyro scale-factor uncertainty (1 sigma, fraction): attitude uncertainty "
-              "grows by this times the angle turned through"),
+    ParamSpec("ATT_GYR_SCALE", "gyr_scale", 0.01, 0.0, 0.1, "",
+              "(ours) Gyro scale-factor uncertainty (1 sigma, fraction): heading uncertainty "
+              "grows by this times the angle turned about the vertical"),
     ParamSpec("EKF2_GYR_B_NOISE", "gyr_b_noise", 2.0e-5, 0.0, 0.01, "rad/s/rts",
               "Gyro bias random walk (process noise of the bias states)"),
     ParamSpec("EKF2_ACC_B_NOISE", "acc_b_noise", 2.0e-4, 0.0, 0.1, "m/s^2/rts",
