@@ -85,6 +85,10 @@ class FlightLog:
     t_torque: Array | None = None
     torque: Array | None = None  # (L, 3) torque demand, fraction of each axis's max, -1..1
     params: dict[str, float] | None = None  # PARAM_VALUE by name (last value)
+    #: the estimator path (docs/ESTIMATION.md): the attitude series is the simulator's ground
+    #: truth, and the flight controller's own ATTITUDE_QUATERNION (its estimate) is kept here
+    t_estimate: Array | None = None
+    q_estimate: Array | None = None
 
     @property
     def duration_s(self) -> float:
@@ -255,6 +259,16 @@ def load_flight(
 
     if not math.isfinite(float(t[-1])):
         raise FlightLogError(f"{p}: attitude timestamps are not finite")
+    t_est = q_est = None
+    if (prefer_component == SIM_COMPONENT_ID and aq is not None and len(aq)
+            and not np.any(aq.compid == SIM_COMPONENT_ID) and t_tr is not None
+            and q_tr is not None and w_tr is not None and len(t_tr) > 1):
+        # our estimator path: the simulator sent no attitude, only HIL_SENSOR and the truth.
+        # Steps are judged on what the vehicle did (the truth); the estimate is kept beside it
+        t_est, q_est = t, q
+        t, q, w = t_tr, q_tr, w_tr
+        source = (f"HIL_STATE_QUATERNION (ground truth; the flight controller's estimate: "
+                  f"{source})")
     return FlightLog(
         path=p,
         t=t,
@@ -277,6 +291,8 @@ def load_flight(
         t_torque=t_tq,
         torque=tq,
         params=_params(data),
+        t_estimate=t_est,
+        q_estimate=q_est,
     )
 
 

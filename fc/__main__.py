@@ -161,6 +161,13 @@ def build_parser() -> argparse.ArgumentParser:
         "pymavlink's bundled dialects lack it, so its tools show it as UNKNOWN_291",
     )
     p.add_argument(
+        "--attitude-source",
+        choices=("truth", "estimator"),
+        default="truth",
+        help="steer on the simulator's ATTITUDE_QUATERNION (truth, default) or on the onboard "
+        "estimator fed by HIL_SENSOR (estimator: run the simulator with --sensors)",
+    )
+    p.add_argument(
         "--can",
         default="none",
         help="CAN bus INTERFACE:CHANNEL for DroneCAN ESC commands, or 'none'",
@@ -251,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         exit_after_scenario=not args.stay,
         esc_status=args.esc_status,
         tlog_wall_clock=args.tlog_wall_clock,
+        attitude_source=args.attitude_source,
         # as the simulator: no spinning when a CAN hub (a third process) shares the CPUs
         spin_wait_s=0.0 if bus_has_relay_process(args.can) else args.lockstep_spin_us / 1e6,
     )

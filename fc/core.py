@@ -186,6 +186,8 @@ class FlightCore:
         self._landed_since: float | None = None  # s (sim): ground contact seen since
         self._falling_said = False
         self._impact_said = False
+        #: why the attitude is invalid (the estimator path's sensor fault), or None
+        self.attitude_fault: str | None = None
 
     # -- configuration -----------------------------------------------------------------------
     def _build(self) -> None:
@@ -454,6 +456,8 @@ class FlightCore:
         if self.armed:
             return True, "already armed"
         if not force:
+            if self.attitude_fault is not None:  # the estimator path (fc/estimation/)
+                return False, f"Arming denied: {self.attitude_fault}"
             if self.last_q is None or self.telemetry_lost:
                 return False, "Arming denied: no attitude telemetry"
             assert self.last_telemetry_wall is not None

@@ -293,6 +293,10 @@ class SimulatorCore:
             BatteryModel(vehicle.battery, vehicle.mass * GRAVITY)
             if vehicle.battery is not None else None
         )
+        #: The sensor path (sitl/sensors.py SensorModel, see `attach_sensors`): the IMU samples
+        #: of the current period, sent as HIL_SENSOR instead of ATTITUDE_QUATERNION.
+        self.sensors: Any = None
+        self.sensor_samples: list[Any] = []
         #: Optional source selection (sitl/can_escs.py ActuatorSelector.select): called with
         #: (t_us, MAVLink command, MAVLink armed, sim time of the last MAVLink command or None)
         #: and returns the (commands, armed) the rotors get; it applies its own ESC timeout.
@@ -393,7 +397,9 @@ class SimulatorCore:
         stand = self._stand
         env = self.environment
         n = self._steps
-        if env is None:
+        if self.sensors is not None:
+            state = self._steps_with_sensors(state, cmd, armed)
+        elif env is None:
             for _ in range(n):
                 state = fn(state, cmd, armed, stand, ZERO3, ZERO3, ZERO3)
         else:
@@ -411,6 +417,34 @@ class SimulatorCore:
             k_f = self.vehicle.k_f
             self.battery.step(k_f * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2] + w[3] * w[3]),
                               self._period_s)
+
+    # -- the sensor path (sitl/sensors.py) ----------------------------------------------------
+    def attach_sensors(self, model: Any) -> None:
+        """Sample ``model`` (a SensorModel) after every physics step from now on; the first
+        sample is the current state's."""
+        s = self.state
+        self.sensors = model
+        model.reset_velocity(s.velocity)
+        first = model.sample(self.time_us, s.q, s.w_body, s.velocity, s.position, s.rotor_speed)
+        self.sensor_samples = [first] if first is not None else []
+
+    def _steps_with_sensors(self, state: State, cmd: Command4, armed: bool) -> State:
+        fn, stand, env, sensors = self._stepper, self._stand, self.environment, self.sensors
+        base = self.period_index * self._steps
+        rate = self._physics_rate
+        samples = []
+        for i in range(self._steps):
+            if env is None:
+                state = fn(state, cmd, armed, stand, ZERO3, ZERO3, ZERO3)
+            else:
+                force, torque, wind = env.wrench((base + i) * self._dt, state)
+                state = fn(state, cmd, armed, stand, force, torque, wind)
+            s = sensors.sample(((base + i + 1) * 1_000_000) // rate, state.q, state.w_body,
+                               state.velocity, state.position, state.rotor_speed)
+            if s is not None:
+                samples.append(s)
+        self.sensor_samples = samples
+        return state
 
     # -- output ------------------------------------------------------------------------------
     def telemetry(self) -> Telemetry:
@@ -631,6 +665,12 @@ class SimulatorProcess:
         self._actuators = FastUnpacker(self.codec, mavlink.MAVLink_hil_actuator_controls_message)
         bat = core.vehicle.battery
         self.encoder = TelemetryEncoder(self.codec, bat.cells if bat is not None else 0)
+        #: sitl/sensors.py SensorEncoder when the core has a sensor model (the sensor path)
+        self.sensor_encoder: Any = None
+        if core.sensors is not None:
+            from sitl.sensors import SensorEncoder
+
+            self.sensor_encoder = SensorEncoder(self.codec)
         self.stats = ProcessStats()
         self.link: UdpLink | None = None
         self.peer: Address | None = None
@@ -709,7 +749,26 @@ class SimulatorProcess:
             if tlog is not None:
                 tlog.write(p)
 
+    def _send_bundle(self, packets: list[bytes]) -> None:
+        """Several packets in one datagram (the tlog still gets one record per packet)."""
+        peer, link, tlog = self.peer, self.link, self.tlog
+        if peer is None or link is None or link.sock is None:
+            return
+        try:
+            link.sock.sendto(b"".join(packets), peer)
+            self.stats.packets_out += len(packets)
+        except OSError:
+            self.stats.send_errors += 1
+        if tlog is not None:
+            for p in packets:
+                tlog.write(p)
+
     def _send_telemetry(self, heartbeat: bool = True) -> None:
+        if self.sensor_encoder is not None:  # the sensor path: HIL_SENSOR + SYSTEM_TIME tick
+            bundle, others = self.sensor_encoder.encode(self.core, self.encoder, heartbeat)
+            self._send_bundle(bundle)
+            self._send(others)
+            return
         self._send(self.encoder.encode(self.core.telemetry(), heartbeat))
 
     def _handle_datagram(self, data: bytes, addr: Address) -> int:

@@ -186,7 +186,8 @@ def vehicle_from_dict(
     def err(field: str, msg: str) -> VehicleError:
         return VehicleError(f"{source}: field '{field}': {msg}")
 
-    _check_keys(data, {"name", "mass", "inertia", "motor", "drag", "rotor", "battery"}, "", err)
+    _check_keys(data, {"name", "mass", "inertia", "motor", "drag", "rotor", "battery",
+                       "sensors"}, "", err)  # [sensors]: sitl/sensors.py
     battery = None
     if "battery" in data:
         try:

@@ -257,6 +257,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="wall-clock limit in s (default: generous, from the scenario length)",
     )
+    p.add_argument(
+        "--attitude-source",
+        choices=("truth", "estimator"),
+        default="truth",
+        help="what the FC steers on: the simulator's attitude (truth, default) or its onboard "
+        "estimator on the simulated IMU, magnetometer and barometer (HIL_SENSOR)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="relay the children's logs")
     p.add_argument(
         "--view-wait",
@@ -437,6 +444,9 @@ def _run(
         sim_argv += ["--cut-mavlink-actuators-at", str(args.cut_mavlink_actuators_at)]
     if args.cut_can_actuators is not None:
         sim_argv += ["--cut-can-actuators", args.cut_can_actuators]
+    if args.attitude_source == "estimator":
+        # HIL_SENSOR at the IMU rate (sitl/sensors.py); the truth every period, for the log
+        sim_argv += ["--sensors", "--truth-divider", "1"]
 
     fc_argv = [
         py,
@@ -471,6 +481,8 @@ def _run(
     for item in args.param:
         fc_argv += ["--param", item]
     fc_argv += ["--autopilot", args.autopilot]
+    if args.attitude_source != "truth":
+        fc_argv += ["--attitude-source", args.attitude_source]
     if can_spec != "none":
         fc_argv += ["--can", can_spec, "--can-log", str(tlog.with_suffix(".asc"))]
 
@@ -706,10 +718,14 @@ def report(
     settled = (
         all(s.settling_time_s is not None for s in steps) and len(steps) > 0 and not not_flown
     )
+    from analysis.estimation import estimator_error
+
+    est = estimator_error(flight)  # the estimator path: its estimate against the truth
     if as_json:
+        extra = {} if est is None else {"estimator": est.as_dict()}
         obj = to_json_obj(
             [result], scenario=name, tlog=str(tlog), sim_time_s=sim_s, wall_time_s=wall_s,
-            settled=settled,
+            settled=settled, **extra,
         )
         obj["vehicle"] = veh.name
         obj["not_flown"] = not_flown
@@ -721,6 +737,8 @@ def report(
             f"vehicle {veh.name}\n"
         )
         print(format_report([result]))
+        if est is not None:
+            print(f"\n{est.text()}")
         print(f"\ntlog: {tlog}")
         for text in not_flown:
             print(f"NOT FLOWN: {text}")
