@@ -426,7 +426,10 @@ def _fly(
     fc = Child("fc", fc_argv, quiet)
     interrupted = threading.Event()
 
-    def on_signal(_sig: int, _frame: object) -> None:
+    why = ["Ctrl-C"]
+
+    def on_signal(sig: int, _frame: object) -> None:
+        why[0] = "Ctrl-C" if sig == signal.SIGINT else signal.Signals(sig).name
         interrupted.set()
 
     signal.signal(signal.SIGINT, on_signal)
@@ -442,8 +445,8 @@ def _fly(
             dead = [c for c in (sim, fc) if c.poll() is not None]
             if dead or time.monotonic() > link_deadline or interrupted.is_set():
                 if interrupted.is_set():
-                    print("sitl_launch: interrupted (Ctrl-C) before the link was up; stopped",
-                          file=sys.stderr)
+                    print(f"sitl_launch: interrupted ({why[0]}) before the link was up; "
+                          "stopped", file=sys.stderr)
                     return EXIT_OK if args.gcs else EXIT_INTERRUPTED
                 why = (
                     ", ".join(f"{c.name} exited with {c.poll()}" for c in dead)
@@ -468,7 +471,7 @@ def _fly(
             if interrupted.wait(0.05):
                 progress.end_line()
                 print(
-                    "sitl_launch: interrupted (Ctrl-C): stopping the flight controller and the "
+                    f"sitl_launch: interrupted ({why[0]}): stopping the flight controller and the "
                     f"simulator; the tlog so far is {tlog}",
                     file=sys.stderr,
                     flush=True,
