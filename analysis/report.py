@@ -753,7 +753,7 @@ def write_html(
         "<!DOCTYPE html><html><head><meta charset='utf-8'><title>Attitude step analysis</title>",
         "<style>body{font-family:sans-serif;margin:1.5em}table{border-collapse:collapse;"
         "font-size:0.85em}td,th{border:1px solid #bbb;padding:2px 6px;text-align:right}"
-        "th{background:#eee}td.l{text-align:left}pre{background:#f6f6f6;padding:0.5em}"
+        "th{background:#eee}td.l{text-align:left;white-space:nowrap}pre{background:#f6f6f6;padding:0.5em}"
         "img{max-width:100%}.pass{color:#1b5e20;font-weight:bold}.fail{color:#b71c1c;"
         "font-weight:bold}dl.legend{display:grid;grid-template-columns:max-content auto;"
         "gap:2px 12px;font-size:0.85em}dl.legend dt{font-weight:bold}dl.legend dd{margin:0}"
