@@ -393,3 +393,25 @@ def test_new_log_path_unique_and_timestamped(tmp_path: Path) -> None:
     assert re.fullmatch(r"2026-12-13_22-40-01_fc_\d+\.tlog", b.name)
     with pytest.raises(ValueError):
         new_log_path(tmp_path, "a/b")
+
+
+def test_sim_clock_stamps_the_run_start_plus_the_simulated_time(tmp_path: Path) -> None:
+    """Lockstep: each record is stamped base + t_sim (us), whatever the wall clock does."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from protocol.tlog import SimClock, TlogWriter, read_tlog
+
+    t_sim = [0.0]
+    clock = SimClock(lambda: t_sim[0], base_us=1_700_000_000_000_000)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    path = tmp_path / "sim.tlog"
+    with TlogWriter(path, clock_us=clock) as w:
+        for k in range(50):
+            t_sim[0] = 0.25 * k
+            msg = mavlink.MAVLink_attitude_quaternion_message(
+                int(250 * k), 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4)
+            w.write(msg.pack(mav))
+    aq = read_tlog(path, ["ATTITUDE_QUATERNION"]).get("ATTITUDE_QUATERNION")
+    assert aq is not None and len(aq) == 50
+    assert list(aq.timestamp_us - 1_700_000_000_000_000) == [
+        int(t) * 1000 for t in aq["time_boot_ms"]]
