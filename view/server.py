@@ -127,6 +127,8 @@ class ViewServer:
         class Handler(_Handler):
             view = server
 
+        if not 0 <= self.port <= 65535:
+            raise ViewError(f"cannot serve the view on port {self.port}: a TCP port is 0..65535")
         try:
             self._httpd = ThreadingHTTPServer((self.host, self.port), Handler)
         except OSError as exc:
