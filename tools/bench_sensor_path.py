@@ -55,7 +55,8 @@ def run(estimator: bool, seconds: float, scenario: Path) -> tuple[float, float]:
     sim = [sys.executable, "-m", "sitl", "--lockstep", "--stand", "--quiet",
            "--link", f"udpin:127.0.0.1:{port}", "--duration", str(seconds + 10.0)]
     fc = [sys.executable, "-m", "fc", "--lockstep", "--sim", f"udpout:127.0.0.1:{port}",
-          "--gcs", f"{_port()}:0", "--no-tlog", "--params", "none", "--scenario", str(scenario), "-q"]
+          "--gcs", f"{_port()}:0", "--no-tlog", "--params", "none", "--scenario", str(scenario),
+          "-q"]
     if estimator:
         sim += ["--sensors", "--truth-divider", "1"]
         fc += ["--attitude-source", "estimator"]
