@@ -242,3 +242,29 @@ def test_sensors_table_in_the_vehicle_file(tmp_path: Path) -> None:
     with pytest.raises(SensorError, match="must divide the physics rate"):
         SensorModel(SensorSpec(imu_rate_hz=300, mag_rate_hz=100, baro_rate_hz=50), VEHICLE,
                     1000, np.random.default_rng(0))
+
+
+def test_rotor_vibration_is_a_tone_at_the_rotor_speed_that_the_notch_removes() -> None:
+    from fc.estimation.control_gyro import ControlGyroFilter
+
+    spec = dataclasses.replace(IDEAL, vibration_gyro=0.2, vibration_accel=2.0)
+    m = model(spec, seed=2)
+    omega = 700.0  # rad/s on every rotor: 111.4 Hz
+    n = 8192
+    gyro = np.empty((n, 3))
+    acc = np.empty((n, 3))
+    for k in range(n):
+        s = m.sample(k * 1000, qm.IDENTITY, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (omega,) * 4)
+        assert s is not None
+        gyro[k], acc[k] = s.gyro, s.accel
+    f_rotor = omega / (2 * math.pi)
+    for x in (gyro, acc - acc.mean(axis=0)):
+        f, pxx = welch(x[:, int(np.argmax(np.std(x, axis=0)))], fs=1000.0, nperseg=2048)
+        assert abs(f[int(np.argmax(pxx))] - f_rotor) < 1.0  # the tone is at the rotor speed
+    # the amplitude follows omega^2: at the reference speed the sinusoid has the stated size
+    ax = int(np.argmax(np.std(gyro, axis=0)))
+    assert float(np.std(gyro[:, ax])) < 4 * 0.2 * (omega / spec.vibration_omega_ref) ** 2
+    # PX4's notch at the rotor frequency (IMU_GYRO_NF0_FRQ) takes the tone out
+    filt = ControlGyroFilter(cutoff_hz=0.0, notch_hz=f_rotor, notch_bw_hz=20.0)
+    out = np.array([filt(tuple(g), 0.001) for g in gyro])
+    assert float(np.std(out[2000:, ax])) < 0.05 * float(np.std(gyro[2000:, ax]))
