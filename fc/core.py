@@ -132,6 +132,9 @@ class FlightCore:
     def _build_link_delay(self) -> None:
         cfg = getattr(self, "latency_config", None)
         old = getattr(self, "link_delay", None)
+        if isinstance(self.controller, SlerpAttitudeController):
+            # a delayed, jittery link would be learned as rotor lag (fc/control/slerp.py)
+            self.controller.learn_lag = cfg is None
         if cfg is None:
             self.link_delay = None
             return

@@ -62,3 +62,49 @@ def test_step_torque_is_rejected_faster_and_smaller_than_px4():
     assert s.peak_deg <= 0.5 * p.peak_deg
     assert math.isfinite(s.recover_s) and math.isfinite(p.recover_s)
     assert s.recover_s <= 0.5 * p.recover_s
+
+
+def _lag_learned(motor_lag_scale: float, learn: bool = True) -> tuple[float, float]:
+    """Fly a 30-deg roll for 0.15 s with the SLERP law on a plant whose rotor lag is scaled;
+    return the law's learned lag multiple and effectiveness."""
+    from analysis.stepsim import Case, sim_vehicle
+    from fc.control.mixer import Mixer
+    from fc.params.table import hover_thrust_fraction
+    from sitl.dynamics import initial_state, make_stepper
+
+    p = params_for_vehicle(IRIS)
+    v = sim_vehicle(IRIS, Case(motor_lag_scale=motor_lag_scale))
+    ctl, mixer = SlerpAttitudeController(p), Mixer(p)
+    ctl.learn_lag = learn
+    hover = hover_thrust_fraction(p)
+    w0 = [v.rotor_speed_for(u) for u in mixer.mix(hover, (0.0, 0.0, 0.0)).motors]
+    state = initial_state(v, (0.0, 0.0, -10.0), qm.IDENTITY, rotor_speed=w0, on_ground=False)
+    step = make_stepper(v, 0.001)
+    goal = qm.from_axis_angle((1, 0, 0), math.radians(30))
+    z = (0.0, 0.0, 0.0)
+    for _ in range(75):
+        mo = mixer.mix(hover, ctl.update(state.q, state.w_body, goal, 0.002).torque)
+        ctl.set_saturated(mo.saturated, mo.torque)
+        for _ in range(2):
+            state = step(state, mo.motors, True, True, z, z, z)
+    return ctl._lag_scale, ctl.effectiveness
+
+
+def test_rotor_lag_is_learned_with_the_effectiveness():
+    scale, eff = _lag_learned(1.0)
+    assert scale == 1.0 and eff == pytest.approx(1.0, abs=0.05)
+    scale, eff = _lag_learned(2.0)
+    assert scale > 1.0 and eff == pytest.approx(1.0, abs=0.05)  # slow rotors, not weak ones
+    scale, eff = _lag_learned(2.0, learn=False)
+    assert scale == 1.0 and eff < 0.9  # fitted alone, the lag reads as lost authority
+
+
+def test_flight_core_turns_lag_learning_off_on_a_compensated_link():
+    from fc.core import FlightCore
+
+    core = FlightCore(default_params())
+    assert isinstance(core.controller, SlerpAttitudeController) and core.controller.learn_lag
+    core.enable_link_delay()
+    assert not core.controller.learn_lag
+    core.set_params(default_params())  # the law is rebuilt: the setting stays
+    assert not core.controller.learn_lag

@@ -92,7 +92,9 @@ least-squares effectiveness over the same samples, and the model whose fit leave
 residual wins: its effectiveness is the one the plan uses, and its lag scales the lag horizon
 (``ATT_LAG_COMP`` times the mean rotor lag, and the angle prediction with it). On the nominal
 airframe the nominal model wins and nothing changes; with the rotor lag doubled the 2x model
-wins within about 30 ms of a step's acceleration.
+wins within about 30 ms of a step's acceleration. ``learn_lag = False`` keeps the nominal model
+(FlightCore does so while it compensates a real-time link's delay: the link's delay and jitter
+would otherwise be learned as rotor lag).
 
 The integral term removes the steady error under a constant disturbance torque. Its integrand
 is the feedback acceleration over ``k_rate`` (the rate error net of the curve's feed-forward),
@@ -217,6 +219,10 @@ class SlerpAttitudeController:
         self._k_rate = params.rate_gain
         # torque lag estimate: mean rotor time constant, scaled by ATT_LAG_COMP
         self._lag0 = params.lag_comp * 0.5 * (params.motor_tau_up + params.motor_tau_down)
+        # rotor-lag learning (with ATT_ACC_ADAPT); off: the nominal lag model only. The flight
+        # core turns it off on a real-time link with delay compensation, where transport
+        # delay and jitter would be read as rotor lag.
+        self.learn_lag = True
         self._lag = self._lag0
         self._phi_pred = params.phi_pred
         self._phi_lead = params.phi_pred * self._lag
@@ -296,7 +302,9 @@ class SlerpAttitudeController:
         return math.sqrt(self._gyro_margin * self._eff * self._gyro_t)
 
     def _adapt_reset(self) -> None:
-        self._lag_models = [[0.0, 0.0, 0.0] for _ in _LAG_SCALES]
+        self._lag_models = [0.0] * 6  # torque of the 1.5x and 2x lag models, x y z each
+        self._lag_dt = -1.0
+        self._lag_f = (1.0, 1.0)
         self._lag_smp = [0.0 for _ in _LAG_SCALES]
         self._lag_spp = [0.0 for _ in _LAG_SCALES]
         self._lag_smm = 0.0
@@ -305,7 +313,6 @@ class SlerpAttitudeController:
         self._tax = self._tay = self._taz = 0.0
         self._wpx = self._wpy = self._wpz = 0.0
         self._w_seen = False
-        self._smp = self._spp = 0.0
         self._eff = 1.0
 
     @property
@@ -397,14 +404,23 @@ class SlerpAttitudeController:
         """
         ox, oy, oz = self._tax, self._tay, self._taz
         self._phys_lag(dt)
-        olds = [tuple(m) for m in self._lag_models]
-        tc = (self._tcx, self._tcy, self._tcz)
-        for sc, m in zip(_LAG_SCALES, self._lag_models, strict=True):
-            ta = sc * self._tau_phys
-            fa = dt / (ta + dt) if ta > 0.0 else 1.0
-            m[0] += fa * (tc[0] - m[0])
-            m[1] += fa * (tc[1] - m[1])
-            m[2] += fa * (tc[2] - m[2])
+        # the slower candidate lag models (1.5x and 2x; the nominal one is _ta above): the
+        # interval's mean torque of each, then the update (unrolled: this runs every step)
+        lm = self._lag_models
+        if dt != self._lag_dt:
+            self._lag_dt = dt
+            t1, t2 = _LAG_SCALES[1] * self._tau_phys, _LAG_SCALES[2] * self._tau_phys
+            self._lag_f = (dt / (t1 + dt) if t1 > 0.0 else 1.0,
+                           dt / (t2 + dt) if t2 > 0.0 else 1.0)
+        f1, f2 = self._lag_f
+        cx, cy, cz = self._tcx, self._tcy, self._tcz
+        l0, l1, l2, l3, l4, l5 = lm
+        lm[0] = l0 + f1 * (cx - l0)
+        lm[1] = l1 + f1 * (cy - l1)
+        lm[2] = l2 + f1 * (cz - l2)
+        lm[3] = l3 + f2 * (cx - l3)
+        lm[4] = l4 + f2 * (cy - l4)
+        lm[5] = l5 + f2 * (cz - l5)
         if self._w_seen:
             apx = (0.5 * (ox + self._tax) - gx) / self._jx
             apy = (0.5 * (oy + self._tay) - gy) / self._jy
@@ -419,19 +435,27 @@ class SlerpAttitudeController:
                 # rotor-lag learning: each candidate lag model gets its own least-squares
                 # effectiveness; the one whose fit leaves the least residual wins, and its
                 # effectiveness is the one the plan uses
-                self._lag_smm = lam * self._lag_smm + amx * amx + amy * amy + amz * amz
-                best, k_best = _INF, 0
-                for k, (o, m) in enumerate(zip(olds, self._lag_models, strict=True)):
-                    qx_ = (0.5 * (o[0] + m[0]) - gx) / self._jx
-                    qy_ = (0.5 * (o[1] + m[1]) - gy) / self._jy
-                    qz_ = (0.5 * (o[2] + m[2]) - gz) / self._jz
-                    smp = lam * self._lag_smp[k] + amx * qx_ + amy * qy_ + amz * qz_
-                    spp = lam * self._lag_spp[k] + qx_ * qx_ + qy_ * qy_ + qz_ * qz_
-                    self._lag_smp[k], self._lag_spp[k] = smp, spp
-                    res = self._lag_smm - smp * smp / spp
-                    if res < best:
-                        best, k_best = res, k
-                e = self._lag_smp[k_best] / self._lag_spp[k_best]
+                smp, spp = self._lag_smp, self._lag_spp
+                smp[0] = lam * smp[0] + amx * apx + amy * apy + amz * apz
+                spp[0] = lam * spp[0] + apx * apx + apy * apy + apz * apz
+                k_best = 0
+                if self.learn_lag:
+                    smm = self._lag_smm = (lam * self._lag_smm
+                                           + amx * amx + amy * amy + amz * amz)
+                    best = smm - smp[0] * smp[0] / spp[0]
+                    h1, h2 = 0.5 * f1, 0.5 * f2
+                    means = ((1, l0 + h1 * (cx - l0), l1 + h1 * (cy - l1), l2 + h1 * (cz - l2)),
+                             (2, l3 + h2 * (cx - l3), l4 + h2 * (cy - l4), l5 + h2 * (cz - l5)))
+                    for k, mx_, my_, mz_ in means:
+                        qx_ = (mx_ - gx) / self._jx
+                        qy_ = (my_ - gy) / self._jy
+                        qz_ = (mz_ - gz) / self._jz
+                        smp[k] = lam * smp[k] + amx * qx_ + amy * qy_ + amz * qz_
+                        spp[k] = lam * spp[k] + qx_ * qx_ + qy_ * qy_ + qz_ * qz_
+                        res = smm - smp[k] * smp[k] / spp[k]
+                        if res < best:
+                            best, k_best = res, k
+                e = smp[k_best] / spp[k_best]
                 self._eff = lo if e < lo else (1.0 if e > 1.0 else e)
                 if _LAG_SCALES[k_best] != self._lag_scale:
                     self._set_lag(_LAG_SCALES[k_best])
