@@ -184,9 +184,10 @@ def test_report_names_axes_targets_params_and_verdict(flight: dict[str, Any]) ->
     from sitl.vehicle import default_vehicle
 
     f = load_flight(flight["tlog"])
-    # no ground station asked for the parameters: the log does not hold them
-    assert f.params is None
-    assert "parameters: not in the log" in format_report([analyze(f, "x")])
+    # the flight record at the head of the tlog (analysis/flight_record.py) holds every
+    # parameter the flight controller flew with, so the log alone names the one changed
+    assert f.params is not None and f.params["ATT_RATE_MAX"] == 200.0
+    assert "ATT_RATE_MAX 200 (default" in format_report([analyze(f, "x")])
     # the launcher knows them: its report names the one it changed
     assert "parameters: ATT_RATE_MAX 200 (default 220)" in flight["run"].stdout
     flown = ParamStore(None).values() | {"ATT_RATE_MAX": 200.0}
