@@ -217,7 +217,8 @@ def test_analyze_log_writes_and_lists_plots_html_and_export(flight: dict[str, An
     assert out.returncode == 0, out.stderr
     listed = [Path(x.strip()) for x in out.stdout.split("wrote:")[1].splitlines() if x.strip()]
     assert {p.name for p in listed} == {"attitude.png", "steps.png", "rates.png", "torque.png",
-                                        "motors.png", "error.png", "r.html", "t.csv"}
+                                        "motors.png", "error.png", "r.html", "t.csv",
+                                        "t.params.csv"}  # the flight record's parameters
     assert all(p.is_file() and p.stat().st_size > 0 for p in listed)
     html = (tmp / "r.html").read_text()
     assert "<dl class='legend'>" in html and "PASS" in html and "Vehicle: iris" in html
