@@ -313,3 +313,77 @@ def test_fly_batch_vector_matches_fly_batch():
         else:
             assert not math.isfinite(y.settling_s)
         assert x.metrics.overshoot_deg == pytest.approx(y.metrics.overshoot_deg, abs=1e-6)
+
+
+def test_rotor_lag_learning_matches_scalar_law_on_and_off():
+    """Rotor-lag learning (fitted with the effectiveness) on both roads as in the scalar law,
+    switched per vehicle as the scalar ``learn_lag``: slow-rotor plants learn a longer lag
+    where it is on and keep the nominal one where it is off; the roads agree with the scalar
+    law (and the compiled road with the numpy one, bit for bit)."""
+    base, vs, ps, goals = _sample(6, 7, "iris")
+    vs = [dataclasses.replace(v, tau_up=base.tau_up * 2.0, tau_down=base.tau_down * 2.0)
+          for v in vs]
+    ps = [dataclasses.replace(p, accel_adapt_min=0.5) for p in ps]
+    on = [i % 2 == 0 for i in range(6)]
+    n, steps = len(vs), 150
+    G = np.array(goals).T
+    hov = np.array([hover_thrust_fraction(p) for p in ps])
+    ctl = [SlerpAttitudeController(p) for p in ps]
+    for c, o in zip(ctl, on, strict=True):
+        c.learn_lag = o
+    mx = [Mixer(p) for p in ps]
+    law, vmix = VectorSlerp(ps, learn_lag=on), VectorMixer(ps)
+    roads = ["scalar", "numpy"]
+    try:
+        from fc.control.vector_compiled import CompiledLawMixer
+
+        lm = CompiledLawMixer(ps, learn_lag=on)
+        roads.append("compiled")
+    except (ImportError, ValueError):
+        lm = None
+    bv = BatchVehicles(vs, share=False)
+    states = {r: _start(vs, ps) for r in roads}
+    for _ in range(steps):
+        ms = {}
+        y = states["scalar"].y
+        m = np.empty((4, n))
+        for i in range(n):
+            o = ctl[i].update(tuple(y[6:10, i]), tuple(y[10:13, i]), goals[i], DT)
+            mo = mx[i].mix(float(hov[i]), o.torque)
+            ctl[i].set_saturated(mo.saturated, mo.torque)
+            m[:, i] = mo.motors
+        ms["scalar"] = m
+        y = states["numpy"].y
+        tq = law.update(y[6:10], y[10:13], G, DT)
+        ms["numpy"], ach, sat = vmix.mix(hov, tq)
+        law.set_saturated(sat, ach)
+        if lm is not None:
+            y = states["compiled"].y
+            ms["compiled"] = lm.step(y[6:10], y[10:13], G, hov, DT)
+            assert np.array_equal(ms["compiled"], ms["numpy"])
+        for r in roads:
+            for _ in range(2):
+                states[r] = step_batch(bv, states[r], ms[r].T, DT_PHYS, stand=True,
+                                       kernel="numpy")
+    scalar_scale = np.array([c._lag_scale for c in ctl])
+    assert np.array_equal(law.lag_scale, scalar_scale)
+    assert np.all(scalar_scale[~np.array(on)] == 1.0)
+    assert np.any(scalar_scale[np.array(on)] > 1.0)  # the slow rotors were learned
+    assert np.allclose(law.effectiveness, [c.effectiveness for c in ctl], rtol=0, atol=1e-12)
+    assert float(np.max(np.abs(states["scalar"].y[6:10] - states["numpy"].y[6:10]))) < 1e-9
+    if lm is not None:
+        assert np.array_equal(lm.lag_scale, law.lag_scale)
+        assert np.array_equal(states["compiled"].y, states["numpy"].y)
+
+
+def test_vector_roads_refuse_a_feed_forward_rate_naming_the_vehicle():
+    base, vs, ps, goals = _sample(3, 5, "iris")
+    law = VectorSlerp(ps)
+    q = np.array([[1.0, 0.0, 0.0, 0.0]] * 3).T
+    ff = np.zeros((3, 3))
+    law.update(q, np.zeros((3, 3)), np.array(goals).T, DT, ff)  # zero: fine
+    ff[2, 1] = 0.3
+    with pytest.raises(ValueError, match="vehicle 1.*moving target"):
+        law.update(q, np.zeros((3, 3)), np.array(goals).T, DT, ff)
+    with pytest.raises(ValueError, match="learn_lag"):
+        VectorSlerp(ps, learn_lag=[True, False])

@@ -13,7 +13,13 @@ over rows of N values instead of one 200-line method over floats. Each stage is 
 :func:`accel_capacity`      the largest angular acceleration about a body axis with the
                             collective at hover (rotor headroom over the mixer's columns)
 :meth:`VectorSlerp._learn`  torque effectiveness: measured over modelled acceleration, a
-                            least-squares ratio with a 1 s memory, clamped to ``[min, 1]``
+                            least-squares ratio with a 1 s memory, clamped to ``[min, 1]``,
+                            fitted jointly with the rotor lag (the two stages below)
+:func:`lag_candidates`      the slower candidate rotor-lag models (1.5x and 2x the mean rotor
+                            lag; the nominal one is the physical lag model) and their means
+                            over the interval
+:func:`lag_fit`             one least-squares effectiveness per lag model; the model whose fit
+                            leaves the least residual wins and scales the lag horizon
 :func:`braking_curve`       the along-track speed profile ``min(rate_max, sqrt(2 a (phi_p -
                             phi_lin/2)))``, linear near the target, on the predicted angle
 :meth:`VectorSlerp._gyro`   the gyroscopic rate cap ``sqrt(f * eff * t(b))`` (memo per axis)
@@ -32,6 +38,16 @@ depend on the CPU are ``arctan2`` (the remaining angle) and ``log1p`` (the rate 
 everything else is ``+ - * /`` and ``sqrt``. The constants of each parameter set are taken
 from the scalar controller and mixer themselves (one derivation of each), so the two agree to
 rounding (tests: attitudes within 1e-9 rad, settling times within 1 ms, over sampled runs).
+
+Feed-forward: campaigns fly steps to a fixed target, so these roads take no feed-forward
+rate. The scalar law's moving target (a streamed setpoint carried forward by its rate, its
+acceleration feed-forward, the angle prediction and the brake relative to the target's rate,
+the setpoint's magnitude clamp) is not implemented here: :meth:`VectorSlerp.update` refuses a
+non-zero ``w_ff`` with a clear error rather than fly a different law.
+
+Rotor-lag learning: as the scalar law's ``learn_lag`` (on by default; ``learn_lag=False``, per
+vehicle or for all, keeps the nominal lag model, as the flight core does under link-delay
+compensation).
 
 Layout: quaternions ``(4, N)`` (w, x, y, z; body->world), rates and torques ``(3, N)`` body
 FRD, SI units. Pure: no clock, socket or I/O.
@@ -56,6 +72,8 @@ __all__ = [
     "accel_capacity",
     "attitude_error",
     "braking_curve",
+    "lag_candidates",
+    "lag_fit",
     "lag_prediction",
     "rate_entry",
     "rate_loop",
@@ -65,6 +83,7 @@ F64 = NDArray[np.float64]
 B = NDArray[np.bool_]
 Rows = tuple[F64, F64, F64]
 _INF = math.inf
+_LAG_SCALES = (1.0, 1.5, 2.0)  # as fc.control.slerp: candidate multiples of the nominal lag
 
 
 def _table(params: Sequence[AttitudeParams]) -> tuple[list[AttitudeParams], NDArray[np.intp]]:
@@ -218,16 +237,17 @@ def braking_curve(
 
 def rate_entry(
     a_par: F64, target_along: F64, w_c: F64, slope: F64, w_par: F64, w_meas_along: F64,
-    ta_net_along: F64, a_full: F64, p: _LawConsts,
+    ta_net_along: F64, a_full: F64, lag: F64, p: _LawConsts,
 ) -> F64:
     """Entry to the rate limit (``ATT_RATE_ENTRY``): where the curve is clamped at the limit
     with room above the passive prediction (``w_c >= w_par + lag a_max / 2``) and the modelled
     along-track acceleration ``x a_max`` is positive (``ta_net_along`` is ``x a_max``, the
     lag model's torque net of the gyroscopic term over the inertia, along the axis), the
     along-track demand becomes ``k_rate (w_sp + ff - w - tau a_max ln(1 + k x) / k)``
-    (``target_along = w_sp + ff . b``); elsewhere ``a_par`` is kept."""
+    (``target_along = w_sp + ff . b``); elsewhere ``a_par`` is kept. ``lag`` is the lag
+    horizon at the start of the step (s; the learned one, as the scalar law reads it)."""
     ke = p.entry_k
-    cond = (ke > 0.0) & (slope == 0.0) & (w_par > 0.0) & (w_c >= w_par + 0.5 * p.lag * a_full)
+    cond = (ke > 0.0) & (slope == 0.0) & (w_par > 0.0) & (w_c >= w_par + 0.5 * lag * a_full)
     if not cond.any():
         return a_par
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -237,6 +257,66 @@ def rate_entry(
             target_along - w_meas_along - p.tau_phys * a_full * np.log1p(ke * x) / ke
         )
     return np.where(cond, alt, a_par)
+
+
+def lag_candidates(lm: tuple[F64, ...], tc: Rows, tau_phys: F64, dt: float
+                   ) -> tuple[tuple[F64, ...], tuple[Rows, Rows]]:
+    """The slower candidate rotor-lag models, one control interval.
+
+    ``lm`` the six rows ``(x, y, z)`` of the 1.5x model then the 2x model (N m; first-order
+    lags of ``tc``, the demands without the integral, at 1.5 and 2 times ``tau_phys``, the
+    mean rotor lag in s). Returns the advanced rows and, per model, the interval's mean torque
+    ``l + f/2 (tc - l)`` (the mean of its two ends; N m).
+    """
+    out: list[F64] = []
+    means: list[Rows] = []
+    for m in (1, 2):
+        t = _LAG_SCALES[m] * tau_phys
+        f = np.where(t > 0.0, dt / (t + dt), 1.0)
+        h = 0.5 * f
+        o = 3 * (m - 1)
+        l0, l1, l2 = lm[o], lm[o + 1], lm[o + 2]
+        out += [l0 + f * (tc[0] - l0), l1 + f * (tc[1] - l1), l2 + f * (tc[2] - l2)]
+        means.append((l0 + h * (tc[0] - l0), l1 + h * (tc[1] - l1), l2 + h * (tc[2] - l2)))
+    return tuple(out), (means[0], means[1])
+
+
+def lag_fit(
+    am: Rows, models: tuple[Rows, Rows, Rows], smp: Rows, spp: Rows, smm: F64, lam: float,
+    learn_lag: B,
+) -> tuple[Rows, Rows, F64, F64, NDArray[np.intp]]:
+    """Effectiveness and rotor lag fitted together, one sample.
+
+    ``am`` the measured angular acceleration (rad/s^2), ``models`` the modelled one under the
+    nominal, 1.5x and 2x lag models (rad/s^2), ``smp``/``spp`` their running sums ``sum am .
+    ap`` and ``sum ap . ap`` (one row per model), ``smm`` ``sum am . am``, ``lam`` the
+    forgetting factor. Each model's least-squares ratio is ``smp / spp`` with the residual
+    ``smm - smp^2 / spp``; where ``learn_lag``, the least residual wins (ties: the faster
+    model); elsewhere only the nominal model's sums move and it is kept. Returns the new
+    ``(smp, spp, smm)``, the winner's ratio (unclamped) and the winner's index into
+    ``(1, 1.5, 2)``.
+    """
+    amx, amy, amz = am
+    nsmp: list[F64] = []
+    nspp: list[F64] = []
+    for k, (qx, qy, qz) in enumerate(models):
+        nsmp.append(lam * smp[k] + amx * qx + amy * qy + amz * qz)
+        nspp.append(lam * spp[k] + qx * qx + qy * qy + qz * qz)
+    nsmm = lam * smm + amx * amx + amy * amy + amz * amz
+    k_best = np.zeros(smm.shape, dtype=np.intp)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        best = nsmm - nsmp[0] * nsmp[0] / nspp[0]
+        for k in (1, 2):
+            res = nsmm - nsmp[k] * nsmp[k] / nspp[k]
+            win = learn_lag & (res < best)
+            best = np.where(win, res, best)
+            k_best = np.where(win, k, k_best)
+        e = np.where(k_best == 2, nsmp[2] / nspp[2],
+                     np.where(k_best == 1, nsmp[1] / nspp[1], nsmp[0] / nspp[0]))
+    keep = ~learn_lag
+    out_smp = (nsmp[0], np.where(keep, smp[1], nsmp[1]), np.where(keep, smp[2], nsmp[2]))
+    out_spp = (nspp[0], np.where(keep, spp[1], nspp[1]), np.where(keep, spp[2], nspp[2]))
+    return out_smp, out_spp, np.where(keep, smm, nsmm), e, k_best
 
 
 def rate_loop(
@@ -268,8 +348,9 @@ class _LawConsts:
     margin: F64
     k_ang: F64
     k_rate: F64
-    lag: F64
-    phi_lead: F64
+    lag: F64  # the nominal lag horizon (ATT_LAG_COMP * mean rotor lag; learning scales it)
+    phi_lead: F64  # the nominal angle-prediction horizon
+    phi_pred: F64
     entry_k: F64
     k_i: F64
     int_zone: F64
@@ -282,9 +363,18 @@ class _LawConsts:
     cap: tuple[F64, F64, F64, F64, F64]
     learn: B
     phys: B
+    learn_lag: B
 
     @classmethod
-    def build(cls, params: Sequence[AttitudeParams]) -> _LawConsts:
+    def build(
+        cls, params: Sequence[AttitudeParams], learn_lag: bool | Sequence[bool] = True
+    ) -> _LawConsts:
+        ll = np.asarray(learn_lag, dtype=bool)
+        if ll.ndim > 1 or (ll.ndim == 1 and ll.shape[0] != len(params)):
+            raise ValueError(
+                f"learn_lag: one flag for all or one per vehicle ({len(params)}), got "
+                f"shape {ll.shape}"
+            )
         uniq, idx = _table(params)
         ctl = [SlerpAttitudeController(p) for p in uniq]
 
@@ -302,12 +392,14 @@ class _LawConsts:
         return cls(
             j=(c("_jx"), c("_jy"), c("_jz")),
             rate_max=c("_rate_max"), margin=c("_margin"), k_ang=c("_k_ang"),
-            k_rate=c("_k_rate"), lag=c("_lag"), phi_lead=c("_phi_lead"), entry_k=entry_k,
+            k_rate=c("_k_rate"), lag=c("_lag0"), phi_lead=c("_phi_lead"),
+            phi_pred=c("_phi_pred"), entry_k=entry_k,
             k_i=c("_k_i"), int_zone=c("_int_zone"), ilim=c3("_ilim"), adapt_min=adapt_min,
             tau_phys=c("_tau_phys"), inv_cap2=c3("_inv_cap2"), gyro_margin=c("_gyro_margin"),
             gyro_floor=c("_gyro_floor"),
             cap=cap,  # type: ignore[arg-type]
             learn=adapt_min < 1.0, phys=(adapt_min < 1.0) | (entry_k > 0.0),
+            learn_lag=np.ascontiguousarray(np.broadcast_to(ll, (len(params),))),
         )
 
 
@@ -318,12 +410,15 @@ def _zeros3(n: int) -> Rows:
 class VectorSlerp:
     """The SLERP law for N vehicles (one parameter set each; see the module docstring).
 
-    State per vehicle: the rotor-lag models, the integrator, the effectiveness learning and the
-    gyroscopic-cap memo (all cleared by :meth:`reset`). :meth:`update` then
+    State per vehicle: the rotor-lag models, the integrator, the effectiveness and rotor-lag
+    learning and the gyroscopic-cap memo (all cleared by :meth:`reset`). :meth:`update` then
     :meth:`set_saturated` once per control step, as the scalar controller is used.
+    ``learn_lag``: the scalar law's switch of the same name, for all vehicles or one each.
     """
 
-    def __init__(self, params: Sequence[AttitudeParams]) -> None:
+    def __init__(
+        self, params: Sequence[AttitudeParams], learn_lag: bool | Sequence[bool] = True
+    ) -> None:
         if not params:
             raise ValueError("need at least one vehicle")
         for p in params:
@@ -333,7 +428,7 @@ class VectorSlerp:
                     "chain (ATT_CONTROLLER = 1) is not there yet"
                 )
         self.n = len(params)
-        self.c = _LawConsts.build(params)
+        self.c = _LawConsts.build(params, learn_lag)
         self.reset()
 
     def reset(self) -> None:
@@ -345,9 +440,14 @@ class VectorSlerp:
         self._i = _zeros3(n)  # integral (rad/s^2)
         self._wp = _zeros3(n)  # rates at the last learning step
         self._w_seen = False
-        self._smp = np.zeros(n)
-        self._spp = np.zeros(n)
+        self._lm: tuple[F64, ...] = tuple(np.zeros(n) for _ in range(6))  # 1.5x, 2x models
+        self._smp: Rows = _zeros3(n)  # learning sums per lag model (nominal, 1.5x, 2x)
+        self._spp: Rows = _zeros3(n)
+        self._smm = np.zeros(n)
         self._eff = np.ones(n)
+        self._lag_scale = np.ones(n)  # the winning lag model's multiple of the nominal lag
+        self._lag = self.c.lag * self._lag_scale  # the lag horizon in use (s)
+        self._phi_lead = self.c.phi_pred * self._lag
         self._sat = np.zeros(n, dtype=bool)
         self._gyro_axis = (np.full(n, 2.0), np.zeros(n), np.zeros(n))
         self._gyro_t = np.full(n, _INF)
@@ -356,6 +456,11 @@ class VectorSlerp:
     def effectiveness(self) -> F64:
         """Learned torque effectiveness per vehicle, in ``[ATT_ACC_ADAPT, 1]``."""
         return self._eff.copy()
+
+    @property
+    def lag_scale(self) -> F64:
+        """Learned rotor lag per vehicle, as a multiple of the nominal one (1, 1.5 or 2)."""
+        return self._lag_scale.copy()
 
     @property
     def integral_torque(self) -> F64:
@@ -379,10 +484,12 @@ class VectorSlerp:
         return old, new  # type: ignore[return-value]
 
     def _learn(self, w: Rows, g: Rows, dt: float) -> None:
-        """Torque effectiveness (``ATT_ACC_ADAPT``): see the scalar ``_learn``."""
+        """Torque effectiveness and rotor lag (``ATT_ACC_ADAPT``): see the scalar ``_learn``."""
         c = self.c
         old, ta = self._phys_lag(dt, c.phys)
         learn = c.learn
+        lm, means = lag_candidates(self._lm, self._tc, c.tau_phys, dt)
+        self._lm = tuple(np.where(learn, new, o) for new, o in zip(lm, self._lm, strict=True))
         if self._w_seen and learn.any():
             jx, jy, jz = c.j
             apx = (0.5 * (old[0] + ta[0]) - g[0]) / jx
@@ -392,19 +499,28 @@ class VectorSlerp:
             big = learn & (apx * apx * ix + apy * apy * iy + apz * apz * iz > 0.09)
             if big.any():
                 wpx, wpy, wpz = self._wp
-                amx = (w[0] - wpx) / dt
-                amy = (w[1] - wpy) / dt
-                amz = (w[2] - wpz) / dt
+                am = ((w[0] - wpx) / dt, (w[1] - wpy) / dt, (w[2] - wpz) / dt)
                 lam = math.exp(-dt)  # 1 s memory
-                smp = lam * self._smp + amx * apx + amy * apy + amz * apz
-                spp = lam * self._spp + apx * apx + apy * apy + apz * apz
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    e = smp / spp
+                models = [(apx, apy, apz)] + [
+                    ((mx - g[0]) / jx, (my - g[1]) / jy, (mz - g[2]) / jz)
+                    for mx, my, mz in means
+                ]
+                smp, spp, smm, e, k_best = lag_fit(
+                    am, (models[0], models[1], models[2]), self._smp, self._spp, self._smm,
+                    lam, c.learn_lag,
+                )
                 lo = c.adapt_min
                 eff = np.where(e < lo, lo, np.where(e > 1.0, 1.0, e))
-                self._smp = np.where(big, smp, self._smp)
-                self._spp = np.where(big, spp, self._spp)
+                self._smp = tuple(np.where(big, a, b)  # type: ignore[assignment]
+                                  for a, b in zip(smp, self._smp, strict=True))
+                self._spp = tuple(np.where(big, a, b)  # type: ignore[assignment]
+                                  for a, b in zip(spp, self._spp, strict=True))
+                self._smm = np.where(big, smm, self._smm)
                 self._eff = np.where(big, eff, self._eff)
+                scale = np.asarray(_LAG_SCALES)[k_best]
+                self._lag_scale = np.where(big, scale, self._lag_scale)
+                self._lag = c.lag * self._lag_scale
+                self._phi_lead = c.phi_pred * self._lag
         self._wp = (np.where(learn, w[0], self._wp[0]), np.where(learn, w[1], self._wp[1]),
                     np.where(learn, w[2], self._wp[2]))
         self._w_seen = True
@@ -450,21 +566,30 @@ class VectorSlerp:
     ) -> F64:
         """One step of the law for every vehicle; returns the ``(3, N)`` body torque demand
         (N m). ``q`` ``(4, N)`` (either sign), ``w_body`` ``(3, N)`` rad/s, ``q_target``
-        ``(4, N)`` or ``(4, 1)``, ``dt`` s (>= 0), ``w_ff`` ``(3, N)`` feed-forward rate
-        (default 0).
+        ``(4, N)`` or ``(4, 1)``, ``dt`` s (>= 0), ``w_ff`` ``(3, N)`` feed-forward rate: zero
+        only (see the module docstring: the scalar law's moving target is not on this road).
 
         Raises:
-            ValueError: on a zero or non-finite quaternion or a negative/non-finite ``dt``.
+            ValueError: on a zero or non-finite quaternion, a negative/non-finite ``dt`` or a
+                non-zero feed-forward rate.
         """
         if not 0.0 <= dt < _INF:
             raise ValueError(f"dt must be finite and >= 0, got {dt}")
+        if w_ff is not None and np.any(np.asarray(w_ff) != 0.0):
+            bad = int(np.flatnonzero(np.any(np.asarray(w_ff).reshape(3, -1) != 0.0, axis=0))[0])
+            raise ValueError(
+                f"feed-forward rate of vehicle {bad} is not zero: the vectorised law flies fixed "
+                "targets only (the scalar law's moving target is not implemented here; use "
+                "fc.control.slerp.SlerpAttitudeController for a streamed setpoint)"
+            )
         c = self.c
         n = self.n
         w: Rows = (w_body[0], w_body[1], w_body[2])
-        ff: Rows = _zeros3(n) if w_ff is None else (w_ff[0], w_ff[1], w_ff[2])
+        ff: Rows = _zeros3(n)
         jx, jy, jz = c.j
 
-        w_p, g, self._te = lag_prediction(w, c.j, c.lag, self._te, self._tc, dt)
+        lag = self._lag  # the lag horizon at the start of the step (learning may change it)
+        w_p, g, self._te = lag_prediction(w, c.j, lag, self._te, self._tc, dt)
         phi, _v, b, valid = attitude_error(q, q_target)
         a_full = np.where(valid, accel_capacity(c.cap, b), _INF)
         if dt > 0.0 and c.phys.any():
@@ -475,7 +600,7 @@ class VectorSlerp:
         # the braking curve, then the rate limit (ATT_RATE_MAX and the gyroscopic cap)
         moving = phi > 0.0
         a = c.margin * self._eff * a_full
-        w_sp, slope = braking_curve(phi, w_along, a, c.k_ang, c.phi_lead)
+        w_sp, slope = braking_curve(phi, w_along, a, c.k_ang, self._phi_lead)
         r_max = c.rate_max
         gyro_on = moving & (w_sp > c.gyro_floor)
         if gyro_on.any():
@@ -492,7 +617,7 @@ class VectorSlerp:
         ta_net = ((ta[0] - g[0]) / jx * bx + (ta[1] - g[1]) / jy * by
                   + (ta[2] - g[2]) / jz * bz)
         target = w_sp + ff[0] * bx + ff[1] * by + ff[2] * bz
-        a_par = rate_entry(a_par, target, w_c, slope, w_par, w_along, ta_net, a_full, c)
+        a_par = rate_entry(a_par, target, w_c, slope, w_par, w_along, ta_net, a_full, lag, c)
         clamped = (a_par > a_full) | (a_par < -a_full)
         a_par = np.where(a_par > a_full, a_full, np.where(a_par < -a_full, -a_full, a_par))
         kr = c.k_rate

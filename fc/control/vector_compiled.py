@@ -7,8 +7,11 @@ The kernel :func:`_law_mix_py` is the scalar law (:meth:`SlerpAttitudeController
 operations in the same order on the constants :mod:`fc.control.vector` derives from them, and
 the mixer's own desaturation helpers (:func:`fc.control.mixer._max_gain_free`,
 ``_max_gain_fixed``, ``_closest_s``, ``_axpy``) compiled as they are. It is tested bit for bit
-against the numpy road (and both against the scalar classes). Its stages are commented with
-the names of the numpy road's stage functions, so a reader can follow one in the other.
+against the numpy road (and both against the scalar classes), rotor-lag learning included.
+Like the numpy road it flies fixed targets only: :meth:`CompiledLawMixer.step` takes no
+feed-forward rate (the scalar law's moving target is not implemented here). Its stages are
+commented with the names of the numpy road's stage functions, so a reader can follow one in
+the other.
 
 Needs numba (the optional extras ``fast`` / ``campaign``); :func:`compiled_available` says
 whether it is there.
@@ -35,15 +38,19 @@ F64 = NDArray[np.float64]
 _INF = math.inf
 FEASIBLE_TOL_N = _mixer.FEASIBLE_TOL_N
 
-# rows of the law's state S
+# rows of the law's state S (_SMP, _SPP: one per lag model, nominal, 1.5x, 2x; _LM: the 1.5x
+# then the 2x lag model, x y z; _LSC the winning model's lag multiple, _LAGS and _PHILS the
+# lag and angle-prediction horizons in use)
 _TE, _TC, _TA, _I, _WP = 0, 3, 6, 9, 12
-_SMP, _SPP, _EFF, _SAT, _GAX, _GT = 15, 16, 17, 18, 19, 22
-_S_ROWS = 23
+_SMP, _SPP, _SMM, _EFF, _SAT, _GAX, _GT = 15, 18, 21, 22, 23, 24, 27
+_LM, _LSC, _LAGS, _PHILS = 28, 34, 35, 36
+_S_ROWS = 37
 # rows of the law's constants P
 (_JX, _JY, _JZ, _RMAX, _MARGIN, _KANG, _KRATE, _LAG, _PHIL, _ENTRY, _KI, _IZONE, _ILX, _ILY,
  _ILZ, _AMIN, _TAUP, _IC2X, _IC2Y, _IC2Z, _GM, _GFLOOR) = range(22)
 _CAX, _CAY, _CAZ, _CUP, _CDN = 22, 26, 30, 34, 38
-_P_ROWS = 42
+_PHIP, _LLAG = 42, 43  # ATT_PHI_PRED; rotor-lag learning on (1) or off (0)
+_P_ROWS = 44
 # rows of the mixer's constants M
 _C0, _CX, _CY, _CZ, _RX, _RY, _RZ, _LO4, _HI4 = 0, 4, 8, 12, 16, 20, 24, 28, 32
 (_KF, _TMIN, _TMAX, _SFULL, _WIDLE, _WSPAN, _SMIN0, _SMAX0, _EPS, _RISE, _TBY) = range(36, 47)
@@ -97,7 +104,7 @@ def _law_mix_py(
         # -- lag_prediction
         hx, hy, hz = jx * wx, jy * wy, jz * wz
         gx, gy, gz = wy * hz - wz * hy, wz * hx - wx * hz, wx * hy - wy * hx
-        lag = P[i, _LAG]
+        lag = S[i, _LAGS]  # the lag horizon at the start of the step (learning may change it)
         if lag > 0.0:
             f = dt / (lag + dt)
             S[i, _TE] += f * (S[i, _TC] - S[i, _TE])
@@ -148,6 +155,20 @@ def _law_mix_py(
             else:
                 S[i, _TA], S[i, _TA + 1], S[i, _TA + 2] = S[i, _TC], S[i, _TC + 1], S[i, _TC + 2]
             if amin < 1.0:
+                # -- lag_candidates: the 1.5x and 2x lag models and their interval means
+                cx, cy, cz = S[i, _TC], S[i, _TC + 1], S[i, _TC + 2]
+                t1, t2 = 1.5 * ta, 2.0 * ta
+                f1 = dt / (t1 + dt) if t1 > 0.0 else 1.0
+                f2 = dt / (t2 + dt) if t2 > 0.0 else 1.0
+                h1, h2 = 0.5 * f1, 0.5 * f2
+                l0, l1, l2 = S[i, _LM], S[i, _LM + 1], S[i, _LM + 2]
+                l3, l4, l5 = S[i, _LM + 3], S[i, _LM + 4], S[i, _LM + 5]
+                S[i, _LM] = l0 + f1 * (cx - l0)
+                S[i, _LM + 1] = l1 + f1 * (cy - l1)
+                S[i, _LM + 2] = l2 + f1 * (cz - l2)
+                S[i, _LM + 3] = l3 + f2 * (cx - l3)
+                S[i, _LM + 4] = l4 + f2 * (cy - l4)
+                S[i, _LM + 5] = l5 + f2 * (cz - l5)
                 if w_seen:
                     apx = (0.5 * (ox + S[i, _TA]) - gx) / jx
                     apy = (0.5 * (oy + S[i, _TA + 1]) - gy) / jy
@@ -157,10 +178,39 @@ def _law_mix_py(
                         amx = (wx - S[i, _WP]) / dt
                         amy = (wy - S[i, _WP + 1]) / dt
                         amz = (wz - S[i, _WP + 2]) / dt
+                        # -- lag_fit
                         S[i, _SMP] = lam * S[i, _SMP] + amx * apx + amy * apy + amz * apz
                         S[i, _SPP] = lam * S[i, _SPP] + apx * apx + apy * apy + apz * apz
-                        e = S[i, _SMP] / S[i, _SPP]
+                        k_best = 0
+                        if P[i, _LLAG] != 0.0:
+                            smm = lam * S[i, _SMM] + amx * amx + amy * amy + amz * amz
+                            S[i, _SMM] = smm
+                            best = smm - S[i, _SMP] * S[i, _SMP] / S[i, _SPP]
+                            for k in (1, 2):
+                                if k == 1:
+                                    mx_ = l0 + h1 * (cx - l0)
+                                    my_ = l1 + h1 * (cy - l1)
+                                    mz_ = l2 + h1 * (cz - l2)
+                                else:
+                                    mx_ = l3 + h2 * (cx - l3)
+                                    my_ = l4 + h2 * (cy - l4)
+                                    mz_ = l5 + h2 * (cz - l5)
+                                qx_ = (mx_ - gx) / jx
+                                qy_ = (my_ - gy) / jy
+                                qz_ = (mz_ - gz) / jz
+                                smp = lam * S[i, _SMP + k] + amx * qx_ + amy * qy_ + amz * qz_
+                                spp = lam * S[i, _SPP + k] + qx_ * qx_ + qy_ * qy_ + qz_ * qz_
+                                S[i, _SMP + k] = smp
+                                S[i, _SPP + k] = spp
+                                res = smm - smp * smp / spp
+                                if res < best:
+                                    best, k_best = res, k
+                        e = S[i, _SMP + k_best] / S[i, _SPP + k_best]
                         S[i, _EFF] = amin if e < amin else (1.0 if e > 1.0 else e)
+                        sc = 1.0 if k_best == 0 else (1.5 if k_best == 1 else 2.0)
+                        S[i, _LSC] = sc
+                        S[i, _LAGS] = P[i, _LAG] * sc
+                        S[i, _PHILS] = P[i, _PHIP] * S[i, _LAGS]
                 S[i, _WP], S[i, _WP + 1], S[i, _WP + 2] = wx, wy, wz
         eff = S[i, _EFF]
         # -- braking_curve and the rate limit (gyroscopic cap: VectorSlerp._gyro)
@@ -169,7 +219,7 @@ def _law_mix_py(
             a = P[i, _MARGIN] * eff * a_full
             kang = P[i, _KANG]
             phi_lin = a / (kang * kang)
-            phi_p = phi - P[i, _PHIL] * (wx * bx + wy * by + wz * bz)
+            phi_p = phi - S[i, _PHILS] * (wx * bx + wy * by + wz * bz)
             if phi_p <= phi_lin:
                 w_sp = kang * phi_p
                 slope = kang
@@ -367,25 +417,30 @@ def compiled_available() -> bool:
 class CompiledLawMixer:
     """The law and the mixer of N vehicles in one compiled call per control step (see the
     module docstring). Same state, rules and results as :class:`fc.control.vector.VectorSlerp`
-    followed by :class:`fc.control.vector.VectorMixer` and ``set_saturated``.
+    followed by :class:`fc.control.vector.VectorMixer` and ``set_saturated`` (``learn_lag`` as
+    there; no feed-forward rate: the scalar law's moving target is not on this road either).
 
     Raises:
         ValueError: if numba is not installed, or a parameter set is not the SLERP law.
     """
 
-    def __init__(self, params: Sequence[AttitudeParams]) -> None:
+    def __init__(
+        self, params: Sequence[AttitudeParams], learn_lag: bool | Sequence[bool] = True
+    ) -> None:
         k = _compiled()
         if k is None:
             raise ValueError("the compiled law needs numba (pip install -e '.[fast]')")
         self._kern = k
         if any(p.controller != 0 for p in params):
             raise ValueError("the compiled road flies the SLERP law only (ATT_CONTROLLER = 0)")
-        c = _LawConsts.build(params)
+        c = _LawConsts.build(params, learn_lag)
         mx = VectorMixer(params)
         self.n = len(params)
         rows = [*c.j, c.rate_max, c.margin, c.k_ang, c.k_rate, c.lag, c.phi_lead, c.entry_k,
                 c.k_i, c.int_zone, *c.ilim, c.adapt_min, c.tau_phys, *c.inv_cap2, c.gyro_margin,
                 c.gyro_floor]
+        rows += [np.zeros(self.n)] * (_PHIP - len(rows))  # the capacity rows, set below
+        rows += [c.phi_pred, c.learn_lag.astype(np.float64)]
         P = np.empty((_P_ROWS, self.n))
         for r, v in enumerate(rows):
             P[r] = v
@@ -412,6 +467,9 @@ class CompiledLawMixer:
         S[:, _EFF] = 1.0
         S[:, _GAX] = 2.0
         S[:, _GT] = _INF
+        S[:, _LSC] = 1.0
+        S[:, _LAGS] = self._P[:, _LAG] * 1.0
+        S[:, _PHILS] = self._P[:, _PHIP] * S[:, _LAGS]
         self._S = S
         self._w_seen = False
         self._bad = np.zeros(self.n, dtype=np.int8)
@@ -419,6 +477,11 @@ class CompiledLawMixer:
     @property
     def effectiveness(self) -> F64:
         return self._S[:, _EFF].copy()
+
+    @property
+    def lag_scale(self) -> F64:
+        """Learned rotor lag per vehicle, as a multiple of the nominal one (1, 1.5 or 2)."""
+        return self._S[:, _LSC].copy()
 
     def step(self, q: F64, w_body: F64, goal: F64, thrust: F64, dt: float) -> F64:
         """One control step for every vehicle: returns the ``(4, N)`` motor commands.
