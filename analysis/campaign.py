@@ -859,9 +859,7 @@ def fly_batch_vector(jobs: Sequence[Any], duration: float, *, dt_ctrl: float = 0
     Raises:
         ValueError: a job whose parameters select another law than SLERP (ATT_CONTROLLER 1).
     """
-    from analysis.bounds import step_bound
-    from analysis.steps import step_metrics
-    from analysis.stepsim import _IRIS_IXX, StepResult, controller_rate_limit, sim_vehicle
+    from analysis.stepsim import _IRIS_IXX, batch_results, sim_vehicle
     from sitl.disturbance import Scenario, draw_gyro_bias, measure
 
     n = len(jobs)
@@ -914,14 +912,4 @@ def fly_batch_vector(jobs: Sequence[Any], duration: float, *, dt_ctrl: float = 0
         for _ in range(n_sub):
             bs = step_batch(bv, bs, m.T, dt_phys, stand=True, external_torque_body=torque,
                             kernel="numpy")
-    out = []
-    for i, j in enumerate(jobs):
-        g = np.asarray(j.q_goal, dtype=float) / np.linalg.norm(j.q_goal)
-        qi = qs[:, i]
-        ang = np.degrees(2.0 * np.arccos(np.clip(np.abs(qi @ g), 0.0, 1.0)))
-        met = step_metrics(ts, qi, np.array([0.0]), g[None, :], w=ws[:, i], t_motors=ts,
-                           motors=ms[:, i], include_initial=True)[0]
-        rate = controller_rate_limit(j.params) if j.bound_rate_max is None else j.bound_rate_max
-        b = step_bound(j.vehicle, j.q0, j.q_goal, rate_max=rate)
-        out.append(StepResult(ts, qi.copy(), ws[:, i].copy(), ms[:, i].copy(), ang, met, b))
-    return out
+    return batch_results(list(jobs), ts, qs, ws, ms)

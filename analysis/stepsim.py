@@ -348,6 +348,16 @@ def fly_batch(
         ms[k] = cmd
         for _ in range(n_sub):
             bs = step_batch(bv, bs, cmd, dt_phys, stand=True, external_torque_body=torque)
+    return batch_results(jobs, ts, qs, ws, ms)
+
+
+def batch_results(
+    jobs: list[StepJob], ts: NDArray[np.float64], qs: NDArray[np.float64],
+    ws: NDArray[np.float64], ms: NDArray[np.float64],
+) -> list[StepResult]:
+    """The :class:`StepResult` of each job from the batch's sampled series: times ``ts`` (K,),
+    attitudes ``qs`` (K, N, 4), body rates ``ws`` (K, N, 3) rad/s, motor commands ``ms``
+    (K, N, 4); metrics against each job's goal and its time-optimal bound."""
     results = []
     for i, j in enumerate(jobs):
         g = np.asarray(j.q_goal, dtype=float) / np.linalg.norm(j.q_goal)
