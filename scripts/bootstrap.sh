@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 level=${1:-run}
 case "$level" in
-  run) lock=requirements/run.lock; about="the demo's packages (about 170 MB, 20-40 s)" ;;
+  run) lock=requirements/run.lock; about="the demo's packages (about 210 MB, 20-40 s)" ;;
   test) lock=requirements/test.lock; about="the test packages (about 2.5 GB: MAVProxy, casadi, numba, Ray, Dask; 1-3 min)" ;;
   *) echo "bootstrap.sh: unknown level '$level' (run or test)" >&2; exit 2 ;;
 esac
