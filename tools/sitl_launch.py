@@ -242,8 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--fast",
         action="store_true",
         help="lockstep: pin the simulator and the flight controller to CPUs 0 and 1 and let "
-        "each spin-wait up to 500 us for the other's answer (faster on a quiet machine, but "
-        "holds two CPUs; off by default so a shared machine stays usable)",
+        "each spin-wait up to 500 us for the other's answer (holds two CPUs; off by default "
+        "so a shared machine stays usable; on this project's 2-core VM it measured slower "
+        "than the default: docs/BENCHMARKS.md)",
     )
     p.add_argument(
         "--no-pin",
