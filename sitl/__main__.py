@@ -179,6 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("-q", "--quiet", action="store_true",
                    help="only warnings and errors (no summary line)")
     d.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    from sitl.px4_cli import add_px4_arguments
+
+    add_px4_arguments(p)  # --px4: PX4 SITL's simulator_mavlink over TCP (sitl/px4_link.py)
     return p
 
 
@@ -200,6 +203,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if why:
         logging.getLogger("sitl").warning("%s; running unpinned", why)
     log = logging.getLogger("sitl")
+    if args.px4:
+        from sitl.px4_cli import run_px4
+
+        return run_px4(args)
 
     from protocol.canbus import bus_has_relay_process
     from protocol.mavlink import LinkError, parse_endpoint

@@ -187,7 +187,8 @@ def vehicle_from_dict(
         return VehicleError(f"{source}: field '{field}': {msg}")
 
     _check_keys(data, {"name", "mass", "inertia", "motor", "drag", "rotor", "battery",
-                       "sensors"}, "", err)  # [sensors]: sitl/sensors.py
+                       "sensors", "home", "gps"}, "", err)  # [sensors]: sitl/sensors.py;
+    # [home], [gps]: sitl/gps.py (the PX4 link's HIL_GPS)
     battery = None
     if "battery" in data:
         try:
