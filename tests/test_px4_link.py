@@ -469,3 +469,49 @@ def test_mag_table_lookup_is_bilinear() -> None:
 def test_sensor_spec_rates_for_px4() -> None:
     spec = dataclasses.replace(SensorSpec(), imu_rate_hz=250, mag_rate_hz=50, baro_rate_hz=50)
     assert spec.imu_rate_hz == 250
+
+
+# ----------------------------------------------------------------------------- CLI, process
+
+
+def _sitl(*args: str, timeout: float = 30.0):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "sitl", "--px4", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_cli_errors_are_one_line() -> None:
+    r = _sitl("--px4-imu-rate", "300")
+    assert r.returncode == 2 and "--px4-imu-rate 300 Hz" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    s = socket.socket()
+    s.bind(("127.0.0.1", 4560 + 9))
+    s.listen(1)
+    try:
+        r = _sitl("-i", "9")
+        assert r.returncode == 1 and "cannot listen on TCP 127.0.0.1:4569" in r.stderr
+    finally:
+        s.close()
+    r = _sitl("-i", "9", "--px4-connect-timeout", "0.3")
+    assert r.returncode == 1 and "did not connect" in r.stderr
+
+
+def test_px4_process_says_what_is_missing(tmp_path, monkeypatch) -> None:
+    from sitl.px4_process import Px4NotFound, Px4Sitl, find_px4_binary, px4_env
+
+    monkeypatch.delenv("PX4_BUILD_DIR", raising=False)
+    with pytest.raises(Px4NotFound, match="PX4_BUILD_DIR"):
+        find_px4_binary()
+    with pytest.raises(Px4NotFound, match="no executable bin/px4"):
+        Px4Sitl(tmp_path, instance=5, workdir=tmp_path / "wd").start()
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "px4").write_text("#!/bin/sh\n")
+    (tmp_path / "bin" / "px4").chmod(0o755)
+    with pytest.raises(Px4NotFound, match="rcS"):
+        find_px4_binary(tmp_path)
+    env = px4_env(3, {"PX4_PARAM_CA_ROTOR_COUNT": "4"},
+                  base={"PATH": "/bin", "PX4_PARAM_OLD": "1", "PX4_SIM_MODEL": "x"})
+    assert env == {"PATH": "/bin", "PX4_SIM_MODEL": "none_iris", "HEADLESS": "1",
+                   "PX4_PARAM_CA_ROTOR_COUNT": "4"}
