@@ -47,6 +47,13 @@ def add_px4_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--px4-connect-timeout", type=float, default=None, metavar="S",
                    help="exit 1 if PX4 has not connected within S s of wall clock (default: "
                         "wait)")
+    g.add_argument("--px4-gate", type=int, default=None, metavar="PORT",
+                   help="simulation-time gate for a scenario driver on UDP 127.0.0.1:PORT: hold "
+                        "at --px4-gate-at, report 'AT <t_us>', run on to the time of each "
+                        "'GO <t_us>' it receives (deterministic command timing; "
+                        "docs/PX4_SITL.md)")
+    g.add_argument("--px4-gate-at", type=float, default=0.2, metavar="S",
+                   help="the gate's first hold, s of simulated time (default %(default)g)")
     g.add_argument("--px4-build", default=None, metavar="DIR",
                    help="PX4 build directory (default $PX4_BUILD_DIR): when its source tree "
                         "is there, the magnetometer reads PX4's own world magnetic model at "
@@ -151,7 +158,8 @@ def run_px4(args: argparse.Namespace) -> int:
         link = Px4Link(
             core, gps, port=PX4_SIM_PORT + args.instance, lockstep=not args.px4_realtime,
             speed=args.speed, lockstep_timeout_s=args.px4_timeout_ms / 1000.0,
-            duration_s=args.duration, connect_timeout_s=args.px4_connect_timeout, tlog=tlog)
+            duration_s=args.duration, connect_timeout_s=args.px4_connect_timeout, tlog=tlog,
+            gate_port=args.px4_gate, gate_at_s=args.px4_gate_at)
     except (SensorError, Px4LinkError) as exc:
         return _fail(str(exc))
     try:

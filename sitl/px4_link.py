@@ -164,6 +164,8 @@ class Px4Link:
         gps_epoch_us: int = 1_767_225_600_000_000,  # 2026-01-01T00:00:00Z
         connect_timeout_s: float | None = None,
         tlog: Any = None,
+        gate_port: int | None = None,
+        gate_at_s: float = 0.2,
     ) -> None:
         if core.sensors is None:
             raise Px4LinkError("the PX4 link needs a sensor model on the core (HIL_SENSOR)")
@@ -212,6 +214,12 @@ class Px4Link:
         self._wake_w: socket.socket | None = None
         self.stop_reason: str | None = None
         self.peer: tuple[str, int] | None = None
+        #: the simulation-time gate (see `_hold`): UDP port, or None (no gate)
+        self.gate_port = gate_port
+        self._gate: socket.socket | None = None
+        self._gate_peer: tuple[str, int] | None = None
+        self._gate_until_us = int(round(gate_at_s * 1e6))
+        self.holds = 0
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> Px4Link:
@@ -227,6 +235,18 @@ class Px4Link:
                                f"{exc.strerror or exc}") from None
         s.setblocking(False)
         self._server = s
+        if self.gate_port is not None:
+            g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                g.bind(("127.0.0.1", self.gate_port))
+            except OSError as exc:
+                g.close()
+                s.close()
+                self._server = None
+                raise Px4LinkError(f"cannot bind the gate port UDP 127.0.0.1:{self.gate_port}: "
+                                   f"{exc.strerror or exc}") from None
+            g.setblocking(False)
+            self._gate = g
         r, w = socket.socketpair()
         r.setblocking(False)
         w.setblocking(False)
@@ -240,10 +260,10 @@ class Px4Link:
         return str(addr[0]), int(addr[1])
 
     def close(self) -> None:
-        for s in (self._conn, self._server, self._wake_r, self._wake_w):
+        for s in (self._conn, self._server, self._wake_r, self._wake_w, self._gate):
             if s is not None:
                 s.close()
-        self._conn = self._server = self._wake_r = self._wake_w = None
+        self._conn = self._server = self._wake_r = self._wake_w = self._gate = None
         if self.tlog is not None:
             try:
                 self.tlog.close()
@@ -421,6 +441,40 @@ class Px4Link:
             out.append(enc.telemetry.heartbeat())
         return out
 
+    def _hold(self) -> None:
+        """The simulation-time gate (``gate_port``): at ``_gate_until_us`` stop before sending
+        that period (PX4 has answered the period before, its clock stands still) and tell the
+        driver ``AT <t_us>`` (to the address its last datagram came from); go on when it sends
+        ``GO <t_us>`` with a later time, and hold again there. A driver can so put commands
+        into PX4 at exact simulation times (docs/PX4_SITL.md, determinism). ``HELLO`` asks for
+        the current ``AT``."""
+        g, wake = self._gate, self._wake_r
+        assert g is not None and wake is not None
+        t = self.core.time_us
+        self.holds += 1
+        if self._gate_peer is not None:
+            g.sendto(f"AT {t}".encode(), self._gate_peer)
+        while self.stop_reason is None:
+            r, _, _ = select.select([g, wake], [], [], 1.0)
+            if wake in r:
+                try:
+                    wake.recv(64)
+                except OSError:
+                    pass
+            if g not in r:
+                continue
+            try:
+                data, addr = g.recvfrom(256)
+            except OSError:
+                continue
+            self._gate_peer = (str(addr[0]), int(addr[1]))
+            words = data.decode(errors="replace").split()
+            if words[:1] == ["GO"] and len(words) == 2 and words[1].isdigit() \
+                    and int(words[1]) > t:
+                self._gate_until_us = int(words[1])
+                return
+            g.sendto(f"AT {t}".encode(), self._gate_peer)  # HELLO, or a GO not ahead
+
     def _done(self) -> bool:
         return self.stop_reason is not None or (
             self.duration_us is not None and self.core.time_us >= self.duration_us)
@@ -438,6 +492,11 @@ class Px4Link:
         sim0 = core.time_us
         period = core.config.period_s
         while not self._done():
+            if self._gate is not None and core.time_us >= self._gate_until_us:
+                self._hold()
+                if self.stop_reason is not None:
+                    break
+                wall0, sim0 = time.monotonic(), core.time_us
             self._send(self.period_packets())
             if self._done():
                 break

@@ -53,12 +53,17 @@ class Gcs:
     """A pymavlink ground station talking to PX4's ground-station link (UDP 18570 + N): it
     sends first, so PX4 answers to its port, and never binds the shared 14550."""
 
-    def __init__(self, instance: int) -> None:
+    def __init__(self, instance: int, auto_send: bool = True) -> None:
         self.instance = instance
+        #: False: nothing is sent in the background (heartbeats, setpoints): call `send_now`
+        #: (a gated driver sends only while the simulation is held)
+        self.auto_send = auto_send
         self.sysid = instance + 1
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{18570 + instance}",
                                                source_system=255, source_component=190)
         self.attitudes: list[tuple[int, tuple[float, float, float, float]]] = []
+        #: wall-clock (time.monotonic) receipt of each of `attitudes`
+        self.attitude_wall: list[float] = []
         self.statustexts: list[str] = []
         self.heartbeat = None
         self._stop = threading.Event()
@@ -80,6 +85,8 @@ class Gcs:
         last_sp = 0.0
         while not self._stop.is_set():
             now = time.monotonic()
+            if not self.auto_send:
+                last_hb = last_sp = now + 1e9
             if now - last_hb > 0.5:
                 self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
                                              0, 0, 0)
@@ -102,6 +109,7 @@ class Gcs:
         with self._lock:
             if t == "ATTITUDE_QUATERNION":
                 self.attitudes.append((m.time_boot_ms, (m.q1, m.q2, m.q3, m.q4)))  # type: ignore
+                self.attitude_wall.append(time.monotonic())
             elif t == "HEARTBEAT" and m.get_srcComponent() == 1:  # type: ignore[attr-defined]
                 self.heartbeat = m
             elif t == "STATUSTEXT":
@@ -111,6 +119,30 @@ class Gcs:
         return
 
     acks: list = []
+
+    def speed(self, after_s: float = 0.0) -> float:
+        """Simulated time over wall time between the first ATTITUDE_QUATERNION at or after
+        ``after_s`` of simulated time and the last one received (from outside, as a passive
+        ground station sees it)."""
+        with self._lock:
+            pairs = [(ms, w) for (ms, _), w in zip(self.attitudes, self.attitude_wall,
+                                                   strict=True) if ms / 1000.0 >= after_s]
+        if len(pairs) < 2 or pairs[-1][1] <= pairs[0][1]:
+            return float("nan")
+        return (pairs[-1][0] - pairs[0][0]) / 1000.0 / (pairs[-1][1] - pairs[0][1])
+
+    def send_now(self) -> None:
+        """One HEARTBEAT and the current setpoint (if any), now."""
+        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        sp = self._setpoint
+        if sp is not None:
+            self.conn.mav.set_attitude_target_send(0, self.sysid, 1, 0b00000111, list(sp[0]),
+                                                   0, 0, 0, sp[1])
+
+    def command_once(self, command: int, *params: float) -> None:
+        """One COMMAND_LONG, no wait for its ACK."""
+        p = list(params) + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(self.sysid, 1, command, 0, *p)
 
     def set_attitude_setpoint(self, q: tuple[float, float, float, float], thrust: float) -> None:
         """Stream SET_ATTITUDE_TARGET (type_mask 7: attitude and thrust only) at 50 Hz."""

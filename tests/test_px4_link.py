@@ -515,3 +515,67 @@ def test_px4_process_says_what_is_missing(tmp_path, monkeypatch) -> None:
                   base={"PATH": "/bin", "PX4_PARAM_OLD": "1", "PX4_SIM_MODEL": "x"})
     assert env == {"PATH": "/bin", "PX4_SIM_MODEL": "none_iris", "HEADLESS": "1",
                    "PX4_PARAM_CA_ROTOR_COUNT": "4"}
+
+
+def test_gate_holds_simulation_time_until_told() -> None:
+    """The simulation-time gate: held at 40 ms (PX4's answer for 36 ms in, nothing newer
+    sent), 'AT 40000' to the driver, on to exactly the time of each GO."""
+    v = default_vehicle()
+    core = SimulatorCore(v, SimConfig(rate_hz=RATE, truth_divider=1, lockstep=True))
+    core.attach_sensors(SensorModel(SensorSpec(imu_rate_hz=RATE, mag_rate_hz=50,
+                                               baro_rate_hz=50), v, 1000,
+                                    np.random.default_rng(0)))
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    gate_port = probe.getsockname()[1]
+    probe.close()
+    link = Px4Link(core, GpsModel(GpsSpec(), Home(), np.random.default_rng(0)), port=0,
+                   duration_s=0.2, gate_port=gate_port, gate_at_s=0.04,
+                   connect_timeout_s=10).open()
+    th = run_in_thread(link)
+    px4 = FakePx4(link.local_address[1])
+    drv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    drv.settimeout(0.05)
+    sensor_times: list[int] = []
+    ats: list[int] = []
+
+    def pump(until: float) -> None:
+        end = time.monotonic() + until
+        while time.monotonic() < end:
+            m = px4.recv(0.02)
+            if m is not None and m.get_type() == "HIL_SENSOR":
+                sensor_times.append(m.time_usec)
+                px4.answer(m.time_usec)
+
+    try:
+        for go in (None, 120_000):
+            if go is not None:
+                drv.sendto(f"GO {go}".encode(), ("127.0.0.1", gate_port))
+            else:
+                drv.sendto(b"HELLO", ("127.0.0.1", gate_port))
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                pump(0.05)
+                try:
+                    data, _ = drv.recvfrom(64)
+                except TimeoutError:
+                    if go is None:
+                        drv.sendto(b"HELLO", ("127.0.0.1", gate_port))
+                    continue
+                ats.append(int(data.split()[1]))
+                if ats[-1] == (go or 40_000):
+                    break
+            pump(0.2)  # held: nothing newer may come
+            assert max(sensor_times) == (go or 40_000) - 4000
+        drv.sendto(b"GO 400000", ("127.0.0.1", gate_port))
+        deadline = time.monotonic() + 10
+        while th.is_alive() and time.monotonic() < deadline:
+            pump(0.05)
+    finally:
+        link.request_stop()
+        th.join(5)
+        px4.close()
+        drv.close()
+        link.close()
+    assert 40_000 in ats and 120_000 in ats
+    assert link.holds == 2 and link.core.time_us == 200_000
