@@ -81,6 +81,7 @@ class Px4LinkStats:
     armed_changes: int = 0
     first_actuator_s: float | None = None  # simulation time of PX4's first answer
     wall_s: float = 0.0
+    cpu_s: float = 0.0  # this process's CPU time over the run
 
 
 class Px4Encoder:
@@ -489,6 +490,7 @@ class Px4Link:
         if core.time_us == 0:
             core.advance_period()
         wall0 = time.monotonic()
+        cpu0 = time.process_time()
         sim0 = core.time_us
         period = core.config.period_s
         while not self._done():
@@ -529,13 +531,15 @@ class Px4Link:
             core.advance_period()
             self.stats.periods += 1
         self.stats.wall_s = time.monotonic() - wall0
+        self.stats.cpu_s = time.process_time() - cpu0
         return self.stop_reason or "duration reached"
 
     def summary(self) -> str:
         s = self.stats
         t = self.core.time_s
         speed = t / s.wall_s if s.wall_s > 0 else float("nan")
-        return (f"PX4 link: {t:.3f} s simulated in {s.wall_s:.2f} s wall ({speed:.2f}x), "
+        return (f"PX4 link: {t:.3f} s simulated in {s.wall_s:.2f} s wall ({speed:.2f}x, "
+                f"simulator CPU {s.cpu_s:.2f} s), "
                 f"{s.sensor_msgs} HIL_SENSOR, {s.gps_msgs} HIL_GPS, {s.truth_msgs} "
                 f"HIL_STATE_QUATERNION, {s.actuator_msgs} HIL_ACTUATOR_CONTROLS "
                 f"({s.actuator_current} in step, {s.actuator_other} other), "

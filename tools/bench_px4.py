@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
 import socket
 import sys
@@ -71,7 +72,8 @@ def one_run(k: int, args: argparse.Namespace, work: Path) -> dict:
                                                        str(args.seed)]
     end_s = args.arm_after + (events[-1]["t"] if events else 0.0) + args.settle
     wall0 = time.monotonic()
-    with px4_in_our_simulator(args.instance, wd, *sim_args) as (_sim, _px4):
+    extra = {"SDLOG_MODE": -1} if args.no_px4_log else None
+    with px4_in_our_simulator(args.instance, wd, *sim_args, extra_params=extra) as (_sim, px4):
         gcs = Gcs(args.instance).start()
         try:
             gcs.wait_heartbeat(60)
@@ -90,18 +92,33 @@ def one_run(k: int, args: argparse.Namespace, work: Path) -> dict:
             speed = gcs.speed(after_s=t0)
         finally:
             gcs.close()
+        pid = px4.proc.pid if px4.proc is not None else None
+        px4_cpu = _cpu_s(pid)
     wall = time.monotonic() - wall0
     (wd / "estimate.json").write_text(json.dumps(gcs.attitudes))
     text = (wd / "sim.log").read_text(errors="replace")
-    m = re.search(r"simulated in [0-9.]+ s wall \(([0-9.]+)x\)", text)
+    m = re.search(r"simulated in [0-9.]+ s wall \(([0-9.]+)x", text)
+    cpu = re.search(r"simulator CPU ([0-9.]+) s", text)
     arm = re.search(r"PX4 armed at t=([0-9.]+) s", text)
     timeouts = re.search(r"(\d+) lockstep timeouts", text)
     return {
         "run": k, "speed": round(speed, 2), "sim_speed": float(m.group(1)) if m else None,
         "arm_s": float(arm.group(1)) if arm else None, "wall_s": round(wall, 1),
         "lockstep_timeouts": int(timeouts.group(1)) if timeouts else None,
+        "sim_cpu_s": float(cpu.group(1)) if cpu else None, "px4_cpu_s": px4_cpu,
         "tlog": str(tlog), "estimate": gcs.attitudes,
     }
+
+
+def _cpu_s(pid: int | None) -> float | None:
+    """CPU time (user + system, all threads) of a running process so far, s."""
+    if pid is None:
+        return None
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return round((int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), 2)
 
 
 class Gate:
@@ -281,6 +298,8 @@ def main() -> int:
                          "start-up script while held there; default 0.2)")
     ap.add_argument("--gate-wall", type=float, default=0.05,
                     help="--gated: wall-clock wait at each hold after sending, s (default 0.05)")
+    ap.add_argument("--no-px4-log", action="store_true",
+                    help="SDLOG_MODE -1: PX4's logger off (it is a lockstep component)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the runs' files here")
     args = ap.parse_args()
@@ -303,7 +322,8 @@ def main() -> int:
                 continue
             print(f"run {r['run']}: speed {r['speed']}x from outside (simulator's own "
                   f"{r['sim_speed']}x), armed at {r['arm_s']} s, wall {r['wall_s']} s, "
-                  f"{r['lockstep_timeouts']} lockstep timeouts")
+                  f"{r['lockstep_timeouts']} lockstep timeouts; CPU: simulator "
+                  f"{r['sim_cpu_s']} s, PX4 {r['px4_cpu_s']} s")
         for c in comps:
             print(f"runs {c['runs']}: true attitude max difference {c['truth_max_deg']} deg "
                   f"over {c['truth_samples']} samples; aligned on arming (shift "
