@@ -41,7 +41,7 @@ def add_px4_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--px4-realtime", action="store_true",
                    help="real time at --speed instead of lockstep (PX4 still follows our "
                         "time_usec)")
-    g.add_argument("--px4-timeout-ms", type=float, default=1000.0, metavar="MS",
+    g.add_argument("--px4-timeout-ms", type=float, default=250.0, metavar="MS",
                    help="lockstep: wall-clock wait for PX4's answer before advancing without "
                         "it (counted), ms (default %(default)g)")
     g.add_argument("--px4-connect-timeout", type=float, default=None, metavar="S",

@@ -159,7 +159,7 @@ class Px4Link:
         host: str = "127.0.0.1",
         lockstep: bool = True,
         speed: float = 1.0,
-        lockstep_timeout_s: float = 1.0,
+        lockstep_timeout_s: float = 0.25,
         duration_s: float | None = None,
         motor_map: Sequence[int] | None = None,
         gps_epoch_us: int = 1_767_225_600_000_000,  # 2026-01-01T00:00:00Z
