@@ -40,7 +40,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from protocol.mavlink import FastPacker, MavCodec, mavlink
+from protocol.mavlink import FastPacker, FastUnpacker, MavCodec, mavlink
 from sitl.gps import GpsFix, GpsModel, Home, _clamp, ned_to_geodetic
 from sitl.process import (
     CURRENT,
@@ -203,6 +203,9 @@ class Px4Link:
         self._parser = mavlink.MAVLink(None, srcSystem=SIM_SYSTEM_ID,
                                        srcComponent=SIM_COMPONENT_ID)
         self._parser.robust_parsing = True
+        # fast path for the common chunk: exactly one HIL_ACTUATOR_CONTROLS (tested equal)
+        self._fast_act = FastUnpacker(self.codec,
+                                      mavlink.MAVLink_hil_actuator_controls_message).unpack
         self.stats = Px4LinkStats()
         self.truth_interval_us = 0  # 0: not asked for yet
         self._next_truth_us = 0
@@ -361,6 +364,13 @@ class Px4Link:
     def handle_bytes(self, data: bytes) -> bool:
         """Parse bytes of the stream (packets may straddle calls). Returns True when an actuator
         message answering the current period was among them."""
+        if self._parser.buf_len() == 0:
+            one = self._fast_act(data)
+            if one is not None:  # (src system, src component, wire-order fields)
+                f = one[2]
+                if self.tlog is not None:
+                    self.tlog.write(bytes(data))
+                return self._on_actuator(f[0], f[2:18], f[18])
         try:
             msgs = self._parser.parse_buffer(data) or []
         except Exception:  # pymavlink raises assorted errors on hostile input

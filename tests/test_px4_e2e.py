@@ -40,6 +40,15 @@ def _summary(sim_log: Path) -> str:
     return m.group(0)
 
 
+def _check_lockstep(sim_log: Path) -> None:
+    """Every period answered in step, but for the few answers PX4 itself skips at times
+    (docs/PX4_SITL.md: three at the OFFBOARD switch in 3 of 18 runs); a broken lockstep
+    misses thousands."""
+    summary = _summary(sim_log)
+    m = re.search(r"(\d+) lockstep timeouts", summary)
+    assert m and int(m.group(1)) <= 3, summary
+
+
 def _fly(tmp_path: Path, instance: int, sim_args: list[str], thrust: float,
          hold_s: float) -> tuple[float, Gcs]:
     with px4_in_our_simulator(instance, tmp_path, *sim_args, "--tlog",
@@ -76,11 +85,11 @@ def test_px4_levels_the_test_stand_from_a_tilt(tmp_path: Path) -> None:
     assert min(tilt_deg(tuple(x)) for x in before) > 15.0  # still tilted before arming
     late = (t > t_arm + 2.0) & (t < t_arm + 4.0)
     assert late.sum() > 100
-    assert max(tilt_deg(tuple(x)) for x in q[late]) < 1.0
+    worst = max(tilt_deg(tuple(x)) for x in q[late])
+    assert worst < 1.0, f"tilted {worst:.2f} deg"
     est = [tilt_deg(qq) for ms, qq in gcs.attitudes if t_arm + 2.0 < ms / 1000 < t_arm + 4.0]
-    assert est and max(est) < 1.0
-    summary = _summary(tmp_path / "sim.log")
-    assert " 0 lockstep timeouts" in summary, summary
+    assert est and max(est) < 1.0, f"estimate tilted {max(est, default=-1):.2f} deg"
+    _check_lockstep(tmp_path / "sim.log")
 
 
 def test_px4_climbs_level_in_free_flight(tmp_path: Path) -> None:
@@ -91,7 +100,7 @@ def test_px4_climbs_level_in_free_flight(tmp_path: Path) -> None:
     t, q, alt = _truth(tmp_path / "sim.tlog")
     assert abs(alt[t < t_arm]).max() < 0.05  # on the ground before arming
     air = (t > t_arm + 1.0) & (t < t_arm + 5.0)
-    assert alt[air][-1] > 1.0  # climbed
-    assert max(tilt_deg(tuple(x)) for x in q[air]) < 2.0
-    summary = _summary(tmp_path / "sim.log")
-    assert " 0 lockstep timeouts" in summary, summary
+    assert alt[air][-1] > 1.0, f"climbed only {alt[air][-1]:.2f} m"
+    worst = max(tilt_deg(tuple(x)) for x in q[air])
+    assert worst < 2.0, f"tilted {worst:.2f} deg"
+    _check_lockstep(tmp_path / "sim.log")

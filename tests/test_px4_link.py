@@ -579,3 +579,23 @@ def test_gate_holds_simulation_time_until_told() -> None:
         link.close()
     assert 40_000 in ats and 120_000 in ats
     assert link.holds == 2 and link.core.time_us == 200_000
+
+
+def test_actuator_fast_path_equals_the_stream_parser() -> None:
+    """One whole HIL_ACTUATOR_CONTROLS per chunk takes the fast path; the same bytes split
+    across chunks go through pymavlink's stream parser: the same command either way."""
+    mav = mavlink.MAVLink(None, srcSystem=4, srcComponent=1)
+    pkt = mav.hil_actuator_controls_encode(0, [0.11, 0.22, 0.33, 0.44] + [0.0] * 12, 129,
+                                           1).pack(mav)
+    a, b = make_link(), make_link()
+    try:
+        assert a.handle_bytes(pkt) is True
+        assert b.handle_bytes(pkt[:7]) is False and b.handle_bytes(pkt[7:]) is True
+        assert a.core.command == b.core.command == pytest.approx((0.11, 0.22, 0.33, 0.44))
+        assert a.core.armed and b.core.armed
+        # two packets in one chunk: the parser path, both counted
+        assert a.handle_bytes(pkt + pkt) is True
+        assert a.stats.actuator_msgs == 3
+    finally:
+        a.close()
+        b.close()
