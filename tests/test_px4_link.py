@@ -599,3 +599,27 @@ def test_actuator_fast_path_equals_the_stream_parser() -> None:
     finally:
         a.close()
         b.close()
+
+
+def test_real_time_runs_without_answers_and_holds_the_newest_command() -> None:
+    """--px4-realtime: the clock does not wait for PX4 (a silent PX4 costs no timeouts), and
+    the newest actuator message is held."""
+    link = make_link(duration_s=1.0, lockstep=False)
+    link.speed = 2.0
+    th = run_in_thread(link)
+    px4 = FakePx4(link.local_address[1])
+    try:
+        sent = False
+        while th.is_alive():
+            m = px4.recv(0.2)
+            if m is not None and m.get_type() == "HIL_SENSOR" and not sent:
+                px4.answer(m.time_usec, (0.2, 0.2, 0.2, 0.2), 129)
+                sent = True
+        th.join(5)
+    finally:
+        link.request_stop()
+        th.join(5)
+        px4.close()
+        link.close()
+    assert link.core.time_us >= 1_000_000 and link.stats.lockstep_timeouts == 0
+    assert sent and link.core.armed and link.core.command == pytest.approx((0.2,) * 4)
