@@ -91,6 +91,8 @@ def fly(link: Px4Link, controls=(0.0, 0.0, 0.0, 0.0), mode: int = 1, wall_s: flo
                 c, md = (controls, mode) if on_sensor is None else on_sensor(m)
                 px4.answer(m.time_usec, c, md)
         th.join(5)
+        while px4.recv(0.3) is not None:  # what the run sent before it ended
+            pass
     finally:
         link.request_stop("test over")
         th.join(5)
