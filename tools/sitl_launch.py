@@ -289,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve a live view of the flight on http://127.0.0.1:PORT/ (default: a free "
         "port; the address is printed): the vehicle in 3-D, its target, rates, motors",
     )
+    from tools.px4_fly import add_arguments as add_px4_arguments
+
+    add_px4_arguments(p)  # --px4 BUILD_DIR: PX4 SITL flies instead (tools/px4_fly.py)
     return p
 
 
@@ -339,6 +342,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"sitl_launch: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.px4 is not None:
+        from tools.px4_fly import run as run_px4
+
+        return run_px4(args, scenario)
     lockstep = (
         (not args.gcs) if args.lockstep is None and not args.realtime else bool(args.lockstep)
     )
@@ -688,7 +695,7 @@ def _flown_params(items: list[str], params_file: str) -> dict[str, float] | None
 
 def report(
     tlog: Path, name: str, wall_s: float, as_json: bool, vehicle: str | None, params: list[str],
-    params_file: str = "none",
+    params_file: str = "none", rate_max_dps: float | None = None,
 ) -> int:
     """Analyse the run's tlog (steps, metrics, time-optimal bounds) and print the table.
 
@@ -712,7 +719,8 @@ def report(
     except (TlogError, FlightLogError, VehicleError, RecordError) as exc:
         print(f"sitl_launch: cannot analyse {tlog}: {exc}", file=sys.stderr)
         return EXIT_NOT_SETTLED
-    rate_max_dps = record.params.get("ATT_RATE_MAX", default_params().rate_max_dps)
+    if rate_max_dps is None:  # given: another autopilot's limit (PX4's MC_ROLLRATE_MAX)
+        rate_max_dps = record.params.get("ATT_RATE_MAX", default_params().rate_max_dps)
     result = analyze(flight, name, vehicle=veh, rate_max_rad_s=math.radians(rate_max_dps),
                      params=record.params or _flown_params(params, params_file))
     steps = result.steps

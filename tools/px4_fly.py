@@ -1,0 +1,355 @@
+"""The launcher's PX4 path: ``bash scripts/fly.sh --px4 BUILD_DIR``.
+
+Starts PX4 v1.16.1 SITL headless (``bin/px4 -d -i N -w WORKDIR BUILD/etc``, its working
+directory under the run's log folder, so parameters, dataman and PX4's own .ulg logs stay with
+the run), our simulator on PX4's simulator link (``python -m sitl --px4``, TCP 4560+N, in
+lockstep) or PX4's own SIH model (``--px4-model sihsim_quadx``), and flies the scenario through
+PX4 with the offboard driver (tools/px4_offboard.py); the tlog is the driver's (everything PX4
+sent on its API link) and the step table is the launcher's.
+
+Errors, each one message and an exit code: BUILD_DIR missing or not a PX4 SITL build (2), the
+instance's ports already taken (2), PX4 or the simulator exiting (3), no PX4 heartbeat or no
+simulator connection within the timeout (4).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+
+EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTED = (
+    0, 1, 2, 3, 4, 130,
+)
+
+PX4_OUR_SIM_MODEL = "none_iris"
+"""PX4_SIM_MODEL for our simulator: airframe 10016, simulator_mavlink waiting on TCP 4560+i."""
+
+
+def build_problem(build_dir: Path) -> str | None:
+    """Why ``build_dir`` is not a PX4 SITL build (None: it is one)."""
+    if not build_dir.exists():
+        return f"{build_dir} does not exist (build PX4 SITL first: docs/PX4_SITL.md)"
+    if not build_dir.is_dir():
+        return f"{build_dir} is not a directory"
+    px4 = build_dir / "bin" / "px4"
+    if not px4.is_file() or not os.access(px4, os.X_OK):
+        return (f"{build_dir} is not a PX4 SITL build: no executable bin/px4 (expected e.g. "
+                "PX4-Autopilot/build/px4_sitl_default)")
+    if not (build_dir / "etc" / "init.d-posix" / "rcS").is_file():
+        return f"{build_dir} is not a PX4 SITL build: no etc/init.d-posix/rcS"
+    return None
+
+
+def ports_in_use(instance: int) -> list[str]:
+    """PX4's fixed ports of ``instance`` that something holds now (a PX4 of that instance, or
+    another run)."""
+    busy = []
+    for port, kind in ((18570 + instance, socket.SOCK_DGRAM), (14580 + instance, socket.SOCK_DGRAM),
+                       (14540 + min(instance, 9), socket.SOCK_DGRAM),
+                       (4560 + instance, socket.SOCK_STREAM)):
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1" if kind == socket.SOCK_STREAM else "0.0.0.0", port))
+            except OSError:
+                busy.append(f"{'TCP' if kind == socket.SOCK_STREAM else 'UDP'} {port}")
+    return busy
+
+
+class Px4Process:
+    """PX4 SITL as a child: ``start()`` runs it headless in ``workdir`` (its own session);
+    its console goes to ``workdir/px4.out``; ``stop()`` ends it with SIGTERM (PX4's clean
+    shutdown), then SIGKILL."""
+
+    def __init__(self, build_dir: Path, workdir: Path, instance: int, model: str,
+                 params: dict[str, float] | None = None) -> None:
+        self.build_dir = build_dir.resolve()
+        self.workdir = workdir
+        self.instance = instance
+        self.model = model
+        self.params = dict(params or {})
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.out = workdir / "px4.out"
+
+    def start(self) -> Px4Process:
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        env = {k: v for k, v in os.environ.items() if not k.startswith("PX4_")}
+        env["HEADLESS"] = "1"
+        env["PX4_SIM_MODEL"] = self.model
+        if self.model.startswith("sihsim"):
+            env["PX4_SIMULATOR"] = "sihsim"
+        for name, value in self.params.items():
+            env[f"PX4_PARAM_{name}"] = f"{value:g}" if float(value) != int(value) else str(
+                int(value))
+        argv = [str(self.build_dir / "bin" / "px4"), "-d", "-i", str(self.instance),
+                "-w", str(self.workdir.resolve()), str(self.build_dir / "etc")]
+        with open(self.out, "wb") as fh:
+            self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=fh,
+                                         stderr=subprocess.STDOUT, env=env,
+                                         cwd=str(self.workdir), start_new_session=True)
+        return self
+
+    def poll(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def tail(self, n: int = 12) -> list[str]:
+        try:
+            return self.out.read_text(errors="replace").splitlines()[-n:]
+        except OSError:
+            return []
+
+    def stop(self, timeout: float = 8.0) -> int | None:
+        p = self.proc
+        if p is None:
+            return None
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait()
+        return p.returncode
+
+
+def thrust_converter(vehicle: Any, thr_mdl_fac: float = 0.0) -> Callable[[float], float]:
+    """Scenario collective (fraction of the maximum total thrust) -> PX4's normalized thrust on
+    ``vehicle``'s motor model (``omega = w_idle + (w_max - w_idle) u``, ``T ~ omega^2``) through
+    ``THR_MDL_FAC``'s curve: the chain's ``collective_command``, so both fly the same rotor
+    speeds."""
+    from fc.control.px4.chain import collective_command
+    from fc.params.table import AttitudeParams
+
+    m = vehicle.motor
+    base = AttitudeParams()
+    params = _replace(base, omega_idle=float(m.omega_idle), omega_max=float(m.omega_max),
+                      px4_thr_mdl_fac=float(thr_mdl_fac))
+
+    def convert(fraction: float) -> float:
+        return collective_command(params, fraction)
+
+    return convert
+
+
+def _replace(obj: Any, **kw: float) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(obj, **kw)
+
+
+def hover_fraction(vehicle: Any) -> float:
+    """Hover thrust as a fraction of the maximum total thrust."""
+    m = vehicle.motor
+    t_max = len(vehicle.rotors) * float(m.k_f) * float(m.omega_max) ** 2
+    return float(vehicle.mass) * 9.80665 / t_max
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The launcher's PX4 options (sitl_launch.py adds them)."""
+    g = p.add_argument_group("PX4 SITL as the flight controller (docs/PX4_SITL.md)")
+    g.add_argument("--px4", type=Path, default=None, metavar="BUILD_DIR",
+                   help="fly PX4 v1.16.1 SITL instead of our flight controller: BUILD_DIR is "
+                   "its build (e.g. PX4-Autopilot/build/px4_sitl_default)")
+    g.add_argument("--px4-model", default=PX4_OUR_SIM_MODEL, metavar="MODEL",
+                   help="PX4_SIM_MODEL (default %(default)s: our simulator on TCP 4560+N; "
+                   "sihsim_quadx: PX4's own SIH quadrotor, no simulator of ours)")
+    g.add_argument("--px4-timeout", type=float, default=60.0, metavar="S",
+                   help="wall s for PX4 to connect and arm (default %(default)g)")
+
+
+RATE_PARAMS = ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
+
+
+class _Side:
+    """A child process of ours (the simulator) with its output in a file."""
+
+    def __init__(self, name: str, argv: list[str], out: Path) -> None:
+        self.name = name
+        self.argv = argv
+        self.out = out
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> _Side:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+        with open(self.out, "wb") as fh:
+            self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=fh,
+                                         stderr=subprocess.STDOUT, env=env, cwd=str(ROOT),
+                                         start_new_session=True)
+        return self
+
+    def poll(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def tail(self, n: int = 12) -> list[str]:
+        try:
+            return self.out.read_text(errors="replace").splitlines()[-n:]
+        except OSError:
+            return []
+
+    def stop(self, timeout: float = 5.0) -> None:
+        p = self.proc
+        if p is None or p.poll() is not None:
+            return
+        try:
+            os.killpg(p.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            return
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def sim_argv(args: argparse.Namespace, instance: int) -> list[str]:
+    """Our simulator on PX4's link (px4sim's ``python -m sitl --px4``), lockstep."""
+    argv = [sys.executable, "-m", "sitl", "--px4", "--instance", str(instance),
+            "--seed", str(args.seed)]
+    if args.free_flight:
+        argv += ["--altitude", str(args.altitude or 0.0)]
+    else:
+        argv.append("--stand")
+    if args.vehicle:
+        argv += ["--vehicle", args.vehicle]
+    if args.disturbance:
+        argv += ["--scenario", str(args.disturbance)]
+    return argv
+
+
+def run(args: argparse.Namespace, scenario: Any) -> int:
+    """``sitl_launch.py --px4 BUILD_DIR``: the whole PX4 run; an exit code."""
+    from protocol.tlog import new_log_path
+    from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
+    from tools.px4_offboard import DriverOptions, OffboardDriver, OffboardError
+
+    def say(text: str) -> None:
+        print(f"sitl_launch: {text}", file=sys.stderr, flush=True)
+
+    build = Path(args.px4)
+    if (why := build_problem(build)) is not None:
+        say(f"--px4: {why}")
+        return EXIT_USAGE
+    sih = args.px4_model.startswith("sihsim")
+    unsupported = [flag for flag, on in (
+        ("--can", args.can not in ("auto", "none")), ("--actuators", args.actuators != "mavlink"),
+        ("--attitude-source", args.attitude_source != "truth"), ("--fast", args.fast),
+        ("--realtime/--speed", bool(args.realtime) or args.speed != 1.0),
+    ) if on]
+    if unsupported:
+        say(f"--px4: {', '.join(unsupported)} not available with PX4 (PX4 flies on its own "
+            "sensors and outputs; see docs/PX4_SITL.md)")
+        return EXIT_USAGE
+    if sih and args.free_flight is False and not args.gcs:
+        say("--px4-model sihsim_*: PX4's SIH has no test stand; add --free-flight")
+        return EXIT_USAGE
+    n = args.instance if args.instance is not None else 0
+    if not 0 <= n <= 9:
+        say(f"--px4: instance must be 0..9 (PX4's offboard port 14540+N), got {n}")
+        return EXIT_USAGE
+    if busy := ports_in_use(n):
+        say(f"--px4: instance {n}'s ports are in use ({', '.join(busy)}): a PX4 or a run of "
+            "that instance is up; stop it or pick another with -i N")
+        return EXIT_USAGE
+    try:
+        veh = load_vehicle(args.vehicle) if args.vehicle else default_vehicle()
+    except (VehicleError, OSError) as exc:
+        say(str(exc))
+        return EXIT_USAGE
+    try:
+        args.log_dir.mkdir(parents=True, exist_ok=True)
+        tlog = new_log_path(args.log_dir, f"px4_i{n}" if n else "px4")
+        workdir = tlog.with_suffix(".px4")
+        workdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        say(f"cannot create the log directory: {exc}")
+        return EXIT_USAGE
+
+    interrupted = threading.Event()
+
+    def on_signal(_sig: int, _frame: object) -> None:
+        interrupted.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    sim = None if sih else _Side("sitl", sim_argv(args, n), workdir / "sitl.out")
+    px4 = Px4Process(build, workdir, n, args.px4_model)
+
+    def alive() -> str | None:
+        if px4.poll() is not None:
+            return f"PX4 exited with {px4.poll()}: " + " | ".join(px4.tail(6))
+        if sim is not None and sim.poll() is not None:
+            return f"the simulator exited with {sim.poll()}: " + " | ".join(sim.tail(6))
+        return None
+
+    started = time.monotonic()
+    try:
+        if sim is not None:
+            sim.start()
+        px4.start()
+        say(f"PX4 instance {n} ({args.px4_model}) in {workdir}; "
+            + ("PX4's SIH simulates" if sih else f"simulator on TCP {4560 + n}"))
+        if args.gcs:
+            say(f"ground stations: QGroundControl on UDP 14550 (from {18570 + n}), MAVSDK on "
+                f"udpin://127.0.0.1:{14540 + n} (PX4's own links). Ctrl-C stops.")
+            while not interrupted.wait(0.2):
+                if (why := alive()) is not None:
+                    say(why)
+                    return EXIT_CHILD
+                if args.duration and time.monotonic() - started > args.duration:
+                    break
+            return EXIT_OK
+        hover = hover_fraction(veh)
+        convert = thrust_converter(veh)
+        opt = DriverOptions(
+            instance=n, connect_timeout_s=args.px4_timeout, hover_thrust=convert(hover),
+            thrust_of=convert, takeoff_m=(args.altitude or 10.0) if args.free_flight else 0.0,
+            progress=None if args.no_progress else say, stop=interrupted.is_set, alive=alive,
+        )
+        try:
+            summary = OffboardDriver(scenario, tlog, opt).run()
+        except OffboardError as exc:
+            say(str(exc))
+            return exc.code
+        except OSError as exc:
+            say(str(exc))
+            return EXIT_USAGE
+    finally:
+        px4.stop()
+        if sim is not None:
+            sim.stop()
+    from tools.sitl_launch import report
+
+    say(f"flown in {summary.wall_s:.1f} s wall; PX4's own log under {workdir}")
+    return report(tlog, f"{scenario.name} (PX4 v1.16.1)", time.monotonic() - started,
+                  args.json, args.vehicle, [], "none", rate_max_dps=_rate_max(tlog))
+
+
+def _rate_max(tlog: Path) -> float:
+    """The rate limit for the bound: PX4's MC_ROLLRATE_MAX as it reported it (220 deg/s by
+    default)."""
+    try:
+        from analysis.flightlog import load_flight
+
+        p = load_flight(tlog).params or {}
+    except Exception:  # the analysis reports a bad log itself
+        p = {}
+    vals = [p[k] for k in RATE_PARAMS if k in p and math.isfinite(p[k])]
+    return min(vals) if vals else 220.0
