@@ -137,9 +137,9 @@ def thrust_converter(vehicle: Any, thr_mdl_fac: float = 0.0) -> Callable[[float]
     from fc.control.px4.chain import collective_command
     from fc.params.table import AttitudeParams
 
-    m = vehicle.motor
     base = AttitudeParams()
-    params = _replace(base, omega_idle=float(m.omega_idle), omega_max=float(m.omega_max),
+    params = _replace(base, omega_idle=float(vehicle.omega_idle),
+                      omega_max=float(vehicle.omega_max),
                       px4_thr_mdl_fac=float(thr_mdl_fac))
 
     def convert(fraction: float) -> float:
@@ -156,8 +156,7 @@ def _replace(obj: Any, **kw: float) -> Any:
 
 def hover_fraction(vehicle: Any) -> float:
     """Hover thrust as a fraction of the maximum total thrust."""
-    m = vehicle.motor
-    t_max = len(vehicle.rotors) * float(m.k_f) * float(m.omega_max) ** 2
+    t_max = len(vehicle.rotor_positions) * vehicle.k_f * vehicle.omega_max ** 2
     return float(vehicle.mass) * 9.80665 / t_max
 
 

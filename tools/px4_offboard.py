@@ -72,6 +72,9 @@ STREAMS_HZ = {
 every new setpoint, stamped with the time it received it: a step's start to the millisecond."""
 
 
+CLIMB_RATE = 1.5  # m/s, the take-off reference in free flight from the ground
+
+
 class OffboardError(RuntimeError):
     """PX4 did not do what was asked (the message says what and PX4's last words)."""
 
@@ -97,7 +100,8 @@ class DriverOptions:
     takeoff_m: float = 0.0
     climb_timeout_s: float = 20.0  # PX4 s
     alt_kp: float = 0.15  # normalized thrust per m of height error (fraction of hover)
-    alt_kd: float = 0.25  # ... per m/s of climb rate
+    alt_kd: float = 0.25  # ... per m/s of sink rate
+    alt_ki: float = 0.05  # ... per m*s
     force_disarm: bool = True
     progress: Callable[[str], None] | None = None
     stop: Callable[[], bool] | None = None  # polled: True ends the run early (EXIT_INTERRUPTED)
@@ -141,6 +145,8 @@ class OffboardDriver:
         self._peer: tuple[str, int] | None = None
         self._tlog: TlogWriter | None = None
         self._base_us = time.time_ns() // 1000
+        self._alt_i = 0.0
+        self._alt_t = -1.0
 
     # ---- I/O ------------------------------------------------------------------------------
 
@@ -315,10 +321,7 @@ class OffboardDriver:
         opt = self.opt
         if frac is not None:
             return opt.thrust_of(frac) if opt.thrust_of is not None else frac
-        hover = opt.hover_thrust
-        if hold_z is not None and self.st.z is not None:
-            err = self.st.z - hold_z  # > 0: below the hold height (NED)
-            hover *= 1.0 + opt.alt_kp * err + opt.alt_kd * self.st.vz
+        hover = opt.hover_thrust if hold_z is None else self._hold_thrust(hold_z)
         if not started and opt.takeoff_m > 0:
             return 0.0  # on the ground, waiting to arm: motors at idle
         w, x, y, z = q
@@ -357,7 +360,8 @@ class OffboardDriver:
         self._say(f"PX4 in OFFBOARD and armed at {st.t_px4:.3f} s (its clock)")
 
     def _climb(self, q: qm.Quat) -> float:
-        """Climb level to ``takeoff_m`` above the arming height; the hold height (NED z)."""
+        """Climb level to ``takeoff_m`` above the arming height (a reference rising at
+        ``CLIMB_RATE``, tracked by the altitude hold); the hold height (NED z)."""
         opt = self.opt
         st = self.st
         z0 = st.z if st.z is not None else 0.0
@@ -367,18 +371,28 @@ class OffboardDriver:
         while True:
             self._check()
             z = st.z if st.z is not None else z0
-            if z <= goal + 0.3 and abs(st.vz) < 0.5:
+            ref = max(goal, z0 - CLIMB_RATE * (st.t_px4 - t_start))
+            if ref == goal and abs(z - goal) < 0.3 and abs(st.vz) < 0.3:
                 self._say(f"climbed to {z0 - z:.1f} m at {st.t_px4:.3f} s (PX4 clock)")
                 return goal
             if st.t_px4 - t_start > opt.climb_timeout_s:
                 raise OffboardError(f"PX4 did not climb to {opt.takeoff_m:g} m within "
                                     f"{opt.climb_timeout_s:g} s (at {z0 - z:.1f} m)")
-            err = z - goal  # > 0: below the goal
-            vz_goal = min(max(0.8 * err, 0.0), 3.0)  # m/s up
-            climb = -st.vz  # m/s up
-            thrust = opt.hover_thrust * (1.0 + 0.3 * (vz_goal - climb))
-            self._stream(q, min(max(thrust, 0.0), 1.0))
+            self._stream(q, self._hold_thrust(ref, -CLIMB_RATE if ref > goal else 0.0))
             self._poll(period)
+
+    def _hold_thrust(self, z_ref: float, vz_ref: float = 0.0) -> float:
+        """PID on height (NED z, m) around the hover thrust, PX4 time for the integral."""
+        opt = self.opt
+        st = self.st
+        if st.z is None:
+            return opt.hover_thrust
+        err = st.z - z_ref  # > 0: below
+        dt = st.t_px4 - self._alt_t if self._alt_t >= 0 else 0.0
+        self._alt_t = st.t_px4
+        self._alt_i = min(max(self._alt_i + opt.alt_ki * err * max(dt, 0.0), -0.3), 0.3)
+        u = 1.0 + opt.alt_kp * err + opt.alt_kd * (st.vz - vz_ref) + self._alt_i
+        return min(max(opt.hover_thrust * u, 0.0), 1.0)
 
     def _disarm(self) -> None:
         opt = self.opt

@@ -1,0 +1,83 @@
+"""The launcher's PX4 path and the offboard driver against the real PX4 v1.16.1 SITL binary.
+
+Needs a PX4 SITL build: ``$PX4_BUILD_DIR``, or ``../px4sitl/src/build/px4_sitl_default`` beside
+the checkout (../shared/px4sitl/build.sh makes one; docs/PX4_SITL.md). Where there is none
+(CI) the PX4 tests skip, saying so; the error paths that need no PX4 always run. PX4 instances
+7 and 8 (ports 4567/4568, 14547/14548), so a developer's PX4 on 0 is left alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools.procs import ROOT
+from tools.px4_fly import build_problem, ports_in_use
+
+CANDIDATES = [os.environ.get("PX4_BUILD_DIR", ""),
+              str(ROOT.parent / "px4sitl" / "src" / "build" / "px4_sitl_default")]
+BUILD = next((Path(c) for c in CANDIDATES if c and build_problem(Path(c)) is None), None)
+needs_px4 = pytest.mark.skipif(
+    BUILD is None, reason="no PX4 SITL build: set PX4_BUILD_DIR to a px4_sitl_default build of "
+    "PX4 v1.16.1 (docs/PX4_SITL.md; CI has none)")
+
+
+def _launch(tmp: Path, *args: str, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "sitl_launch.py"), "--log-dir", str(tmp / "logs"),
+         "--no-progress", *args],
+        capture_output=True, text=True, timeout=timeout, cwd=str(ROOT),
+    )
+
+
+def test_missing_build_dir_is_a_clear_usage_error(tmp_path: Path) -> None:
+    r = _launch(tmp_path, "--px4", str(tmp_path / "nowhere"))
+    assert r.returncode == 2, r.stderr
+    assert "does not exist" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_directory_that_is_no_px4_build_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "bin").mkdir()
+    r = _launch(tmp_path, "--px4", str(tmp_path))
+    assert r.returncode == 2, r.stderr
+    assert "not a PX4 SITL build" in r.stderr and "Traceback" not in r.stderr
+
+
+def _short_scenario(tmp: Path) -> Path:
+    p = tmp / "short.toml"
+    p.write_text(
+        'name = "px4 short"\nsettle_s = 2.0\n'
+        "[[event]]\nt = 0.2\narm = true\n"
+        "[[event]]\nt = 1.0\neuler_deg = [20, 0, 0]\n"
+        "[[event]]\nt = 3.0\neuler_deg = [0, -15, 30]\n")
+    return p
+
+
+@needs_px4
+def test_px4_sih_flies_offboard_attitude_steps_and_the_table_reads_its_tlog(
+    tmp_path: Path,
+) -> None:
+    """PX4's own SIH quadrotor (no simulator of ours): the driver arms it in OFFBOARD, climbs,
+    flies two steps; the launcher's analysis finds both steps in PX4's telemetry and they
+    settle."""
+    assert BUILD is not None
+    if ports_in_use(8):
+        pytest.skip("PX4 instance 8's ports are in use on this machine")
+    r = _launch(tmp_path, "--px4", str(BUILD), "--px4-model", "sihsim_quadx", "-i", "8",
+                "--free-flight", "--altitude", "3", "--scenario", str(_short_scenario(tmp_path)),
+                "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout)
+    steps = out["steps"]
+    assert len(steps) == 2, steps
+    assert all(s["settling_time_s"] is not None for s in steps)
+    assert steps[0]["step_deg"] == pytest.approx(20.0, abs=3.0)
+    # PX4's own log of the run is kept under the run's folder
+    logs = tmp_path / "logs"
+    assert list(logs.glob("*.px4/px4.out"))
+    assert not ports_in_use(8), "PX4 was left running"
