@@ -81,3 +81,29 @@ def test_px4_sih_flies_offboard_attitude_steps_and_the_table_reads_its_tlog(
     logs = tmp_path / "logs"
     assert list(logs.glob("*.px4/px4.out"))
     assert not ports_in_use(8), "PX4 was left running"
+
+
+@needs_px4
+def test_px4_flies_the_default_demo_in_our_simulator_on_the_test_stand(tmp_path: Path) -> None:
+    """`fly.sh --px4 BUILD`: PX4 v1.16.1 on our simulator's PX4 link (lockstep, the stand)
+    flies every step of the default demo through OFFBOARD; the table is judged on the
+    simulator's truth with PX4's estimate beside it, and PX4's working files stay in the run's
+    log folder."""
+    assert BUILD is not None
+    if ports_in_use(7):
+        pytest.skip("PX4 instance 7's ports are in use on this machine")
+    r = _launch(tmp_path, "--px4", str(BUILD), "-i", "7", "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout)
+    steps = out["steps"]
+    from fc.scenario import load_scenario
+
+    expected = len(load_scenario(ROOT / "scenarios" / "default.toml").targets())
+    assert len(steps) == expected
+    assert all(s["settling_time_s"] is not None for s in steps)
+    assert out["not_flown"] == []
+    # judged on the truth, PX4's EKF2 estimate kept beside it and close to it
+    assert "HIL_STATE_QUATERNION" in out["logs"][0]["attitude_source"]
+    assert out["estimator"]["rms_deg"] < 2.0
+    assert list((tmp_path / "logs").glob("*.px4/px4.log"))
+    assert not ports_in_use(7), "PX4 or the simulator was left running"

@@ -68,9 +68,11 @@ def ports_in_use(instance: int) -> list[str]:
 
 
 class Px4Process:
-    """PX4 SITL as a child: ``start()`` runs it headless in ``workdir`` (its own session);
-    its console goes to ``workdir/px4.out``; ``stop()`` ends it with SIGTERM (PX4's clean
-    shutdown), then SIGKILL."""
+    """PX4 SITL on its own SIH model as a child (``PX4_SIMULATOR=sihsim``, which
+    sitl/px4_process.py's `Px4Sitl` environment leaves out: it is for our simulator):
+    ``start()`` runs it headless in ``workdir`` (its own session); its console goes to
+    ``workdir/px4.out``; ``stop()`` ends it with SIGTERM (PX4's clean shutdown), then
+    SIGKILL."""
 
     def __init__(self, build_dir: Path, workdir: Path, instance: int, model: str,
                  params: dict[str, float] | None = None) -> None:
@@ -218,10 +220,18 @@ class _Side:
             p.wait()
 
 
-def sim_argv(args: argparse.Namespace, instance: int) -> list[str]:
-    """Our simulator on PX4's link (px4sim's ``python -m sitl --px4``), lockstep."""
+def _thr_mdl_fac(vehicle: Any) -> float:
+    from sitl.px4_params import thrust_model_factor
+
+    return round(thrust_model_factor(vehicle), 4)  # as px4_params gives it to PX4
+
+
+def sim_argv(args: argparse.Namespace, instance: int, build: Path, tlog: Path) -> list[str]:
+    """Our simulator on PX4's link (``python -m sitl --px4``, sitl/px4_cli.py), lockstep;
+    its own tlog (what it sent PX4: the truth) beside PX4's working files."""
     argv = [sys.executable, "-m", "sitl", "--px4", "--instance", str(instance),
-            "--seed", str(args.seed)]
+            "--seed", str(args.seed), "--px4-build", str(build), "--tlog", str(tlog),
+            "--px4-connect-timeout", str(args.px4_timeout)]
     if args.free_flight:
         argv += ["--altitude", str(args.altitude or 0.0)]
     else:
@@ -288,12 +298,28 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    sim = None if sih else _Side("sitl", sim_argv(args, n), workdir / "sitl.out")
-    px4 = Px4Process(build, workdir, n, args.px4_model)
+    sim_tlog = workdir / "sitl.tlog"
+    sim = None if sih else _Side("sitl", sim_argv(args, n, build, sim_tlog),
+                                 workdir / "sitl.out")
+    px4: Any
+    if sih:
+        px4 = Px4Process(build, workdir, n, args.px4_model)
+    else:
+        from sitl.px4_params import Px4ParamError, px4_param_env, px4_params
+        from sitl.px4_process import Px4Sitl
+
+        try:
+            param_env = px4_param_env(px4_params(veh))
+        except Px4ParamError as exc:
+            say(f"--px4: {exc}")
+            return EXIT_USAGE
+        px4 = Px4Sitl(build, instance=n, workdir=workdir, param_env=param_env,
+                      model=args.px4_model)
 
     def alive() -> str | None:
-        if px4.poll() is not None:
-            return f"PX4 exited with {px4.poll()}: " + " | ".join(px4.tail(6))
+        code = px4.proc.poll() if px4.proc is not None else None
+        if code is not None:
+            return f"PX4 exited with {code}: " + " | ".join(_px4_tail(px4))
         if sim is not None and sim.poll() is not None:
             return f"the simulator exited with {sim.poll()}: " + " | ".join(sim.tail(6))
         return None
@@ -316,7 +342,7 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
                     break
             return EXIT_OK
         hover = hover_fraction(veh)
-        convert = thrust_converter(veh)
+        convert = thrust_converter(veh, 0.0 if sih else _thr_mdl_fac(veh))
         opt = DriverOptions(
             instance=n, connect_timeout_s=args.px4_timeout, hover_thrust=convert(hover),
             thrust_of=convert, takeoff_m=(args.altitude or 10.0) if args.free_flight else 0.0,
@@ -336,9 +362,27 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
             sim.stop()
     from tools.sitl_launch import report
 
+    if sim is not None:
+        try:
+            n_truth = merge_truth(tlog, sim_tlog, summary.base_us)
+        except (OSError, ValueError) as exc:
+            say(f"the simulator's truth is not in the tlog ({exc}); the table is on PX4's "
+                "estimate")
+        else:
+            if n_truth == 0:
+                say("the simulator logged no HIL_STATE_QUATERNION; the table is on PX4's "
+                    "estimate")
     say(f"flown in {summary.wall_s:.1f} s wall; PX4's own log under {workdir}")
     return report(tlog, f"{scenario.name} (PX4 v1.16.1)", time.monotonic() - started,
                   args.json, args.vehicle, [], "none", rate_max_dps=_rate_max(tlog))
+
+
+def _px4_tail(px4: Any, n: int = 6) -> list[str]:
+    path = getattr(px4, "log_path", None) or px4.out
+    try:
+        return [ln for ln in Path(path).read_text(errors="replace").splitlines() if ln][-n:]
+    except OSError:
+        return []
 
 
 def _rate_max(tlog: Path) -> float:
@@ -352,3 +396,38 @@ def _rate_max(tlog: Path) -> float:
         p = {}
     vals = [p[k] for k in RATE_PARAMS if k in p and math.isfinite(p[k])]
     return min(vals) if vals else 220.0
+
+
+def merge_truth(tlog: Path, sim_tlog: Path, base_us: int) -> int:
+    """Put the simulator's HIL_STATE_QUATERNION (the ground truth it sent PX4, its own tlog)
+    into the driver's ``tlog``, stamped on PX4's clock (``base_us + time_usec``; in lockstep
+    PX4's clock is the simulator's), records in stamp order; returns how many. The analysis
+    then judges the steps on the truth and keeps PX4's ATTITUDE_QUATERNION as its estimate
+    (analysis/flightlog.py, as for our estimator path)."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from protocol.tlog import TlogError, TlogWriter, iter_tlog_packets
+
+    if not sim_tlog.exists():
+        return 0
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    truth: list[tuple[int, bytes]] = []
+    try:
+        for _t, pkt in iter_tlog_packets(sim_tlog):
+            msgs = parser.parse_buffer(pkt) or []
+            for m in msgs:
+                if m.get_type() == "HIL_STATE_QUATERNION":
+                    truth.append((base_us + int(m.time_usec), pkt))
+        if not truth:
+            return 0
+        records = list(iter_tlog_packets(tlog)) + truth
+    except TlogError as exc:
+        raise ValueError(str(exc)) from None
+    records.sort(key=lambda r: r[0])
+    tmp = tlog.with_suffix(".merging")
+    with TlogWriter(tmp) as w:
+        for t_us, pkt in records:
+            w.write(pkt, t_us)
+    tmp.replace(tlog)
+    return len(truth)

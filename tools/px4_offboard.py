@@ -13,9 +13,11 @@ The driver is an offboard client on PX4's API link (UDP 14540+i, PX4 sending fro
    MAV_CMD_COMPONENT_ARM_DISARM, repeated until the HEARTBEAT says armed and OFFBOARD (PX4's
    STATUSTEXTs say why not, and are in the error);
 4. flies the events on PX4's clock (``time_boot_ms`` of its telemetry; t = 0 at the first
-   telemetry), disarms at ``disarm`` (forced on the test stand: PX4 refuses to disarm what it
+   telemetry, shifted at the arm event to the moment PX4 is armed: PX4 waits for its
+   estimator, seconds, where our flight controller arms at once), disarms at ``disarm`` (forced on the test stand: PX4 refuses to disarm what it
    believes flies), stops at the scenario's end;
-5. writes every packet PX4 sends and every one it sends PX4 into a tlog (protocol/tlog.py), so
+5. writes every packet PX4 sends and every one it sends PX4 into a tlog (protocol/tlog.py;
+   PX4's ATTITUDE_TARGET only from OFFBOARD on: before, it is its own mode's setpoint), so
    ``tools/analyze_log.py`` and the launcher's step table read PX4's own report: its estimate
    (ATTITUDE_QUATERNION), its setpoint (ATTITUDE_TARGET, stamped when PX4 received it) and its
    motor outputs (HIL_ACTUATOR_CONTROLS, with the armed flag).
@@ -128,6 +130,7 @@ class FlightSummary:
     t_end_px4_s: float
     wall_s: float
     px4_texts: tuple[str, ...]
+    base_us: int = 0  # tlog stamp of PX4 time 0 (us since the Unix epoch)
 
 
 class OffboardDriver:
@@ -147,6 +150,7 @@ class OffboardDriver:
         self._base_us = time.time_ns() // 1000
         self._alt_i = 0.0
         self._alt_t = -1.0
+        self._engaged = False  # in OFFBOARD and armed, the scenario's setpoints in force
 
     # ---- I/O ------------------------------------------------------------------------------
 
@@ -186,6 +190,8 @@ class OffboardDriver:
                     continue
                 self._peer = addr
                 self._on_message(m)
+                if m.get_type() == "ATTITUDE_TARGET" and not self._engaged:
+                    continue  # the setpoints of PX4's own mode before OFFBOARD are no steps
                 if self._tlog is not None:
                     self._tlog.write(m.get_msgbuf(), self._stamp())
 
@@ -290,8 +296,7 @@ class OffboardDriver:
                 next_sp += period
                 if next_sp < now:
                     next_sp = now + period
-            t = st.t_px4 - t0
-            while events and events[0].t <= t:
+            while events and events[0].t <= st.t_px4 - t0:
                 ev = events.pop(0)
                 if ev.q is not None:
                     q_cmd = ev.q
@@ -305,15 +310,17 @@ class OffboardDriver:
                     self._engage(q_cmd, thrust_frac)
                     if opt.takeoff_m > 0:
                         hold_z = self._climb(q_cmd)
-                        t0 = st.t_px4 - ev.t  # the scenario resumes at the climb's end
+                    # PX4 arms when its estimator is ready (seconds after the link): the
+                    # scenario resumes from the arm event when PX4 is armed (and has climbed)
+                    t0 = st.t_px4 - ev.t
                     started = True
                 if ev.disarm:
                     self._disarm()
-            if not events and t >= self.scenario.duration_s:
+            if not events and st.t_px4 - t0 >= self.scenario.duration_s:
                 done = True
             self._poll(min(max(next_sp - time.monotonic(), 0.0), period))
         return FlightSummary(self.tlog_path, t0, st.t_px4, time.monotonic() - wall0,
-                             tuple(st.texts))
+                             tuple(st.texts), self._base_us)
 
     def _thrust(
         self, q: qm.Quat, frac: float | None, hold_z: float | None, started: bool
@@ -357,6 +364,7 @@ class OffboardDriver:
                     self._send(ob.arm_disarm(self.target_system, True))
                 next_cmd = now + 0.5
             self._poll(period)
+        self._engaged = True
         self._say(f"PX4 in OFFBOARD and armed at {st.t_px4:.3f} s (its clock)")
 
     def _climb(self, q: qm.Quat) -> float:
