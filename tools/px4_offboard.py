@@ -14,8 +14,9 @@ The driver is an offboard client on PX4's API link (UDP 14540+i, PX4 sending fro
    STATUSTEXTs say why not, and are in the error);
 4. flies the events on PX4's clock (``time_boot_ms`` of its telemetry; t = 0 at the first
    telemetry, shifted at the arm event to the moment PX4 is armed: PX4 waits for its
-   estimator, seconds, where our flight controller arms at once), disarms at ``disarm`` (forced on the test stand: PX4 refuses to disarm what it
-   believes flies), stops at the scenario's end;
+   estimator, seconds, where our flight controller arms at once), disarms at ``disarm``
+   (forced on the test stand: PX4 refuses to disarm what it believes flies), stops at the
+   scenario's end;
 5. writes every packet PX4 sends and every one it sends PX4 into a tlog (protocol/tlog.py;
    PX4's ATTITUDE_TARGET only from OFFBOARD on: before, it is its own mode's setpoint), so
    ``tools/analyze_log.py`` and the launcher's step table read PX4's own report: its estimate
