@@ -107,3 +107,29 @@ def test_px4_flies_the_default_demo_in_our_simulator_on_the_test_stand(tmp_path:
     assert out["estimator"]["rms_deg"] < 2.0
     assert list((tmp_path / "logs").glob("*.px4/px4.log"))
     assert not ports_in_use(7), "PX4 or the simulator was left running"
+
+
+@needs_px4
+def test_mavsdk_offboard_attitude_example_flies_px4_in_our_simulator(tmp_path: Path) -> None:
+    """`fly.sh --px4 BUILD --gcs`: PX4 and our simulator in real time for ground stations;
+    MAVSDK's classic offboard-attitude example (tools/mavsdk_offboard_attitude.py) arms PX4,
+    flies roll, pitch, yaw and level, and PX4 holds each within 2 deg."""
+    assert BUILD is not None
+    pytest.importorskip("mavsdk", reason="MAVSDK (mavsdk 4.x) is not installed")
+    if ports_in_use(8):
+        pytest.skip("PX4 instance 8's ports are in use on this machine")
+    launcher = subprocess.Popen(
+        [sys.executable, str(ROOT / "tools" / "sitl_launch.py"), "--px4", str(BUILD), "-i", "8",
+         "--gcs", "--duration", "60", "--log-dir", str(tmp_path / "logs")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=str(ROOT))
+    try:
+        r = subprocess.run(
+            [sys.executable, str(ROOT / "tools" / "mavsdk_offboard_attitude.py"), "-i", "8",
+             "--hold", "2.5"], capture_output=True, text=True, timeout=90, cwd=str(ROOT))
+    finally:
+        launcher.terminate()
+        _, err = launcher.communicate(timeout=30)
+    assert r.returncode == 0, r.stderr[-3000:] + "\n--- launcher:\n" + err[-2000:]
+    assert r.stderr.count("deg from the target") == 4
+    assert launcher.returncode == 0, err[-2000:]
+    assert not ports_in_use(8), "PX4 or the simulator was left running"

@@ -54,10 +54,10 @@ def build_problem(build_dir: Path) -> str | None:
 
 def ports_in_use(instance: int) -> list[str]:
     """PX4's fixed ports of ``instance`` that something holds now (a PX4 of that instance, or
-    another run)."""
+    another run). Not 14540+N: that is the offboard client's (a MAVSDK may listen there before
+    PX4 starts; the driver says so itself when it cannot bind it)."""
     busy = []
     for port, kind in ((18570 + instance, socket.SOCK_DGRAM), (14580 + instance, socket.SOCK_DGRAM),
-                       (14540 + min(instance, 9), socket.SOCK_DGRAM),
                        (4560 + instance, socket.SOCK_STREAM)):
         with socket.socket(socket.AF_INET, kind) as s:
             try:
@@ -232,6 +232,8 @@ def sim_argv(args: argparse.Namespace, instance: int, build: Path, tlog: Path) -
     argv = [sys.executable, "-m", "sitl", "--px4", "--instance", str(instance),
             "--seed", str(args.seed), "--px4-build", str(build), "--tlog", str(tlog),
             "--px4-connect-timeout", str(args.px4_timeout)]
+    if args.gcs:
+        argv.append("--px4-realtime")  # people fly it: PX4's clock at the wall's pace
     if args.free_flight:
         argv += ["--altitude", str(args.altitude or 0.0)]
     else:
