@@ -268,6 +268,11 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
         say(f"--px4: {', '.join(unsupported)} not available with PX4 (PX4 flies on its own "
             "sensors and outputs; see docs/PX4_SITL.md)")
         return EXIT_USAGE
+    if args.gcs and args.view is not None:
+        say("--px4 --gcs --view: not yet (the view follows the tlog, which PX4's ground-station "
+            "links do not write); fly a scenario with --view, or replay a run's tlog with "
+            "tools/analyze_log.py LOG --view")
+        return EXIT_USAGE
     if sih and args.free_flight is False and not args.gcs:
         say("--px4-model sihsim_*: PX4's SIH has no test stand; add --free-flight")
         return EXIT_USAGE
@@ -326,6 +331,18 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
             return f"the simulator exited with {sim.poll()}: " + " | ".join(sim.tail(6))
         return None
 
+    view = None
+    if args.view is not None and not args.gcs:
+        from tools.sitl_launch import _start_view_and_progress
+
+        try:
+            view, _progress = _start_view_and_progress(args, scenario, tlog)
+        except OSError as exc:
+            say(str(exc))
+            return EXIT_USAGE
+        if view is not None and args.view_wait > 0:
+            say(f"the flight starts when the page is open (at most {args.view_wait:g} s)")
+            view.page_polled.wait(args.view_wait)
     started = time.monotonic()
     try:
         if sim is not None:
@@ -362,6 +379,8 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
         px4.stop()
         if sim is not None:
             sim.stop()
+        if view is not None:
+            view.stop()
     from tools.sitl_launch import report
 
     if sim is not None:
