@@ -72,8 +72,13 @@ def stand_scenario(path: Path) -> list[str]:
     return names
 
 
-def launch(args: list[str], log_dir: Path, timeout: float = 900.0) -> dict[str, Any]:
-    """One launcher run with --json; its JSON (the launcher's exit code in ``exit``)."""
+def launch(args: list[str], log_dir: Path, timeout: float = 900.0,
+           cache: Path | None = None) -> dict[str, Any]:
+    """One launcher run with --json; its JSON (the launcher's exit code in ``exit``). With
+    ``cache``: reuse that file's result if it is there (a rerun resumes), else write it."""
+    if cache is not None and cache.exists():
+        kept: dict[str, Any] = json.loads(cache.read_text())
+        return kept
     r = subprocess.run(
         [sys.executable, str(ROOT / "tools" / "sitl_launch.py"), "--json", "--no-progress",
          "--log-dir", str(log_dir), *args],
@@ -84,6 +89,8 @@ def launch(args: list[str], log_dir: Path, timeout: float = 900.0) -> dict[str, 
         raise SystemExit(f"compare_px4_firmware: the launcher failed ({r.returncode}): "
                          f"{r.stderr[-2000:]}") from None
     out["exit"] = r.returncode
+    if cache is not None:
+        cache.write_text(json.dumps(out))
     return out
 
 
@@ -129,6 +136,19 @@ def on_estimate(tlog: str) -> list[dict[str, Any]]:
     return step_rows(analyze(flight, "PX4 (its estimate)"))
 
 
+def same_steps(by_key: dict[Any, dict[str, Any]],
+               rows: list[dict[str, Any]]) -> dict[Any, dict[str, Any]]:
+    """For each step of ``by_key`` (judged on the truth), the row of ``rows`` (judged on the
+    estimate) that starts at the same time (the same target change: within 1 ms); a step the
+    estimate's analysis left out (no estimate sample at its start) gets settling None."""
+    out: dict[Any, dict[str, Any]] = {}
+    for key, st in by_key.items():
+        t0 = st["t_start_s"]
+        match = [r for r in rows if abs(r["t_start_s"] - t0) <= 1e-3]
+        out[key] = match[0] if match else dict(st, settling_time_s=None)
+    return out
+
+
 def run(build: str, work: Path, instance: int = 6) -> dict[str, Any]:
     t0 = time.perf_counter()
     scen = work / "stand.toml"
@@ -136,29 +156,34 @@ def run(build: str, work: Path, instance: int = 6) -> dict[str, Any]:
     res: dict[str, Any] = {"names": names, "stand": {}, "free": {}}
     fac = f"THR_MDL_FAC={thr_mdl_fac()}"
     chain = ["--param", "ATT_CONTROLLER=1"]
+    px4_like = ["--param", fac, "--param", "ATT_PX4_ORDER=1", "--sim-rate", "250"]
     runs = {"SLERP": ["--scenario", str(scen)],
             "chain0": ["--scenario", str(scen), *chain],
-            "chain": ["--scenario", str(scen), *chain, "--param", fac],
+            "chainfac": ["--scenario", str(scen), *chain, "--param", fac],
+            "chain": ["--scenario", str(scen), *chain, *px4_like],
             "PX4": ["--scenario", str(scen), "--px4", build, "-i", str(instance)]}
     for ctl, argv in runs.items():
-        out = launch(argv, work / "logs")
+        out = launch(argv, work / "logs", cache=work / f"stand_{ctl}.json")
         res["stand"][ctl] = {"tlog": out["tlog"], "exit": out["exit"],
                              "steps": goal_steps(out, names),
                              "wall_s": out.get("wall_time_s"), "sim_s": out.get("sim_time_s")}
         print(f"compare_px4_firmware: stand, {ctl}: {out['tlog']}", file=sys.stderr)
-    res["stand"]["PX4 estimate"] = {"steps": goal_steps(
-        {"steps": on_estimate(res["stand"]["PX4"]["tlog"])}, names)}
+    res["stand"]["PX4 estimate"] = {"steps": same_steps(
+        res["stand"]["PX4"]["steps"], on_estimate(res["stand"]["PX4"]["tlog"]))}
     ff = str(ROOT / "scenarios" / "freeflight.toml")
     fruns = {"SLERP": ["--scenario", ff, "--free-flight"],
              "chain0": ["--scenario", ff, "--free-flight", *chain],
-             "chain": ["--scenario", ff, "--free-flight", *chain, "--param", fac],
+             "chainfac": ["--scenario", ff, "--free-flight", *chain, "--param", fac],
+             "chain": ["--scenario", ff, "--free-flight", *chain, *px4_like],
              "PX4": ["--scenario", ff, "--free-flight", "--altitude", "10", "--px4", build,
                      "-i", str(instance)]}
     for ctl, argv in fruns.items():
-        out = launch(argv, work / "logs")
+        out = launch(argv, work / "logs", cache=work / f"free_{ctl}.json")
         res["free"][ctl] = {"tlog": out["tlog"], "exit": out["exit"], "steps": out["steps"]}
         print(f"compare_px4_firmware: free flight, {ctl}: {out['tlog']}", file=sys.stderr)
-    res["free"]["PX4 estimate"] = {"steps": on_estimate(res["free"]["PX4"]["tlog"])}
+    free_px4 = res["free"]["PX4"]["steps"]
+    est = same_steps(dict(enumerate(free_px4)), on_estimate(res["free"]["PX4"]["tlog"]))
+    res["free"]["PX4 estimate"] = {"steps": [est[i] for i in range(len(free_px4))]}
     res["thr_mdl_fac"] = thr_mdl_fac()
     res["stepsim_chain"] = stepsim_chain(names)
     res["wall_s"] = time.perf_counter() - t0
@@ -198,21 +223,22 @@ def render(res: dict[str, Any], build_note: str) -> str:
     out = [BEGIN, "",
            "Generated by `.venv/bin/python tools/compare_px4_firmware.py --px4 BUILD_DIR` "
            f"({res['wall_s'] / 60:.1f} min here{build_note}). Settling time to 2 deg, s. "
-           "`SLERP`, `chain 0` (the Python chain as in the tables above, `THR_MDL_FAC` 0) and "
-           f"`chain` (the Python chain with `THR_MDL_FAC` {fac:g}, the thrust model PX4 is "
-           "given for this vehicle) are our flight controller; `PX4` is the firmware judged "
-           "on the simulator's truth, `PX4 est` judged on its own EKF2 attitude (what its "
-           "controller steers on); `stepsim` the chain in analysis/stepsim.py. `chain/PX4 "
-           "est` is the 5 % validation. Overshoot in % of the step, great-circle deviation "
-           "in deg.", "",
+           "Our flight controller: `SLERP`; `chain 0` the Python chain as in the tables above "
+           f"(`THR_MDL_FAC` 0, 500 Hz); `+THR` with `THR_MDL_FAC` {fac:g} (the thrust model "
+           "PX4 is given for this vehicle); `chain` also in PX4's module order "
+           "(`ATT_PX4_ORDER` 1) at PX4's 250 Hz (`--sim-rate 250`). `PX4`: the firmware "
+           "judged on the simulator's truth; `PX4 est` judged on its own EKF2 attitude (what "
+           "its controller steers on). `stepsim`: `chain 0` in analysis/stepsim.py. "
+           "`chain/PX4 est` is the 5 % validation. Overshoot in % of the step, great-circle "
+           "deviation in deg.", "",
            "### Test stand, every step from rest at level, 220 deg/s", "",
-           "| step | SLERP | chain 0 | chain | PX4 | PX4 est | stepsim | chain/PX4 est | "
+           "| step | SLERP | chain 0 | +THR | chain | PX4 | PX4 est | stepsim | chain/PX4 est | "
            "over % chain / PX4 | gc dev chain / PX4 |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     pairs = []
     for n in names:
-        t = {c: _settle(res, "stand", c, n) for c in ("SLERP", "chain0", "chain", "PX4",
-                                                        "PX4 estimate")}
+        t = {c: _settle(res, "stand", c, n) for c in ("SLERP", "chain0", "chainfac", "chain",
+                                                        "PX4", "PX4 estimate")}
         r = _ratio(t["chain"], t["PX4 estimate"])
         pairs.append((t["chain"], t["PX4 estimate"]))
         m = {c: res["stand"][c]["steps"][n] for c in ("chain", "PX4")}
@@ -220,18 +246,18 @@ def render(res: dict[str, Any], build_note: str) -> str:
             f"{100.0 * m[c]['overshoot_deg'] / max(m[c]['step_deg'], 1e-9):.1f}"
             for c in ("chain", "PX4"))
         gc = " / ".join(f"{m[c]['max_great_circle_deviation_deg']:.1f}" for c in ("chain", "PX4"))
-        out.append(f"| {n} | {_f(t['SLERP'])} | {_f(t['chain0'])} | {_f(t['chain'])} | "
-                   f"{_f(t['PX4'])} | {_f(t['PX4 estimate'])} | "
+        out.append(f"| {n} | {_f(t['SLERP'])} | {_f(t['chain0'])} | {_f(t['chainfac'])} | "
+                   f"{_f(t['chain'])} | {_f(t['PX4'])} | {_f(t['PX4 estimate'])} | "
                    f"{_f(res['stepsim_chain'].get(n))} | {_f(r, '{:.3f}')} | {over} | {gc} |")
     within, both, worst = _validation(pairs)
     out += ["", f"Stand: the chain within {100 * TOLERANCE:g} % of the firmware (on its "
             f"estimate) on {within} of {both} steps both settled ({len(names)} steps); the "
             f"largest difference {100 * worst:.1f} %.", "",
             "### Free flight (scenarios/freeflight.toml)", "",
-            "| step | target | SLERP | chain 0 | chain | PX4 | PX4 est | chain/PX4 est |",
-            "|---|---|---|---|---|---|---|---|"]
+            "| step | target | SLERP | chain 0 | +THR | chain | PX4 | PX4 est | chain/PX4 est |",
+            "|---|---|---|---|---|---|---|---|---|"]
     fr = res["free"]
-    ctls = ("SLERP", "chain0", "chain", "PX4", "PX4 estimate")
+    ctls = ("SLERP", "chain0", "chainfac", "chain", "PX4", "PX4 estimate")
     n_free = min(len(fr[c]["steps"]) for c in ctls)
     fpairs = []
     for i in range(n_free):
@@ -239,7 +265,8 @@ def render(res: dict[str, Any], build_note: str) -> str:
         fpairs.append((t["chain"], t["PX4 estimate"]))
         tgt = fr["PX4"]["steps"][i].get("target", "")
         out.append(f"| {i + 1} | {tgt} | {_f(t['SLERP'])} | {_f(t['chain0'])} | "
-                   f"{_f(t['chain'])} | {_f(t['PX4'])} | {_f(t['PX4 estimate'])} | "
+                   f"{_f(t['chainfac'])} | {_f(t['chain'])} | {_f(t['PX4'])} | "
+                   f"{_f(t['PX4 estimate'])} | "
                    f"{_f(_ratio(t['chain'], t['PX4 estimate']), '{:.3f}')} |")
     within, both, worst = _validation(fpairs)
     out += ["", f"Free flight: within {100 * TOLERANCE:g} % on {within} of {both} steps; the "

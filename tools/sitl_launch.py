@@ -175,6 +175,9 @@ def build_parser() -> argparse.ArgumentParser:
     clock.add_argument("--realtime", action="store_true", help="real time (default with --gcs)")
     p.add_argument("--speed", type=float, default=1.0, help="real-time speed factor (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed for noise and disturbances")
+    p.add_argument("--sim-rate", type=int, default=None, metavar="HZ",
+                   help="the simulator's control rate, Hz (default its own, 500; PX4 SITL "
+                   "runs its loops at 250, the comparison with it uses 250)")
     p.add_argument("--disturbance", type=Path, help="simulator disturbance/noise TOML")
     p.add_argument(
         "--duration",
@@ -432,6 +435,8 @@ def _run(
             sim_argv += ["--cpu", "0"]
     else:
         sim_argv += ["--speed", str(args.speed)]
+    if args.sim_rate is not None:
+        sim_argv += ["--rate", str(args.sim_rate)]
     altitude = args.altitude
     if args.free_flight:
         if altitude is None:

@@ -322,6 +322,10 @@ class AttitudeParams:
     px4_ca_rotor1_ct: float = 6.5
     px4_ca_rotor2_ct: float = 6.5
     px4_ca_rotor3_ct: float = 6.5
+    # PX4's module order in one cycle (docs/CONTROL.md "PX4 v1.16.1's firmware"): 1 = the rate
+    # loop uses the previous cycle's rate setpoint, as mc_rate_control (on the gyro sample)
+    # runs before mc_att_control (on EKF2's attitude of the same sample); 0 = one cycle
+    px4_module_order: int = 0
 
     def __post_init__(self) -> None:
         validate_table(self, ATTITUDE_PARAMS)
@@ -510,6 +514,9 @@ ATTITUDE_PARAMS: tuple[ParamSpec, ...] = (
     _spec("CA_ROTOR1_CT", "px4_ca_rotor1_ct", 0.0, 100.0, "", "PX4: rotor 2 thrust coefficient"),
     _spec("CA_ROTOR2_CT", "px4_ca_rotor2_ct", 0.0, 100.0, "", "PX4: rotor 3 thrust coefficient"),
     _spec("CA_ROTOR3_CT", "px4_ca_rotor3_ct", 0.0, 100.0, "", "PX4: rotor 4 thrust coefficient"),
+    _spec("ATT_PX4_ORDER", "px4_module_order", 0, 1, "",
+          "PX4 chain: 1 = PX4's module order (rate loop on the previous cycle's rate "
+          "setpoint); 0 = attitude and rate in one cycle", True),
 )
 
 check_table_specs(AttitudeParams, ATTITUDE_PARAMS)

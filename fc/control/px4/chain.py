@@ -25,7 +25,11 @@ the vehicle's motor model (the value PX4's hover-thrust estimate learns at hover
 fly at the same rotor speeds.
 
 What is not modelled: PX4 runs the attitude loop at the estimator's rate and the rate loop at
-the gyro rate (``IMU_GYRO_RATEMAX`` 400 Hz); here both run at the caller's control rate. No
+the gyro rate (``IMU_GYRO_RATEMAX`` 400 Hz); here both run at the caller's control rate. Within
+one cycle PX4's rate loop runs first (``mc_rate_control`` on the gyro sample, before
+``mc_att_control`` gets EKF2's attitude of that sample): ``ATT_PX4_ORDER = 1`` flies the rate
+loop on the previous cycle's rate setpoint as PX4 does (measured against the firmware,
+docs/CONTROL.md); the default 0 keeps both in one cycle. No
 battery scaling (``MC_BAT_SCALE_EN`` 0), no slew limits (``CA_R*_SLEW`` 0), no land detector
 (``landed`` is the caller's).
 """
@@ -182,6 +186,7 @@ class Px4Chain:
         self._t = 0.0
         self._t_status = -math.inf
         self._pending: tuple[tuple[bool, bool, bool], tuple[bool, bool, bool]] | None = None
+        self._rate_sp_prev: Vec3 | None = None  # ATT_PX4_ORDER 1: the setpoint of last cycle
 
     def reset(self) -> None:
         """Disarm/arm: integrator, filters, the yaw low pass and the allocator status cleared."""
@@ -192,6 +197,7 @@ class Px4Chain:
         self._t = 0.0
         self._t_status = -math.inf
         self._pending = None
+        self._rate_sp_prev = None
 
     @property
     def integral(self) -> Vec3:
@@ -233,6 +239,10 @@ class Px4Chain:
             raise ValueError(f"gyro sample not finite: {gyro}")
         rate, accel = self.gyro.update(gyro, dt)
         rate_sp = self.attitude.update(q, qt, yawspeed_sp)
+        if self.params.px4_module_order:
+            # PX4's order: mc_rate_control ran on this gyro sample before mc_att_control had
+            # EKF2's attitude of it, so the rate loop flies the previous cycle's setpoint
+            rate_sp, self._rate_sp_prev = (self._rate_sp_prev or rate_sp), rate_sp
         if self._pending is not None:
             self.rate.set_saturation_status(*self._pending)
             self._pending = None
