@@ -163,3 +163,17 @@ def message_interval(
         float(message_id),
         interval_us,
     )
+
+
+def param_request_read(
+    target_system: int, name: str, target_component: int = 1
+) -> mavlink.MAVLink_param_request_read_message:
+    """PARAM_REQUEST_READ of parameter ``name`` (by name: index -1).
+
+    Raises:
+        ValueError: the name is empty or longer than MAVLink's 16 characters.
+    """
+    if not 0 < len(name) <= 16:
+        raise ValueError(f"a MAVLink parameter name has 1..16 characters, got {name!r}")
+    return mavlink.MAVLink_param_request_read_message(
+        target_system, target_component, name.encode("ascii"), -1)

@@ -118,3 +118,11 @@ def test_message_interval(hz: float) -> None:
 def test_command_long_refuses_eight_params() -> None:
     with pytest.raises(ValueError):
         ob.command_long(1, 1, 400, *range(8))
+
+
+def test_param_request_read_by_name() -> None:
+    got = _round_trip(ob.param_request_read(4, "MC_ROLLRATE_MAX"))
+    assert got.param_id == "MC_ROLLRATE_MAX" and got.param_index == -1
+    assert (got.target_system, got.target_component) == (4, 1)
+    with pytest.raises(ValueError):
+        ob.param_request_read(1, "X" * 17)

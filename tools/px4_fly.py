@@ -395,7 +395,8 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
                     "estimate")
     say(f"flown in {summary.wall_s:.1f} s wall; PX4's own log under {workdir}")
     return report(tlog, f"{scenario.name} (PX4 v1.16.1)", time.monotonic() - started,
-                  args.json, args.vehicle, [], "none", rate_max_dps=_rate_max(tlog))
+                  args.json, args.vehicle, [], "none", rate_max_dps=_rate_max(tlog),
+                  fc_params=False)
 
 
 def _px4_tail(px4: Any, n: int = 6) -> list[str]:
@@ -407,8 +408,8 @@ def _px4_tail(px4: Any, n: int = 6) -> list[str]:
 
 
 def _rate_max(tlog: Path) -> float:
-    """The rate limit for the bound: PX4's MC_ROLLRATE_MAX as it reported it (220 deg/s by
-    default)."""
+    """The rate limit for the bound: the largest of PX4's MC_*RATE_MAX as it reported them
+    (220 deg/s by default; the largest, so the bound stays one no controller can beat)."""
     try:
         from analysis.flightlog import load_flight
 
@@ -416,7 +417,7 @@ def _rate_max(tlog: Path) -> float:
     except Exception:  # the analysis reports a bad log itself
         p = {}
     vals = [p[k] for k in RATE_PARAMS if k in p and math.isfinite(p[k])]
-    return min(vals) if vals else 220.0
+    return max(vals) if vals else 220.0
 
 
 def merge_truth(tlog: Path, sim_tlog: Path, base_us: int) -> int:

@@ -75,6 +75,9 @@ STREAMS_HZ = {
 every new setpoint, stamped with the time it received it: a step's start to the millisecond."""
 
 
+PX4_PARAMS = ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX", "MC_ROLL_P",
+              "MC_ROLLRATE_P", "THR_MDL_FAC", "MPC_THR_HOVER", "CA_ROTOR_COUNT", "IMU_GYRO_CUTOFF")
+"""PX4 parameters the driver reads at the start (by name), so the log says what flew."""
 CLIMB_RATE = 1.5  # m/s, the take-off reference in free flight from the ground
 
 
@@ -278,6 +281,8 @@ class OffboardDriver:
         self._say(f"PX4 system {self.target_system} heard on UDP {self._port}")
         for msg_id, hz in STREAMS_HZ.items():
             self._send(ob.message_interval(self.target_system, msg_id, hz))
+        for name in PX4_PARAMS:  # their PARAM_VALUEs land in the tlog (the table reports them)
+            self._send(ob.param_request_read(self.target_system, name))
         period = 1.0 / opt.setpoint_hz
         events = list(self.scenario.events)
         t0 = st.t_px4

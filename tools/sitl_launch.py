@@ -700,7 +700,7 @@ def _flown_params(items: list[str], params_file: str) -> dict[str, float] | None
 
 def report(
     tlog: Path, name: str, wall_s: float, as_json: bool, vehicle: str | None, params: list[str],
-    params_file: str = "none", rate_max_dps: float | None = None,
+    params_file: str = "none", rate_max_dps: float | None = None, fc_params: bool = True,
 ) -> int:
     """Analyse the run's tlog (steps, metrics, time-optimal bounds) and print the table.
 
@@ -727,7 +727,8 @@ def report(
     if rate_max_dps is None:  # given: another autopilot's limit (PX4's MC_ROLLRATE_MAX)
         rate_max_dps = record.params.get("ATT_RATE_MAX", default_params().rate_max_dps)
     result = analyze(flight, name, vehicle=veh, rate_max_rad_s=math.radians(rate_max_dps),
-                     params=record.params or _flown_params(params, params_file))
+                     params=(record.params or _flown_params(params, params_file)) if fc_params
+                     else None)  # not ours (PX4): the PARAM_VALUEs in the log
     steps = result.steps
     # the flight controller's own word first; the motors' armed flag for older logs
     not_flown = record.not_flown or _steps_not_flown(flight, [s.t_start_s for s in steps])
