@@ -91,6 +91,8 @@ def fly(link: Px4Link, controls=(0.0, 0.0, 0.0, 0.0), mode: int = 1, wall_s: flo
                 c, md = (controls, mode) if on_sensor is None else on_sensor(m)
                 px4.answer(m.time_usec, c, md)
         th.join(5)
+        while px4.recv(0.3) is not None:  # what the run sent before it ended
+            pass
     finally:
         link.request_stop("test over")
         th.join(5)
@@ -469,3 +471,157 @@ def test_mag_table_lookup_is_bilinear() -> None:
 def test_sensor_spec_rates_for_px4() -> None:
     spec = dataclasses.replace(SensorSpec(), imu_rate_hz=250, mag_rate_hz=50, baro_rate_hz=50)
     assert spec.imu_rate_hz == 250
+
+
+# ----------------------------------------------------------------------------- CLI, process
+
+
+def _sitl(*args: str, timeout: float = 30.0):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "sitl", "--px4", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_cli_errors_are_one_line() -> None:
+    r = _sitl("--px4-imu-rate", "300")
+    assert r.returncode == 2 and "--px4-imu-rate 300 Hz" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    s = socket.socket()
+    s.bind(("127.0.0.1", 4560 + 9))
+    s.listen(1)
+    try:
+        r = _sitl("-i", "9")
+        assert r.returncode == 1 and "cannot listen on TCP 127.0.0.1:4569" in r.stderr
+    finally:
+        s.close()
+    r = _sitl("-i", "9", "--px4-connect-timeout", "0.3")
+    assert r.returncode == 1 and "did not connect" in r.stderr
+
+
+def test_px4_process_says_what_is_missing(tmp_path, monkeypatch) -> None:
+    from sitl.px4_process import Px4NotFound, Px4Sitl, find_px4_binary, px4_env
+
+    monkeypatch.delenv("PX4_BUILD_DIR", raising=False)
+    with pytest.raises(Px4NotFound, match="PX4_BUILD_DIR"):
+        find_px4_binary()
+    with pytest.raises(Px4NotFound, match="no executable bin/px4"):
+        Px4Sitl(tmp_path, instance=5, workdir=tmp_path / "wd").start()
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "px4").write_text("#!/bin/sh\n")
+    (tmp_path / "bin" / "px4").chmod(0o755)
+    with pytest.raises(Px4NotFound, match="rcS"):
+        find_px4_binary(tmp_path)
+    env = px4_env(3, {"PX4_PARAM_CA_ROTOR_COUNT": "4"},
+                  base={"PATH": "/bin", "PX4_PARAM_OLD": "1", "PX4_SIM_MODEL": "x"})
+    assert env == {"PATH": "/bin", "PX4_SIM_MODEL": "none_iris", "HEADLESS": "1",
+                   "PX4_PARAM_CA_ROTOR_COUNT": "4"}
+
+
+def test_gate_holds_simulation_time_until_told() -> None:
+    """The simulation-time gate: held at 40 ms (PX4's answer for 36 ms in, nothing newer
+    sent), 'AT 40000' to the driver, on to exactly the time of each GO."""
+    v = default_vehicle()
+    core = SimulatorCore(v, SimConfig(rate_hz=RATE, truth_divider=1, lockstep=True))
+    core.attach_sensors(SensorModel(SensorSpec(imu_rate_hz=RATE, mag_rate_hz=50,
+                                               baro_rate_hz=50), v, 1000,
+                                    np.random.default_rng(0)))
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    gate_port = probe.getsockname()[1]
+    probe.close()
+    link = Px4Link(core, GpsModel(GpsSpec(), Home(), np.random.default_rng(0)), port=0,
+                   duration_s=0.2, gate_port=gate_port, gate_at_s=0.04,
+                   connect_timeout_s=10).open()
+    th = run_in_thread(link)
+    px4 = FakePx4(link.local_address[1])
+    drv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    drv.settimeout(0.05)
+    sensor_times: list[int] = []
+    ats: list[int] = []
+
+    def pump(until: float) -> None:
+        end = time.monotonic() + until
+        while time.monotonic() < end:
+            m = px4.recv(0.02)
+            if m is not None and m.get_type() == "HIL_SENSOR":
+                sensor_times.append(m.time_usec)
+                px4.answer(m.time_usec)
+
+    try:
+        for go in (None, 120_000):
+            if go is not None:
+                drv.sendto(f"GO {go}".encode(), ("127.0.0.1", gate_port))
+            else:
+                drv.sendto(b"HELLO", ("127.0.0.1", gate_port))
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                pump(0.05)
+                try:
+                    data, _ = drv.recvfrom(64)
+                except TimeoutError:
+                    if go is None:
+                        drv.sendto(b"HELLO", ("127.0.0.1", gate_port))
+                    continue
+                ats.append(int(data.split()[1]))
+                if ats[-1] == (go or 40_000):
+                    break
+            pump(0.2)  # held: nothing newer may come
+            assert max(sensor_times) == (go or 40_000) - 4000
+        drv.sendto(b"GO 400000", ("127.0.0.1", gate_port))
+        deadline = time.monotonic() + 10
+        while th.is_alive() and time.monotonic() < deadline:
+            pump(0.05)
+    finally:
+        link.request_stop()
+        th.join(5)
+        px4.close()
+        drv.close()
+        link.close()
+    assert 40_000 in ats and 120_000 in ats
+    assert link.holds == 2 and link.core.time_us == 200_000
+
+
+def test_actuator_fast_path_equals_the_stream_parser() -> None:
+    """One whole HIL_ACTUATOR_CONTROLS per chunk takes the fast path; the same bytes split
+    across chunks go through pymavlink's stream parser: the same command either way."""
+    mav = mavlink.MAVLink(None, srcSystem=4, srcComponent=1)
+    pkt = mav.hil_actuator_controls_encode(0, [0.11, 0.22, 0.33, 0.44] + [0.0] * 12, 129,
+                                           1).pack(mav)
+    a, b = make_link(), make_link()
+    try:
+        assert a.handle_bytes(pkt) is True
+        assert b.handle_bytes(pkt[:7]) is False and b.handle_bytes(pkt[7:]) is True
+        assert a.core.command == b.core.command == pytest.approx((0.11, 0.22, 0.33, 0.44))
+        assert a.core.armed and b.core.armed
+        # two packets in one chunk: the parser path, both counted
+        assert a.handle_bytes(pkt + pkt) is True
+        assert a.stats.actuator_msgs == 3
+    finally:
+        a.close()
+        b.close()
+
+
+def test_real_time_runs_without_answers_and_holds_the_newest_command() -> None:
+    """--px4-realtime: the clock does not wait for PX4 (a silent PX4 costs no timeouts), and
+    the newest actuator message is held."""
+    link = make_link(duration_s=1.0, lockstep=False)
+    link.speed = 2.0
+    th = run_in_thread(link)
+    px4 = FakePx4(link.local_address[1])
+    try:
+        sent = False
+        while th.is_alive():
+            m = px4.recv(0.2)
+            if m is not None and m.get_type() == "HIL_SENSOR" and not sent:
+                px4.answer(m.time_usec, (0.2, 0.2, 0.2, 0.2), 129)
+                sent = True
+        th.join(5)
+    finally:
+        link.request_stop()
+        th.join(5)
+        px4.close()
+        link.close()
+    assert link.core.time_us >= 1_000_000 and link.stats.lockstep_timeouts == 0
+    assert sent and link.core.armed and link.core.command == pytest.approx((0.2,) * 4)
