@@ -133,3 +133,24 @@ def test_mavsdk_offboard_attitude_example_flies_px4_in_our_simulator(tmp_path: P
     assert r.stderr.count("deg from the target") == 4
     assert launcher.returncode == 0, err[-2000:]
     assert not ports_in_use(8), "PX4 or the simulator was left running"
+
+
+@needs_px4
+def test_px4_gated_steps_start_on_the_simulation_time_grid(tmp_path: Path) -> None:
+    """`--px4-gate`: every setpoint is sent while the simulator holds, on a 20-ms grid of
+    simulated time, so PX4 stamps each new target (ATTITUDE_TARGET) on that grid; short
+    scenario, free flight."""
+    assert BUILD is not None
+    if ports_in_use(7):
+        pytest.skip("PX4 instance 7's ports are in use on this machine")
+    r = _launch(tmp_path, "--px4", str(BUILD), "-i", "7", "--px4-gate", "--free-flight",
+                "--altitude", "3", "--scenario", str(_short_scenario(tmp_path)), "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    steps = json.loads(r.stdout)["steps"]
+    assert len(steps) == 2 and all(s["settling_time_s"] is not None for s in steps)
+    # PX4 stamps a setpoint with its clock while held (one 4-ms period before the hold):
+    # both targets on the same 20-ms phase, exactly the scenario's 2.0 s apart
+    ms = [round(s["t_start_s"] * 1000) for s in steps]
+    assert len({m % 20 for m in ms}) == 1, ms
+    assert ms[1] - ms[0] == 2000, ms
+    assert not ports_in_use(7)

@@ -29,6 +29,8 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 
+from tools.procs import free_udp_port  # noqa: E402
+
 EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTED = (
     0, 1, 2, 3, 4, 130,
 )
@@ -171,6 +173,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--px4-model", default=PX4_OUR_SIM_MODEL, metavar="MODEL",
                    help="PX4_SIM_MODEL (default %(default)s: our simulator on TCP 4560+N; "
                    "sihsim_quadx: PX4's own SIH quadrotor, no simulator of ours)")
+    g.add_argument("--px4-gate", action="store_true",
+                   help="a scenario: send every setpoint and command while the simulation is "
+                   "held (the simulator's simulation-time gate, a 20-ms grid of simulated time) "
+                   "instead of streaming on the wall clock; steps start on the grid, the run "
+                   "is about 2x slower, PX4 itself is still not deterministic (docs/PX4_SITL.md)")
     g.add_argument("--px4-timeout", type=float, default=60.0, metavar="S",
                    help="wall s for PX4 to connect and arm (default %(default)g)")
 
@@ -306,8 +313,10 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     sim_tlog = workdir / "sitl.tlog"
-    sim = None if sih else _Side("sitl", sim_argv(args, n, build, sim_tlog),
-                                 workdir / "sitl.out")
+    gate = free_udp_port() if args.px4_gate and not (sih or args.gcs) else None
+    sim = None if sih else _Side("sitl", sim_argv(args, n, build, sim_tlog) + (
+        ["--px4-gate", str(gate), "--px4-gate-at", "0.004"] if gate is not None else []),
+        workdir / "sitl.out")
     px4: Any
     if sih:
         px4 = Px4Process(build, workdir, n, args.px4_model)
@@ -366,6 +375,7 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
             instance=n, connect_timeout_s=args.px4_timeout, hover_thrust=convert(hover),
             thrust_of=convert, takeoff_m=(args.altitude or 10.0) if args.free_flight else 0.0,
             progress=None if args.no_progress else say, stop=interrupted.is_set, alive=alive,
+            gate_port=gate,
         )
         try:
             summary = OffboardDriver(scenario, tlog, opt).run()

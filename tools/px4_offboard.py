@@ -110,6 +110,12 @@ class DriverOptions:
     alt_ki: float = 0.05  # ... per m*s
     force_disarm: bool = True
     progress: Callable[[str], None] | None = None
+    #: the simulator's simulation-time gate (``python -m sitl --px4 --px4-gate PORT``): with
+    #: it every setpoint and command is sent while the simulation is held, and the driver
+    #: lets it run on one ``gate_tick_s`` at a time (deterministic timing); None: wall clock
+    gate_port: int | None = None
+    gate_tick_s: float = 0.02
+    gate_settle_s: float = 0.002  # wall s for PX4's receiver to take what was sent, per tick
     stop: Callable[[], bool] | None = None  # polled: True ends the run early (EXIT_INTERRUPTED)
     alive: Callable[[], str | None] | None = None  # polled: a reason string aborts (PX4 died)
 
@@ -155,6 +161,8 @@ class OffboardDriver:
         self._alt_i = 0.0
         self._alt_t = -1.0
         self._engaged = False  # in OFFBOARD and armed, the scenario's setpoints in force
+        self._gate: socket.socket | None = None
+        self._gate_us = -1  # the time the simulation is held at (gate), us
 
     # ---- I/O ------------------------------------------------------------------------------
 
@@ -174,6 +182,49 @@ class OffboardDriver:
             self._tlog.write(buf, self._stamp())
 
     def _poll(self, timeout: float) -> None:
+        """Take what PX4 sent within ``timeout`` wall s; with the gate: one tick (PX4's
+        messages, then the simulation on by ``gate_tick_s``, held again)."""
+        if self._gate is None:
+            self._receive(timeout)
+            return
+        self._receive(self.opt.gate_settle_s)
+        self._gate_go(self._gate_us + int(round(self.opt.gate_tick_s * 1e6)))
+
+    def _gate_go(self, t_us: int) -> None:
+        """GO to ``t_us`` and wait (taking PX4's messages) until the simulator holds there."""
+        assert self._gate is not None
+        msg = f"GO {t_us}".encode() if t_us > self._gate_us else b"HELLO"
+        deadline = time.monotonic() + self.opt.silence_timeout_s
+        next_send = 0.0
+        while True:
+            self._check()
+            now = time.monotonic()
+            if now > deadline:
+                raise OffboardError(f"the simulator's gate (UDP {self.opt.gate_port}) did not "
+                                    f"answer within {self.opt.silence_timeout_s:g} s")
+            if now >= next_send:
+                try:
+                    self._gate.sendto(msg, ("127.0.0.1", int(self.opt.gate_port or 0)))
+                except OSError:
+                    pass
+                next_send = now + 0.5
+            assert self._sock is not None
+            r, _, _ = select.select([self._gate, self._sock], [], [], 0.05)
+            if self._sock in r:
+                self._receive(0.0)
+            if self._gate in r:
+                try:
+                    data = self._gate.recv(256).split()
+                except OSError:
+                    continue
+                if data[:1] == [b"AT"] and len(data) == 2 and data[1].isdigit():
+                    at = int(data[1])
+                    if at >= t_us or msg == b"HELLO":
+                        self._gate_us = at
+                        self.st.t_px4 = max(self.st.t_px4, at * 1e-6)
+                        return
+
+    def _receive(self, timeout: float) -> None:
         assert self._sock is not None
         r, _, _ = select.select([self._sock], [], [], max(timeout, 0.0))
         if not r:
@@ -257,13 +308,40 @@ class OffboardDriver:
                           f"{exc.strerror}") from None
         s.setblocking(False)
         self._sock = s
+        if self.opt.gate_port is not None:
+            g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            g.bind(("127.0.0.1", 0))
+            g.setblocking(False)
+            self._gate = g
         self._tlog = TlogWriter(self.tlog_path).open()
         try:
+            if self._gate is not None:
+                self._gate_connect()
             return self._fly(wall0)
         finally:
             self._tlog.close()
             s.close()
             self._sock = None
+            if self._gate is not None:
+                self._gate.close()
+                self._gate = None
+
+    def _gate_connect(self) -> None:
+        """Wait (HELLO every 0.5 s) until the simulator holds at its first gate."""
+        deadline = time.monotonic() + self.opt.connect_timeout_s
+        while self._gate_us < 0:
+            try:
+                self._gate_go(-1)
+            except OffboardError as exc:
+                if exc.code == EXIT_INTERRUPTED or time.monotonic() > deadline or (
+                        self.opt.alive is not None and self.opt.alive() is not None):
+                    if exc.code == EXIT_INTERRUPTED or self.opt.alive is not None and \
+                            self.opt.alive() is not None:
+                        raise
+                    raise OffboardError(f"the simulator's gate on UDP {self.opt.gate_port} did "
+                                        f"not answer within {self.opt.connect_timeout_s:g} s",
+                                        EXIT_TIMEOUT) from None
+        self._say(f"simulation held at {self._gate_us * 1e-6:.3f} s by its gate")
 
     def _fly(self, wall0: float) -> FlightSummary:
         opt = self.opt
@@ -295,7 +373,7 @@ class OffboardDriver:
         while not done:
             self._check()
             now = time.monotonic()
-            if now >= next_sp:
+            if now >= next_sp or self._gate is not None:  # gated: one setpoint per tick
                 self._send(ob.attitude_target(int(st.t_px4 * 1000), q_cmd,
                                               self._thrust(q_cmd, thrust_frac, hold_z, started),
                                               self.target_system))
