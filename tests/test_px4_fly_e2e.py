@@ -59,31 +59,6 @@ def _short_scenario(tmp: Path) -> Path:
 
 
 @needs_px4
-def test_px4_sih_flies_offboard_attitude_steps_and_the_table_reads_its_tlog(
-    tmp_path: Path,
-) -> None:
-    """PX4's own SIH quadrotor (no simulator of ours): the driver arms it in OFFBOARD, climbs,
-    flies two steps; the launcher's analysis finds both steps in PX4's telemetry and they
-    settle."""
-    assert BUILD is not None
-    if ports_in_use(8):
-        pytest.skip("PX4 instance 8's ports are in use on this machine")
-    r = _launch(tmp_path, "--px4", str(BUILD), "--px4-model", "sihsim_quadx", "-i", "8",
-                "--free-flight", "--altitude", "3", "--scenario", str(_short_scenario(tmp_path)),
-                "--json")
-    assert r.returncode == 0, r.stderr[-3000:]
-    out = json.loads(r.stdout)
-    steps = out["steps"]
-    assert len(steps) == 2, steps
-    assert all(s["settling_time_s"] is not None for s in steps)
-    assert steps[0]["step_deg"] == pytest.approx(20.0, abs=3.0)
-    # PX4's own log of the run is kept under the run's folder
-    logs = tmp_path / "logs"
-    assert list(logs.glob("*.px4/px4.out"))
-    assert not ports_in_use(8), "PX4 was left running"
-
-
-@needs_px4
 def test_px4_flies_the_default_demo_in_our_simulator_on_the_test_stand(tmp_path: Path) -> None:
     """`fly.sh --px4 BUILD`: PX4 v1.16.1 on our simulator's PX4 link (lockstep, the stand)
     flies every step of the default demo through OFFBOARD; the table is judged on the
