@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from analysis.steps import SETTLE_BAND_DEG
 from fc.control.vector import VectorMixer, VectorSlerp
 from fc.params.table import AttitudeParams, ParamError, hover_thrust_fraction
-from sitl.batch import BatchState, BatchVehicles, step_batch
+from sitl.batch import BatchState, BatchVehicles, StandStepper, step_batch
 from sitl.dynamics import initial_state
 from sitl.vehicle import Vehicle, VehicleError, load_vehicle
 
@@ -291,11 +291,6 @@ def _parse(data: Mapping[str, Any]) -> CampaignSpec:
         raise SpecError(
             f"[campaign] controller: must be one of {', '.join(CONTROLLERS)}, got {controller!r}"
         )
-    if controller == "px4":
-        raise SpecError(
-            "[campaign] controller: 'px4' is not yet available on the campaign engine (the "
-            "vectorised PX4 chain waits for the faithful PX4 port, issue 14); use 'slerp'"
-        )
     kernel = c.get("kernel", "auto")
     if kernel not in ("auto", "numpy", "compiled"):
         raise SpecError(f"[campaign] kernel: must be 'auto', 'numpy' or 'compiled', got {kernel!r}")
@@ -367,7 +362,7 @@ def _parse(data: Mapping[str, Any]) -> CampaignSpec:
         raise SpecError(f"[params]: the grid has {len(grid)} points (at most 10000)")
     for g in grid:  # each point must make a valid parameter table
         try:
-            _fc_params(base_vehicle, g)
+            _fc_params(base_vehicle, _with_controller(g, controller))
         except ParamError as e:
             raise SpecError(f"[params] {e}") from None
     return CampaignSpec(
@@ -412,6 +407,11 @@ def _fc_params(base: Vehicle, overrides: Mapping[str, float]) -> AttitudeParams:
     from analysis.stepsim import params_for_vehicle
 
     return params_for_vehicle(base, overrides=dict(overrides))
+
+
+def _with_controller(point: Mapping[str, float], controller: str) -> dict[str, float]:
+    """A grid point's FC parameters with ``ATT_CONTROLLER`` set by the spec's controller."""
+    return {**point, "ATT_CONTROLLER": float(CONTROLLERS.index(controller))}
 
 
 def run_values(spec: CampaignSpec, run: int) -> dict[str, float]:
@@ -684,15 +684,26 @@ def fly_chunk(
     sl = _slots(spec, start, stop)
     n = len(sl.runs)
     base = spec.base_vehicle
-    params = [_fc_params(base, g) for g in spec.grid]
+    params = [_fc_params(base, _with_controller(g, spec.controller)) for g in spec.grid]
     ps = [params[k] for k in sl.points]
     plants = [_plant(base, v) for v in sl.values]
-    if kern == "compiled":
+    px4 = spec.controller == "px4"
+    compiled: Any = None
+    chain: Any = None
+    if px4:
+        from fc.control.px4.vector import VectorPx4Chain
+
+        if kern == "compiled":
+            from fc.control.px4.vector_compiled import CompiledPx4Chain
+
+            chain = CompiledPx4Chain(ps)
+        else:
+            chain = VectorPx4Chain(ps)
+    elif kern == "compiled":
         from fc.control.vector_compiled import CompiledLawMixer
 
-        compiled: CompiledLawMixer | None = CompiledLawMixer(ps)
+        compiled = CompiledLawMixer(ps)
     else:
-        compiled = None
         law = VectorSlerp(ps)
         mix = VectorMixer(ps)
 
@@ -712,7 +723,13 @@ def fly_chunk(
             weak[wm[i] - 1, i] = ws[i]
     # start at rest, level, rotors at the speeds the collective asks for
     states = []
-    hover_motors = VectorMixer(ps).mix(thrust, np.zeros((3, n)))[0]
+    if px4:  # PX4's normalized collective for that thrust; every motor at it, as stepsim
+        from fc.control.px4.vector import vector_collective
+
+        collective = vector_collective(ps, thrust)
+        hover_motors = np.repeat(collective[None, :], 4, axis=0)
+    else:
+        hover_motors = VectorMixer(ps).mix(thrust, np.zeros((3, n)))[0]
     for i, p in enumerate(plants):
         w0 = [p.rotor_speed_for(float(hover_motors[r, i] * weak[r, i])) for r in range(4)]
         states.append(initial_state(p, (0.0, 0.0, -10.0), (1.0, 0.0, 0.0, 0.0), rotor_speed=w0,
@@ -741,8 +758,9 @@ def fly_chunk(
         acc.use_compiled()
     block = 250
     noise = np.zeros((block, 3, n))
+    stepper = StandStepper(bv, h, torque) if kern == "compiled" else None
+    y = bs.y
     for k in range(n_ctrl):
-        y = bs.y
         acc.sample(y[6:10], y[10:13])
         w_m = y[10:13]
         if biased:
@@ -754,16 +772,22 @@ def fly_chunk(
                 for i in range(n):
                     noise[:m_b, :, i] = draws[int(sl.runs[i])] * noise_std[i]
             w_m = w_m + noise[k % block]
-        if compiled is not None:
+        if chain is not None:
+            motors = chain.update(y[6:10], w_m, goal, dt, collective)
+        elif compiled is not None:
             motors = compiled.step(y[6:10], w_m, goal, thrust, dt)
         else:
             tq = law.update(y[6:10], w_m, goal, dt)
             motors, achieved, sat = mix.mix(thrust, tq)
             law.set_saturated(sat, achieved)
-        u = (motors * weak).T
-        for _ in range(n_sub):
-            bs = step_batch(bv, bs, u, h, stand=True, external_torque_body=torque,
-                            kernel=kern, threads=1)
+        if stepper is not None:  # step_batch(..., kernel="compiled", threads=1), bit for bit
+            y = stepper.step(y, motors * weak, n_sub)
+        else:
+            u = (motors * weak).T
+            for _ in range(n_sub):
+                bs = step_batch(bv, bs, u, h, stand=True, external_torque_body=torque,
+                                kernel=kern, threads=1)
+            y = bs.y
     res = acc.result()
     out: dict[str, NDArray[Any]] = {"run": sl.runs, "point": sl.points}
     for f in spec.sampled_fields:
@@ -854,27 +878,51 @@ def fly_batch_vector(jobs: Sequence[Any], duration: float, *, dt_ctrl: float = 0
     robustness case, sensor seed), the same physics, sensors and disturbances, the same
     :class:`analysis.stepsim.StepResult` per job; the law and mixer of all jobs stepped together
     (``kernel``: ``"numpy"`` or ``"compiled"``) instead of one Python object each. The law is
-    the scalar one to the last bit, so the results are fly_batch's to rounding.
-
-    Raises:
-        ValueError: a job whose parameters select another law than SLERP (ATT_CONTROLLER 1).
+    the scalar one to the last bit, so the results are fly_batch's to rounding. Jobs whose
+    parameters select PX4's chain (ATT_CONTROLLER 1) fly on the vectorised chain
+    (:mod:`fc.control.px4.vector`), the scalar chain to the last bit too; a mixed list flies
+    each law's jobs together.
     """
     from analysis.stepsim import _IRIS_IXX, batch_results, sim_vehicle
     from sitl.disturbance import Scenario, draw_gyro_bias, measure
 
+    laws = {j.params.controller for j in jobs}
+    if len(laws) > 1:  # each law's jobs fly together; the results in the jobs' order
+        out: list[Any] = [None] * len(jobs)
+        for law_id in sorted(laws):
+            idx = [i for i, j in enumerate(jobs) if j.params.controller == law_id]
+            part = fly_batch_vector([jobs[i] for i in idx], duration, dt_ctrl=dt_ctrl,
+                                    dt_phys=dt_phys, kernel=kernel)
+            for i, r in zip(idx, part, strict=True):
+                out[i] = r
+        return out
     n = len(jobs)
     sims = [sim_vehicle(j.vehicle, j.case) for j in jobs]
     bv = BatchVehicles(sims, share=False)
     ps = [j.params for j in jobs]
     hov = np.array([hover_thrust_fraction(p) for p in ps])
-    vmix = VectorMixer(ps)
-    if kernel == "compiled":
-        from fc.control.vector_compiled import CompiledLawMixer
+    chain: Any = None
+    lm: Any = None
+    if laws == {1}:  # PX4's chain at the collective of analysis.stepsim.make_drive
+        from fc.control.px4.vector import VectorPx4Chain, vector_collective
 
-        lm: Any = CompiledLawMixer(ps)
+        if kernel == "compiled":
+            from fc.control.px4.vector_compiled import CompiledPx4Chain
+
+            chain = CompiledPx4Chain(ps)
+        else:
+            chain = VectorPx4Chain(ps)
+        coll = vector_collective(ps, hov)
+        hm = np.repeat(coll[None, :], 4, axis=0)
     else:
-        law, lm = VectorSlerp(ps), None
-    hm = vmix.mix(hov, np.zeros((3, n)))[0]
+        vmix = VectorMixer(ps)
+        if kernel == "compiled":
+            from fc.control.vector_compiled import CompiledLawMixer
+
+            lm = CompiledLawMixer(ps)
+        else:
+            law = VectorSlerp(ps)
+        hm = vmix.mix(hov, np.zeros((3, n)))[0]
     rngs = [np.random.default_rng(j.seed) for j in jobs]
     scens = [Scenario(gyro_noise_std=j.case.gyro_noise_std, gyro_bias=j.case.gyro_bias)
              for j in jobs]
@@ -902,7 +950,9 @@ def fly_batch_vector(jobs: Sequence[Any], duration: float, *, dt_ctrl: float = 0
             for i in noisy:
                 q_n, w_n = measure(scens[i], bs.state(i), rngs[i], biases[i])
                 q_m[:, i], w_m[:, i] = q_n, w_n
-        if lm is not None:
+        if chain is not None:
+            m = chain.update(q_m, w_m, goal, dt_ctrl, coll)
+        elif lm is not None:
             m = lm.step(q_m, w_m, goal, hov, dt_ctrl)
         else:
             tq = law.update(q_m, w_m, goal, dt_ctrl)

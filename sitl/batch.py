@@ -1327,3 +1327,49 @@ def _kernel_py(
         out[3, i] = ux + h6 * (a1x + 2.0 * (a2x + a3x) + a4x)
         out[4, i] = uy + h6 * (a1y + 2.0 * (a2y + a3y) + a4y)
         out[5, i] = uz + h6 * (a1z + 2.0 * (a2z + a3z) + a4z)
+
+
+class StandStepper:
+    """:func:`step_batch` on the test stand (``stand=True``, every vehicle armed, one constant
+    body torque per vehicle, no force or wind) by the compiled kernel in one thread, for loops
+    that step the same batch many times (campaigns): the checks, the kernel's constants and the
+    torque rows are prepared once, and :meth:`step` runs ``n`` steps into two buffers it reuses
+    (no allocation). The same bits as ``step_batch(..., stand=True, kernel="compiled",
+    threads=1)`` step after step (tested).
+
+    Raises:
+        ValueError: without numba, on a non-positive ``dt`` or a torque of the wrong shape.
+    """
+
+    def __init__(self, params: BatchVehicles, dt: float,
+                 external_torque_body: ArrayLike | None = None) -> None:
+        kern = _numba_kernel()
+        if kern is None:
+            raise ValueError("StandStepper needs numba (pip install -e '.[fast]')")
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        self._kern = kern
+        self.n = params.n
+        self.h = float(dt)
+        P = params._krows.get(self.h)
+        if P is None:
+            P = params._krows[self.h] = _param_rows(params, self.h)
+        self._P = P
+        tq = _rows(external_torque_body, self.n, 3)
+        self._tq = _ZERO if tq is None else np.ascontiguousarray(tq)
+        self._buf = [np.empty((ROWS, self.n)), np.empty((ROWS, self.n))]
+
+    def step(self, y: F64, u: F64, n: int) -> F64:
+        """``n`` steps from the state rows ``y`` ``(ROWS, N)`` under the commands ``u``
+        ``(4, N)``; returns the state rows after them: one of this stepper's two buffers, valid
+        until the next call (which may write over it when it is that call's ``y``; any other
+        ``y`` is not modified)."""
+        uu = np.ascontiguousarray(u, dtype=np.float64)
+        cur = np.ascontiguousarray(y, dtype=np.float64)
+        for k in range(n):
+            out = self._buf[k % 2] if cur is not self._buf[k % 2] else self._buf[(k + 1) % 2]
+            self._kern(cur, uu, _ONE, _ZERO, self._tq, _ZERO, self._P, self.h, 0, self.n, out)
+            out[_P] = cur[_P]
+            out[_V] = 0.0
+            cur = out
+        return cur

@@ -26,6 +26,7 @@ SPEC_TOML = """
 runs = 12
 seed = 5
 duration_s = {duration}
+controller = "{controller}"
 kernel = "numpy"
 pass_settling_s = 0.4
 [vehicle]
@@ -43,9 +44,9 @@ ATT_RATE_MAX = [360, 720]
 """
 
 
-def _spec_file(tmp: Path, duration: float = 0.3) -> Path:
-    p = tmp / "spec.toml"
-    p.write_text(SPEC_TOML.format(duration=duration))
+def _spec_file(tmp: Path, duration: float = 0.3, controller: str = "slerp") -> Path:
+    p = tmp / f"spec-{controller}.toml"
+    p.write_text(SPEC_TOML.format(duration=duration, controller=controller))
     return p
 
 
@@ -125,7 +126,8 @@ def test_killed_campaign_resumes_skipping_finished_chunks(tmp_path):
 
 def test_cli_refuses_a_bad_spec_with_a_clear_message(tmp_path):
     p = tmp_path / "bad.toml"
-    p.write_text(SPEC_TOML.format(duration=0.3).replace("tau_scale", "tau_scal"))
+    spec = SPEC_TOML.format(duration=0.3, controller="slerp")
+    p.write_text(spec.replace("tau_scale", "tau_scal"))
     for engine in ("local", "dask"):
         r = subprocess.run([sys.executable, str(ROOT / "tools" / "campaign.py"), str(p),
                             "--engine", engine, "--out", str(tmp_path / "o")], cwd=ROOT,
@@ -148,6 +150,26 @@ def test_dask_local_cluster_same_table_after_a_killed_worker(spec_and_ref, tmp_p
     assert res.chunks == 3
     assert_same_table(read_results(res.results), ref)
     assert res.report is not None and "Settling-time CDF" in res.report.read_text()
+
+
+def test_px4_campaign_same_table_on_local_and_dask(tmp_path):
+    """``controller = "px4"`` (the vectorised PX4 chain) on the local pool and on a Dask
+    LocalCluster: the in-process table, which is not the SLERP law's."""
+    from analysis.campaign import load_spec
+
+    path = _spec_file(tmp_path, controller="px4")
+    ref = _reference(path)
+    assert set(ref["controller"]) == {"px4"}
+    slerp = _reference(_spec_file(tmp_path))
+    assert not np.array_equal(ref["overshoot_deg"], slerp["overshoot_deg"])
+    assert np.array_equal(ref["angle_deg"], slerp["angle_deg"])  # the same airframes and steps
+    res = run_campaign(load_spec(path), tmp_path / "local", engine="local", workers=2,
+                       chunk_runs=5, report=False)
+    assert_same_table(read_results(res.results), ref)
+    pytest.importorskip("distributed")
+    res = run_campaign(load_spec(path), tmp_path / "dask", engine="dask", workers=2,
+                       chunk_runs=4, report=False)
+    assert_same_table(read_results(res.results), ref)
 
 
 def test_map_tasks_keeps_order_and_names_bad_engines():

@@ -57,6 +57,14 @@ def test_ray_resumes_a_partly_finished_campaign(local_ray, spec_and_ref, tmp_pat
     assert_same_table(read_results(res.results), ref)
 
 
+def test_ray_px4_campaign_same_table(local_ray, tmp_path):
+    """``controller = "px4"`` on Ray: the in-process table."""
+    path = _spec_file(tmp_path, controller="px4")
+    res = run_campaign(load_spec(path), tmp_path / "out", engine="ray", workers=2,
+                       chunk_runs=5, report=False)
+    assert_same_table(read_results(res.results), _reference(path))
+
+
 def test_ray_cli_refuses_a_bad_spec(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text(_spec_file(tmp_path).read_text().replace('"loguniform"', '"lognormal"'))

@@ -237,7 +237,8 @@ def _with(path: str, value):
         ("step.angle_deg", {"dist": "uniform", "low": 10, "high": 270}, ["angle_deg", "180"]),
         ("step.axis", "sideways", ["[step] axis"]),
         ("campaign.runs", 0, ["[campaign] runs"]),
-        ("campaign.controller", "px4", ["controller", "not yet"]),
+        ("campaign.controller", "pid", ["[campaign] controller", "slerp, px4", "'pid'"]),
+        ("params.ATT_CONTROLLER", 1, ["[params] ATT_CONTROLLER", "[campaign] controller"]),
         ("campaign.dt_phys_s", 0.0015, ["dt_phys_s"]),
         ("params.ATT_RATE_MAX", [360, 99999], ["ATT_RATE_MAX"]),
         ("params.NOPE", 1.0, ["NOPE"]),
@@ -387,3 +388,28 @@ def test_vector_roads_refuse_a_feed_forward_rate_naming_the_vehicle():
         law.update(q, np.zeros((3, 3)), np.array(goals).T, DT, ff)
     with pytest.raises(ValueError, match="learn_lag"):
         VectorSlerp(ps, learn_lag=[True, False])
+
+
+def test_stand_stepper_is_step_batch_bit_for_bit():
+    """sitl.batch.StandStepper (the campaigns' physics loop) against step_batch on the stand,
+    compiled road, one thread: the same bits, step after step, its input left untouched."""
+    pytest.importorskip("numba")
+    from sitl.batch import StandStepper
+
+    base, vs, ps, goals = _sample(6, 9, "iris")
+    bv = BatchVehicles(vs, share=False)
+    bs = _start(vs, ps)
+    rng = np.random.default_rng(4)
+    torque = rng.normal(0.0, 0.05, (6, 3))
+    st = StandStepper(bv, DT_PHYS, torque)
+    y = bs.y
+    for k in range(40):
+        u = rng.uniform(0.0, 1.0, (4, 6))
+        y = st.step(y, u, 2 if k % 3 else 1)
+        if k == 0:
+            assert np.array_equal(_start(vs, ps).y, bs.y)  # a caller's state is not modified
+        for _ in range(2 if k % 3 else 1):
+            bs = step_batch(bv, bs, u.T, DT_PHYS, stand=True, external_torque_body=torque,
+                            kernel="compiled", threads=1)
+        assert np.array_equal(y, bs.y)
+    assert not np.array_equal(y[6:10], _start(vs, ps).y[6:10])  # it really rotated

@@ -459,6 +459,7 @@ class CompiledLawMixer:
             M[r] = v
         # vehicle-major: each vehicle's constants are one contiguous row (a few cache lines)
         self._P, self._M = np.ascontiguousarray(P.T), np.ascontiguousarray(M.T)
+        self._adapting = bool(np.any(self._P[:, _AMIN] < 1.0))  # decided once, not per step
         self.reset()
 
     def reset(self) -> None:
@@ -502,7 +503,7 @@ class CompiledLawMixer:
             what = "attitude" if self._bad[i] == 1 else "target"
             self._bad[:] = 0
             raise ValueError(f"{what} quaternion of vehicle {i} is zero or not finite")
-        if dt > 0.0 and bool(np.any(self._P[:, _AMIN] < 1.0)):
+        if dt > 0.0 and self._adapting:
             self._w_seen = True
         return motors
 
