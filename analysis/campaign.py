@@ -769,8 +769,8 @@ def fly_chunk(
             if k % block == 0:  # each run's stream in blocks; the grid points share it
                 m_b = min(block, n_ctrl - k)
                 draws = {r: g.normal(0.0, 1.0, (m_b, 3)) for r, g in rngs.items()}
-                for i in range(n):
-                    noise[:m_b, :, i] = draws[int(sl.runs[i])] * noise_std[i]
+                stack = np.stack([draws[int(r)] for r in sl.runs], axis=2)  # (m_b, 3, n)
+                noise[:m_b] = stack * noise_std
             w_m = w_m + noise[k % block]
         if chain is not None:
             motors = chain.update(y[6:10], w_m, goal, dt, collective)

@@ -5,6 +5,7 @@ control step, 1 ms physics step) of the campaign engine, with ratios measured in
     .venv/bin/python tools/bench_campaign.py            # 10,000 Iris runs of 3 s (the target)
     .venv/bin/python tools/bench_campaign.py --quick    # 2,000 runs of 1 s
     .venv/bin/python tools/bench_campaign.py --json FILE
+    .venv/bin/python tools/bench_campaign.py --controller px4 --no-dask   # PX4's chain
 
 Measures, on scenarios/campaigns/iris.toml with ``runs`` and ``duration_s`` replaced:
 
@@ -38,6 +39,42 @@ import numpy as np  # noqa: E402
 
 from analysis.campaign import parse_spec, resolve_kernel  # noqa: E402
 from analysis.campaign_engine import run_campaign  # noqa: E402
+
+
+def scalar_baseline_px4(n: int = 200, steps: int = 100) -> float:
+    """Vehicle-control-steps/s of the scalar PX4 chain objects over the batch physics."""
+    from analysis.stepsim import params_for_vehicle
+    from fc.control.px4.chain import Px4Chain, collective_command
+    from fc.params.table import hover_thrust_fraction
+    from sitl.batch import BatchState, BatchVehicles, step_batch
+    from sitl.dynamics import initial_state
+    from sitl.vehicle import default_vehicle
+
+    v = default_vehicle()
+    p = params_for_vehicle(v, overrides={"ATT_CONTROLLER": 1})
+    c = collective_command(p, hover_thrust_fraction(p))
+    st = initial_state(v, (0.0, 0.0, -10.0), (1.0, 0.0, 0.0, 0.0),
+                       rotor_speed=[v.rotor_speed_for(c)] * 4, on_ground=False)
+    bs = BatchState.from_states([st] * n)
+    bv = BatchVehicles([v] * n, share=False)
+    rng = np.random.default_rng(0)
+    goals = []
+    for _ in range(n):
+        a = rng.normal(size=3)
+        a /= np.linalg.norm(a)
+        ang = np.radians(rng.uniform(10, 180))
+        goals.append((float(np.cos(ang / 2)), *(float(x) for x in np.sin(ang / 2) * a)))
+    chains = [Px4Chain(p) for _ in range(n)]
+    cmd = np.empty((n, 4))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        y = bs.y
+        for i in range(n):
+            cmd[i] = chains[i].update((y[6, i], y[7, i], y[8, i], y[9, i]),
+                                      (y[10, i], y[11, i], y[12, i]), goals[i], 0.002, c).motors
+        for _ in range(2):
+            bs = step_batch(bv, bs, cmd, 0.001, stand=True, kernel="numpy")
+    return n * steps / (time.perf_counter() - t0)
 
 
 def scalar_baseline(n: int = 200, steps: int = 100) -> float:
@@ -113,10 +150,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, help="seconds per run (default 3; --quick 1)")
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask measurement")
     ap.add_argument("--json", help="also write the figures to this file")
+    ap.add_argument("--controller", choices=("slerp", "px4"), default="slerp",
+                    help="the law (px4: scenarios/campaigns/iris_px4.toml, PX4's chain)")
     a = ap.parse_args(argv)
     runs = a.runs or (2000 if a.quick else 10_000)
     duration = a.duration or (1.0 if a.quick else 3.0)
-    with open(ROOT / "scenarios" / "campaigns" / "iris.toml", "rb") as f:
+    name = "iris_px4.toml" if a.controller == "px4" else "iris.toml"
+    with open(ROOT / "scenarios" / "campaigns" / name, "rb") as f:
         data = tomllib.load(f)
     data["campaign"]["runs"] = runs
     data["campaign"]["duration_s"] = duration
@@ -125,12 +165,19 @@ def main(argv: list[str] | None = None) -> int:
     chunk = max(1, runs // 8)  # 8 equal chunks: both workers get the same share
     steps = runs * round(duration / spec.dt_ctrl_s)
     print(f"bench_campaign: {runs} Iris runs x {duration:g} s = {steps / 1e6:.1f} M "
-          f"vehicle-control-steps per campaign, kernel {kernel}, chunks of {chunk} runs")
+          f"vehicle-control-steps per campaign, controller {spec.controller}, kernel {kernel}, "
+          f"chunks of {chunk} runs")
+    print("  load average (1, 5, 15 min) at the start: "
+          + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     out: dict[str, object] = {"runs": runs, "duration_s": duration, "kernel": kernel,
-                              "chunk_runs": chunk}
-    base = scalar_baseline()
+                              "chunk_runs": chunk, "controller": spec.controller}
+    if a.controller == "px4":
+        base = scalar_baseline_px4()
+        print(f"  scalar PX4 chain objects, batch physics: {base / 1e6:8.3f} M/s")
+    else:
+        base = scalar_baseline()
+        print(f"  scalar law + mixer objects, batch physics: {base / 1e6:8.3f} M/s")
     out["scalar_law_rate"] = base
-    print(f"  scalar law + mixer objects, batch physics: {base / 1e6:8.3f} M/s")
     one = campaign_rate(spec, "local", 1, chunk)
     print(_line("local engine, 1 worker ", one))
     two = campaign_rate(spec, "local", 2, chunk)

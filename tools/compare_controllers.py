@@ -13,8 +13,13 @@ R) and, for roll and pitch, to the lag-aware optimum (analysis/optimal.py, colle
 Then moving targets and disturbance rejection (analysis/tracking.py), and the targets of issue
 14. Writes docs/CONTROL.md between the GENERATED markers.
 
-    .venv/bin/python tools/compare_controllers.py --jobs 2
-    .venv/bin/python tools/compare_controllers.py --jobs 2 --no-optimum   # about 3x faster
+    .venv/bin/python tools/compare_controllers.py --workers 2
+    .venv/bin/python tools/compare_controllers.py --workers 2 --no-optimum   # about 3x faster
+    .venv/bin/python tools/compare_controllers.py --engine dask|ray [--address ADDR]
+
+Runs on the campaign engine (analysis/campaign_engine.py ``map_tasks``: local processes, Dask or
+Ray); the steps fly on the vectorised roads (``analysis.campaign.fly_batch_vector``: the SLERP
+law and PX4's chain for many steps at once, each the scalar controller bit for bit).
 """
 
 from __future__ import annotations
@@ -26,7 +31,6 @@ import shlex
 import statistics
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,12 +39,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from analysis.campaign import fly_batch_vector  # noqa: E402
+from analysis.campaign_engine import ENGINES, EngineError, map_tasks  # noqa: E402
 from analysis.stepsim import (  # noqa: E402
     CASES,
     Case,
     StepJob,
     StepResult,
-    fly_batch,
     params_for_vehicle,  # noqa: E402
 )
 from analysis.tracking import (  # noqa: E402
@@ -132,7 +137,7 @@ def _run_chunk(specs: list[Spec]) -> list[Row]:
         st = by_name[step_name]
         jobs.append(StepJob(v, params_for_vehicle(v, overrides=overrides(rate, law)),
                             qm.IDENTITY, st.goal, case, seed=17, bound_rate_max=rate * DEG))
-    res = fly_batch(jobs, DURATION)
+    res = fly_batch_vector(jobs, DURATION)
     return [Row(LAWS[s[0]], s[1], s[2], s[3], by_name[s[3]].category, r)
             for s, r in zip(specs, res, strict=True)]
 
@@ -170,7 +175,21 @@ class Results:
     wall_s: float
 
 
-def run_all(n_jobs: int, with_optimum: bool) -> Results:
+def _task(item: tuple[str, object]) -> object:
+    """One engine task: ``("steps", specs)``, ``("optimum", job)``, ``("track", job)`` or
+    ``("dist", job)``."""
+    kind, job = item
+    if kind == "steps":
+        return _run_chunk(job)  # type: ignore[arg-type]
+    if kind == "optimum":
+        return _optimum(job)  # type: ignore[arg-type]
+    if kind == "track":
+        return _track_job(job)  # type: ignore[arg-type]
+    return _dist_job(job)  # type: ignore[arg-type]
+
+
+def run_all(n_jobs: int, with_optimum: bool, engine: str = "local",
+            address: str | None = None) -> Results:
     t0 = time.perf_counter()
     specs: list[Spec] = []
     for rate in RATES:
@@ -178,24 +197,26 @@ def run_all(n_jobs: int, with_optimum: bool) -> Results:
             specs += [(law, rate, "nominal", s.name) for s in steps()]
             specs += [(law, rate, c.name, s) for c in CASES for s in ROBUST_STEPS]
     n = max(1, n_jobs * 6)
-    chunks = [specs[i::n] for i in range(n)]
+    items: list[tuple[str, object]] = [("steps", specs[i::n]) for i in range(n)]
+    ojobs = [(ax, float(a), r) for r in RATES for ax in ("roll", "pitch") for a in RP_ANGLES]
+    if with_optimum:
+        items += [("optimum", j) for j in ojobs]
+    items += [("track", (law, r, name)) for r in RATES for law in LAWS for name in TRACKS]
+    items += [("dist", (law, r, ax)) for r in RATES for law in LAWS for ax in (0, 1, 2)]
+    out = map_tasks(_task, items, engine=engine, workers=n_jobs, address=address)
     rows: list[Row] = []
     opt: dict[tuple[str, float, int], float] = {}
-    with ProcessPoolExecutor(max_workers=max(1, n_jobs)) as ex:
-        futs = [ex.submit(_run_chunk, c) for c in chunks]
-        ojobs = [(ax, float(a), r) for r in RATES for ax in ("roll", "pitch") for a in RP_ANGLES]
-        ofuts = [ex.submit(_optimum, j) for j in ojobs] if with_optimum else []
-        tfuts = [ex.submit(_track_job, (law, r, name)) for r in RATES for law in LAWS
-                 for name in TRACKS]
-        dfuts = [ex.submit(_dist_job, (law, r, ax)) for r in RATES for law in LAWS
-                 for ax in (0, 1, 2)]
-        for f in futs:
-            rows += f.result()
-        for of in ofuts:
-            k, t = of.result()
-            opt[k] = t
-        tracks = dict(tf.result() for tf in tfuts)
-        dist = dict(df.result() for df in dfuts)
+    tracks: dict[tuple[int, int, str], TrackResult] = {}
+    dist: dict[tuple[int, int, int], DisturbanceResult] = {}
+    for (kind, _), r in zip(items, out, strict=True):
+        if kind == "steps":
+            rows += r  # type: ignore[arg-type]
+        elif kind == "optimum":
+            opt[r[0]] = r[1]  # type: ignore[index]
+        elif kind == "track":
+            tracks[r[0]] = r[1]  # type: ignore[index]
+        else:
+            dist[r[0]] = r[1]  # type: ignore[index]
     return Results(rows, opt, tracks, dist, time.perf_counter() - t0)
 
 
@@ -429,7 +450,11 @@ def _clean_command(command: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    ap.add_argument("--engine", choices=ENGINES, default="local",
+                    help="campaign engine (default local processes)")
+    ap.add_argument("--address", help="dask scheduler or ray cluster address")
+    ap.add_argument("--workers", "--jobs", dest="jobs", type=int, default=2,
+                    help="workers (default 2; --jobs is the old name)")
     ap.add_argument("--no-optimum", action="store_true",
                     help="skip the lag-aware optimum (IPOPT, most of the time)")
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "CONTROL.md")
@@ -438,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="render from a --save pickle instead of flying (tables only)")
     args = ap.parse_args(argv)
     if args.jobs < 1:
-        print("--jobs must be >= 1", file=sys.stderr)
+        print("--workers must be >= 1", file=sys.stderr)
         return 2
     command = "python tools/compare_controllers.py " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
@@ -450,7 +475,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"cannot load {args.load}: {e}", file=sys.stderr)
             return 2
     else:
-        res = run_all(args.jobs, not args.no_optimum)
+        try:
+            res = run_all(args.jobs, not args.no_optimum, args.engine, args.address)
+        except EngineError as e:
+            print(f"compare_controllers: {e}", file=sys.stderr)
+            return 1
         if args.save is not None:
             with args.save.open("wb") as fh:
                 pickle.dump((res, command), fh)

@@ -90,12 +90,16 @@ def _table(params: Sequence[AttitudeParams]) -> tuple[list[AttitudeParams], NDAr
     """The distinct parameter sets and, per vehicle, the index of its set."""
     uniq: list[AttitudeParams] = []
     where: dict[AttitudeParams, int] = {}
+    by_id: dict[int, int] = {}  # a campaign's vehicles share a few objects: hash each once
     idx = np.empty(len(params), dtype=np.intp)
     for i, p in enumerate(params):
-        k = where.get(p)
+        k = by_id.get(id(p))
         if k is None:
-            k = where[p] = len(uniq)
-            uniq.append(p)
+            k = where.get(p)
+            if k is None:
+                k = where[p] = len(uniq)
+                uniq.append(p)
+            by_id[id(p)] = k
         idx[i] = k
     return uniq, idx
 
