@@ -1010,15 +1010,16 @@ def _step_compiled(
     out = np.empty_like(y)
     k = _thread_count(n, threads, compiled=True)
     if k == 1:
-        kern(y, uu, arm, Fk, Tk, Wk, P, h, 0, n, out)
+        kern(y, uu, arm, Fk, Tk, Wk, P, h, 0, n, out, all_stand)
     else:
         edges = [n * i // k for i in range(k + 1)]
         pool = _executor(k - 1)
         futures = [
-            pool.submit(kern, y, uu, arm, Fk, Tk, Wk, P, h, edges[i], edges[i + 1], out)
+            pool.submit(kern, y, uu, arm, Fk, Tk, Wk, P, h, edges[i], edges[i + 1], out,
+                        all_stand)
             for i in range(1, k)
         ]
-        kern(y, uu, arm, Fk, Tk, Wk, P, h, edges[0], edges[1], out)
+        kern(y, uu, arm, Fk, Tk, Wk, P, h, edges[0], edges[1], out, all_stand)
         for f in futures:
             f.result()
     if all_stand:
@@ -1087,13 +1088,16 @@ def _param_rows(params: BatchVehicles, dt: float) -> F64:
 
 
 def _kernel_py(
-    y: F64, u: F64, arm: F64, F: F64, TQ: F64, WD: F64, P: F64, h: float, lo: int, hi: int, out: F64
+    y: F64, u: F64, arm: F64, F: F64, TQ: F64, WD: F64, P: F64, h: float, lo: int, hi: int,
+    out: F64, stand: bool,
 ) -> None:
     """Columns ``lo:hi`` of one step into ``out``: :func:`sitl.dynamics.make_stepper`'s code.
 
     Inputs are rows ``(k, N)`` or ``(k, 1)`` (shared): ``u`` commands, ``arm`` 1.0 / 0.0,
     ``F`` N world, ``TQ`` N m body, ``WD`` m/s world. ``P`` is :func:`_param_rows`. The
-    translation is always integrated; the stand and the ground are applied afterwards.
+    translation is integrated unless ``stand`` (every vehicle on the stand: the position is
+    held and the velocity 0, what the stand applies afterwards anyway, so the translation's
+    quarter of the arithmetic is skipped); the stand and the ground are applied afterwards.
     """
     h2 = 0.5 * h
     h6 = h / 6.0
@@ -1292,6 +1296,14 @@ def _kernel_py(
         out[14, i] = n2
         out[15, i] = n3
         out[16, i] = n4
+        if stand:
+            out[0, i] = y[0, i]
+            out[1, i] = y[1, i]
+            out[2, i] = y[2, i]
+            out[3, i] = 0.0
+            out[4, i] = 0.0
+            out[5, i] = 0.0
+            continue
 
         # ---- translation: RK4 on (p, v); the attitude at each stage is the rotation stage's ----
         px, py, pz = y[0, i], y[1, i], y[2, i]
@@ -1368,8 +1380,7 @@ class StandStepper:
         cur = np.ascontiguousarray(y, dtype=np.float64)
         for k in range(n):
             out = self._buf[k % 2] if cur is not self._buf[k % 2] else self._buf[(k + 1) % 2]
-            self._kern(cur, uu, _ONE, _ZERO, self._tq, _ZERO, self._P, self.h, 0, self.n, out)
-            out[_P] = cur[_P]
-            out[_V] = 0.0
+            self._kern(cur, uu, _ONE, _ZERO, self._tq, _ZERO, self._P, self.h, 0, self.n, out,
+                       True)
             cur = out
         return cur

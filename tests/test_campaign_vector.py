@@ -392,8 +392,11 @@ def test_vector_roads_refuse_a_feed_forward_rate_naming_the_vehicle():
 
 def test_stand_stepper_is_step_batch_bit_for_bit():
     """sitl.batch.StandStepper (the campaigns' physics loop) against step_batch on the stand,
-    compiled road, one thread: the same bits, step after step, its input left untouched."""
+    compiled road, one thread, and against the kernel integrating the translation too (what
+    step_batch did before the stand skipped it) with the stand applied afterwards: the same
+    bits, step after step; a caller's state is left untouched."""
     pytest.importorskip("numba")
+    import sitl.batch as sb
     from sitl.batch import StandStepper
 
     base, vs, ps, goals = _sample(6, 9, "iris")
@@ -402,14 +405,23 @@ def test_stand_stepper_is_step_batch_bit_for_bit():
     rng = np.random.default_rng(4)
     torque = rng.normal(0.0, 0.05, (6, 3))
     st = StandStepper(bv, DT_PHYS, torque)
+    kern, P = sb._numba_kernel(), sb._param_rows(bv, DT_PHYS)
     y = bs.y
+    full = bs.y.copy()
     for k in range(40):
         u = rng.uniform(0.0, 1.0, (4, 6))
-        y = st.step(y, u, 2 if k % 3 else 1)
+        m = 2 if k % 3 else 1
+        y = st.step(y, u, m)
         if k == 0:
             assert np.array_equal(_start(vs, ps).y, bs.y)  # a caller's state is not modified
-        for _ in range(2 if k % 3 else 1):
+        for _ in range(m):
             bs = step_batch(bv, bs, u.T, DT_PHYS, stand=True, external_torque_body=torque,
                             kernel="compiled", threads=1)
+            out = np.empty_like(full)
+            kern(full, u, sb._ONE, sb._ZERO, np.ascontiguousarray(torque.T), sb._ZERO, P,
+                 DT_PHYS, 0, 6, out, False)
+            out[0:3], out[3:6] = full[0:3], 0.0
+            full = out
         assert np.array_equal(y, bs.y)
+        assert np.array_equal(y, full)
     assert not np.array_equal(y[6:10], _start(vs, ps).y[6:10])  # it really rotated
