@@ -108,18 +108,16 @@ def _settling(qs, goals):
 
 @pytest.fixture(scope="module")
 def flights():
-    res = {}
-    for name, seed in (("iris", 3), ("racer", 4)):
-        vs, ps, goals = _sample(12, seed, name)
-        noise = 0.005 if name == "racer" else 0.0
-        res[name] = (vs, ps, goals, _fly("scalar", vs, ps, goals, 600, noise),
-                     _fly("numpy", vs, ps, goals, 600, noise))
-    return res
+    """8 Iris and 8 racer airframes in one batch, with gyro noise, on both roads."""
+    vi, pi, gi = _sample(8, 3, "iris")
+    vr, pr, gr = _sample(8, 4, "racer")
+    vs, ps, goals = vi + vr, pi + pr, gi + gr
+    return (vs, ps, goals, _fly("scalar", vs, ps, goals, 600, 0.005),
+            _fly("numpy", vs, ps, goals, 600, 0.005))
 
 
-@pytest.mark.parametrize("name", ["iris", "racer"])
-def test_numpy_road_is_the_scalar_chain_bit_for_bit(flights, name):
-    vs, ps, goals, (qa, ma, ia), (qb, mb, ib) = flights[name]
+def test_numpy_road_is_the_scalar_chain_bit_for_bit(flights):
+    vs, ps, goals, (qa, ma, ia), (qb, mb, ib) = flights
     assert np.array_equal(ma, mb)
     assert np.array_equal(qa, qb)
     assert np.array_equal(ia, ib)
@@ -127,7 +125,7 @@ def test_numpy_road_is_the_scalar_chain_bit_for_bit(flights, name):
     sa, sb = _settling(qa, goals), _settling(qb, goals)
     assert np.array_equal(np.isfinite(sa), np.isfinite(sb))
     assert np.all(np.abs(sa[np.isfinite(sa)] - sb[np.isfinite(sb)]) < 1e-3)
-    assert np.isfinite(sa).sum() >= 4  # real steps that settle
+    assert np.isfinite(sa).sum() >= 6  # real steps that settle
     # the sample saturated the allocator (a motor at a limit) on every airmode
     sat = np.any((ma <= 1e-12) | (ma >= 1.0 - 1e-12), axis=(0, 1))
     modes = np.array([p.px4_mc_airmode for p in ps])
@@ -136,12 +134,11 @@ def test_numpy_road_is_the_scalar_chain_bit_for_bit(flights, name):
 
 def test_compiled_road_is_bit_identical_to_numpy_road(flights):
     pytest.importorskip("numba")
-    for name in ("iris", "racer"):
-        vs, ps, goals, _, (qb, mb, ib) = flights[name]
-        qc, mc, ic = _fly("compiled", vs, ps, goals, 600, 0.005 if name == "racer" else 0.0)
-        assert np.array_equal(mb, mc), name
-        assert np.array_equal(qb, qc), name
-        assert np.array_equal(ib, ic), name
+    vs, ps, goals, _, (qb, mb, ib) = flights
+    qc, mc, ic = _fly("compiled", vs, ps, goals, 600, 0.005)
+    assert np.array_equal(mb, mc)
+    assert np.array_equal(qb, qc)
+    assert np.array_equal(ib, ic)
 
 
 _CTRL = st.floats(-3.0, 3.0, allow_nan=False)
@@ -201,15 +198,22 @@ def test_reset_restarts_as_the_scalar_chain():
 
 def test_px4_campaign_chunks_of_any_size_and_both_roads():
     """``controller = "px4"`` in a campaign spec: rows independent of the chunking (bit for
-    bit), and the compiled road's rows the numpy road's (the chain is bit for bit, above; the
-    campaign's two physics kernels differ by rounding, 1e-13 here, as for the SLERP law)."""
+    bit, on the compiled road when numba is there), and the two roads' rows equal to rounding
+    (the chain is bit for bit, above; the campaign's two physics kernels differ by rounding,
+    1e-13 here, as for the SLERP law)."""
     from analysis.campaign import fly_chunk, parse_spec
     from tests.test_campaign_vector import SPEC
 
     s = parse_spec({**SPEC, "campaign": {**SPEC["campaign"], "controller": "px4",
                                          "duration_s": 1.0}})
-    whole = fly_chunk(s, 0, 6, kernel="numpy")
-    parts = [fly_chunk(s, a, b, kernel="numpy") for a, b in ((0, 1), (1, 6))]
+    try:
+        import numba  # noqa: F401
+
+        road = "compiled"
+    except ImportError:
+        road = "numpy"
+    whole = fly_chunk(s, 0, 6, kernel=road)
+    parts = [fly_chunk(s, a, b, kernel=road) for a, b in ((0, 1), (1, 6))]
     for k, v in whole.items():
         joined = np.concatenate([p[k] for p in parts])
         if v.dtype == object:
@@ -218,10 +222,33 @@ def test_px4_campaign_chunks_of_any_size_and_both_roads():
             assert np.array_equal(v, joined, equal_nan=True), k
     assert set(whole["controller"]) == {"px4"}
     assert whole["settled"].any()  # real steps that settle
-    pytest.importorskip("numba")
-    comp = fly_chunk(s, 0, 6, kernel="compiled")
-    for k, v in whole.items():
-        if v.dtype.kind == "f":
-            assert np.allclose(v, comp[k], rtol=0.0, atol=1e-9, equal_nan=True), k
-        else:
-            assert list(v) == list(comp[k]), k
+    if road == "compiled":
+        other = fly_chunk(s, 0, 6, kernel="numpy")
+        for k, v in whole.items():
+            if v.dtype.kind == "f":
+                assert np.allclose(v, other[k], rtol=0.0, atol=1e-9, equal_nan=True), k
+            else:
+                assert list(v) == list(other[k]), k
+
+
+def test_fly_batch_vector_is_fly_batch_for_both_laws():
+    """analysis.campaign.fly_batch_vector on a mixed list (SLERP and PX4 jobs, robustness
+    cases with noise, bias, disturbance and slow motors): analysis.stepsim.fly_batch's flights
+    exactly (what tools/compare_controllers.py's tables rest on)."""
+    from analysis.campaign import fly_batch_vector
+    from analysis.stepsim import CASES, StepJob, fly_batch
+    from geometry import quaternion as qm
+
+    v = load_vehicle("iris")
+    goals = [qm.from_axis_angle((1, 0, 0), math.radians(90)),
+             qm.from_axis_angle((0.3, -0.5, 0.8), math.radians(150))]
+    jobs = []
+    for c in (CASES[0], CASES[4], CASES[5]):  # inertia +30 %; gyro noise and bias; a torque
+        for law in (1, 0):
+            p = params_for_vehicle(v, overrides={"ATT_CONTROLLER": law})
+            jobs += [StepJob(v, p, qm.IDENTITY, g, c, seed=3) for g in goals]
+    a, b = fly_batch(jobs, 0.5), fly_batch_vector(jobs, 0.5)
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x.q, y.q)
+        assert np.array_equal(x.motors, y.motors)
+    assert any(np.ptp(r.motors) > 0.5 for r in a)  # real steps, both laws
