@@ -152,7 +152,7 @@ def test_dask_local_cluster_same_table_after_a_killed_worker(spec_and_ref, tmp_p
     assert res.report is not None and "Settling-time CDF" in res.report.read_text()
 
 
-def test_px4_campaign_same_table_on_local_and_dask(tmp_path):
+def test_px4_campaign_same_table_on_local_and_dask(spec_and_ref, tmp_path):
     """``controller = "px4"`` (the vectorised PX4 chain) on the local pool and on a Dask
     LocalCluster: the in-process table, which is not the SLERP law's."""
     from analysis.campaign import load_spec
@@ -160,7 +160,7 @@ def test_px4_campaign_same_table_on_local_and_dask(tmp_path):
     path = _spec_file(tmp_path, controller="px4")
     ref = _reference(path)
     assert set(ref["controller"]) == {"px4"}
-    slerp = _reference(_spec_file(tmp_path))
+    slerp = spec_and_ref[1]  # the same spec flown by the SLERP law
     assert not np.array_equal(ref["overshoot_deg"], slerp["overshoot_deg"])
     assert np.array_equal(ref["angle_deg"], slerp["angle_deg"])  # the same airframes and steps
     res = run_campaign(load_spec(path), tmp_path / "local", engine="local", workers=2,
