@@ -162,6 +162,7 @@ class FlightCore:
     target_changed: bool = False  # set when q_B changes; the process sends ATTITUDE_TARGET now
 
     def __post_init__(self) -> None:
+        self.rate_lag_s = 0.0  # s, the lag of the rates `step` is given (set_rate_lag)
         self._build()
         self.last_q: qm.Quat | None = None
         self.last_w: qm.Vec3 = ZERO3
@@ -204,6 +205,18 @@ class FlightCore:
         self._cos_tilt_cap = math.cos(math.radians(self.config.thrust_tilt_max_deg))
         self._build_vertical()
         self._build_link_delay()
+        if isinstance(self.controller, SlerpAttitudeController):
+            # the sensor path's gyro low pass (set_rate_lag); survives a parameter change
+            self.controller.set_rate_lag(self.rate_lag_s)
+
+    def set_rate_lag(self, seconds: float) -> None:
+        """The body rates given to `step` trail the true ones by this low-frequency lag, s (the
+        sensor path's control-gyro filters, fc/estimation/control_gyro.py; 0 on the truth
+        path): the SLERP law's torque learning then compares like with like
+        (:meth:`fc.control.slerp.SlerpAttitudeController.set_rate_lag`)."""
+        self.rate_lag_s = seconds
+        if isinstance(self.controller, SlerpAttitudeController):
+            self.controller.set_rate_lag(seconds)
 
     def _build_vertical(self) -> None:
         c = self.config

@@ -223,6 +223,8 @@ class SlerpAttitudeController:
         # core turns it off on a real-time link with delay compensation, where transport
         # delay and jitter would be read as rotor lag.
         self.learn_lag = True
+        # the measured rates' own lag (a gyro low pass on the sensor path; set_rate_lag)
+        self._rate_lag = 0.0
         self._lag = self._lag0
         self._phi_pred = params.phi_pred
         self._phi_lead = params.phi_pred * self._lag
@@ -308,6 +310,9 @@ class SlerpAttitudeController:
         self._lag_smp = [0.0 for _ in _LAG_SCALES]
         self._lag_spp = [0.0 for _ in _LAG_SCALES]
         self._lag_smm = 0.0
+        self._rate_lag_models = [0.0] * 9  # the three torque models through the rate lag
+        self._rate_lag_dt = -1.0
+        self._rate_lag_f = 1.0
         self._lag_scale = 1.0
         self._set_lag(1.0)
         self._tax = self._tay = self._taz = 0.0
@@ -321,6 +326,34 @@ class SlerpAttitudeController:
         large), clamped to ``[ATT_ACC_ADAPT, 1]``; the braking curve plans with
         ``ATT_ACC_MARGIN * effectiveness * a_max``. 1 until learned (or with learning off)."""
         return self._eff
+
+    @property
+    def rate_lag_s(self) -> float:
+        """The lag of the measured body rates behind the true ones, s (0: none; see
+        :meth:`set_rate_lag`)."""
+        return self._rate_lag
+
+    def set_rate_lag(self, seconds: float) -> None:
+        """Tell the law that the body rates it is given trail the true ones by a known
+        low-frequency lag ``seconds`` (the group delay of a gyro low pass, e.g. PX4's
+        ``IMU_GYRO_CUTOFF`` filter on the sensor path: about ``sqrt(2) / (2 pi f_c)``).
+
+        The learning of torque effectiveness and rotor lag compares the modelled acceleration
+        with the measured one (the rate difference); a filtered rate would make every model
+        look late and weak, and the slower lag candidates win (measured on the default demo's
+        30-degree rolls: 1.5x and 2x learned, 10 % slower settling). With the lag known, each
+        candidate torque model is passed through the same first-order lag before the fit, so
+        the comparison is like for like. The rotor-lag prediction itself is left alone (the
+        angle prediction's damping covers the filter). 0 (the default, the truth path) leaves
+        the law exactly as it was. Clears the learning state.
+
+        Raises:
+            ValueError: ``seconds`` negative or not finite.
+        """
+        if not 0.0 <= seconds < _INF:
+            raise ValueError(f"rate lag must be finite and >= 0 s, got {seconds}")
+        self._rate_lag = float(seconds)
+        self._adapt_reset()
 
     def reset(self) -> None:
         """Clear the integrator, the rotor-lag model, the learned effectiveness and the
@@ -421,10 +454,25 @@ class SlerpAttitudeController:
         lm[3] = l3 + f2 * (cx - l3)
         lm[4] = l4 + f2 * (cy - l4)
         lm[5] = l5 + f2 * (cz - l5)
+        if self._rate_lag > 0.0:
+            # the measured rates come through a known lag: so do the models (set_rate_lag)
+            cands = self._through_rate_lag(dt, lm)
+            if not self._w_seen:
+                self._wpx, self._wpy, self._wpz = wx, wy, wz
+                self._w_seen = True
+                return
+            (ox, oy, oz), c1o, c2o = cands[0], cands[1], cands[2]
+            apx = (ox - gx) / self._jx
+            apy = (oy - gy) / self._jy
+            apz = (oz - gz) / self._jz
+            means = ((1, c1o[0], c1o[1], c1o[2]), (2, c2o[0], c2o[1], c2o[2]))
+        else:
+            means = None
         if self._w_seen:
-            apx = (0.5 * (ox + self._tax) - gx) / self._jx
-            apy = (0.5 * (oy + self._tay) - gy) / self._jy
-            apz = (0.5 * (oz + self._taz) - gz) / self._jz
+            if means is None:
+                apx = (0.5 * (ox + self._tax) - gx) / self._jx
+                apy = (0.5 * (oy + self._tay) - gy) / self._jy
+                apz = (0.5 * (oz + self._taz) - gz) / self._jz
             ix, iy, iz = self._inv_cap2
             if apx * apx * ix + apy * apy * iy + apz * apz * iz > 0.09:
                 amx = (wx - self._wpx) / dt
@@ -443,9 +491,12 @@ class SlerpAttitudeController:
                     smm = self._lag_smm = (lam * self._lag_smm
                                            + amx * amx + amy * amy + amz * amz)
                     best = smm - smp[0] * smp[0] / spp[0]
-                    h1, h2 = 0.5 * f1, 0.5 * f2
-                    means = ((1, l0 + h1 * (cx - l0), l1 + h1 * (cy - l1), l2 + h1 * (cz - l2)),
-                             (2, l3 + h2 * (cx - l3), l4 + h2 * (cy - l4), l5 + h2 * (cz - l5)))
+                    if means is None:
+                        h1, h2 = 0.5 * f1, 0.5 * f2
+                        means = ((1, l0 + h1 * (cx - l0), l1 + h1 * (cy - l1),
+                                  l2 + h1 * (cz - l2)),
+                                 (2, l3 + h2 * (cx - l3), l4 + h2 * (cy - l4),
+                                  l5 + h2 * (cz - l5)))
                     for k, mx_, my_, mz_ in means:
                         qx_ = (mx_ - gx) / self._jx
                         qy_ = (my_ - gy) / self._jy
@@ -461,6 +512,28 @@ class SlerpAttitudeController:
                     self._set_lag(_LAG_SCALES[k_best])
         self._wpx, self._wpy, self._wpz = wx, wy, wz
         self._w_seen = True
+
+    def _through_rate_lag(
+        self, dt: float, lm: list[float]
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float],
+               tuple[float, float, float]]:
+        """Advance the three candidate torque models (nominal ``_ta``, 1.5x and 2x ``lm``,
+        already advanced to the end of the interval) through the measured rates' first-order
+        lag (:meth:`set_rate_lag`); returns each one's mean over the interval, N*m."""
+        if dt != self._rate_lag_dt:
+            self._rate_lag_dt = dt
+            self._rate_lag_f = dt / (self._rate_lag + dt)
+        f = self._rate_lag_f
+        h = 0.5 * f
+        s = self._rate_lag_models
+        ins = (self._tax, self._tay, self._taz, lm[0], lm[1], lm[2], lm[3], lm[4], lm[5])
+        out = [0.0] * 9
+        for i in range(9):
+            o = s[i]
+            d = ins[i] - o
+            out[i] = o + h * d
+            s[i] = o + f * d
+        return (out[0], out[1], out[2]), (out[3], out[4], out[5]), (out[6], out[7], out[8])
 
     def set_saturated(self, saturated: bool, achieved_torque: Vec3 | None = None) -> None:
         """Report the mixer's result for the last demand: ``saturated`` freezes the integrator;

@@ -13,6 +13,35 @@ from fc.estimation.gyro_filters import LowPassFilter2p, NotchFilter
 Vec3 = tuple[float, float, float]
 
 
+def _biquad_delay(b: tuple[float, float, float], a: tuple[float, float]) -> float:
+    """Group delay at zero frequency of ``(b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2
+    z^-2)``, in samples: ``sum(k b_k) / sum(b_k) - sum(k a_k) / sum(a_k)``."""
+    sb = b[0] + b[1] + b[2]
+    sa = 1.0 + a[0] + a[1]
+    return (b[1] + 2.0 * b[2]) / sb - (a[0] + 2.0 * a[1]) / sa
+
+
+def control_gyro_delay_s(sample_rate_hz: float, cutoff_hz: float, notch_hz: float = 0.0,
+                         notch_bw_hz: float = 20.0) -> float:
+    """The low-frequency lag (group delay at 0 Hz, s) of the control-rate filters as
+    :class:`ControlGyroFilter` designs them at ``sample_rate_hz``: what the rates a
+    controller steers on trail the true ones by, for a slow manoeuvre (the 40 Hz low pass
+    at 1 kHz: 5.6 ms, about ``sqrt(2) / (2 pi f_c)``). A filter that is off (or that PX4
+    would refuse, e.g. a cutoff above Nyquist) adds nothing."""
+    total = 0.0
+    if sample_rate_hz <= 0.0:
+        return 0.0
+    if cutoff_hz > 0.0:
+        lp = LowPassFilter2p(sample_rate_hz, cutoff_hz)
+        if lp.cutoff_freq_hz > 0.0:
+            total += _biquad_delay(*lp.coefficients)
+    if notch_hz > 0.0:
+        nf = NotchFilter()
+        if nf.set_parameters(sample_rate_hz, notch_hz, notch_bw_hz):
+            total += _biquad_delay(*nf.coefficients)
+    return total / sample_rate_hz
+
+
 class ControlGyroFilter:
     """``(rates rad/s, dt s) -> filtered rates``; designed for the first sample's rate.
 
@@ -30,6 +59,8 @@ class ControlGyroFilter:
         self._nf = [NotchFilter() for _ in range(3)]
         self._fs = 0.0
         self._use_notch = False
+        #: the filters' low-frequency lag, s (`control_gyro_delay_s`); 0 until designed
+        self.delay_s = 0.0
 
     def _design(self, dt: float, w: Vec3) -> None:
         self._fs = fs = 1.0 / dt
@@ -41,6 +72,9 @@ class ControlGyroFilter:
                 fs, self.notch_hz, self.notch_bw_hz)
             if self._use_notch:
                 self._nf[i].reset(w[i])
+        self.delay_s = control_gyro_delay_s(fs, self.cutoff_hz,
+                                            self.notch_hz if self._use_notch else 0.0,
+                                            self.notch_bw_hz)
 
     def __call__(self, w: Vec3, dt: float) -> Vec3:
         if self._fs == 0.0 and dt > 0.0:

@@ -44,6 +44,7 @@ class SensorPath:
         self._q_last: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
         self.foreign_ids = 0  # HIL_SENSOR of another sensor id (only id 0 is used)
         self.bad_packets = 0  # packets in a bundle that failed their checks (CRC, length)
+        self._rate_lag = 0.0  # the control-gyro filters' lag the core was told, s
 
     def on_datagram(self, data: bytes, log: Callable[[bytes], None]) -> bool | None:
         """One datagram from the simulator: the period's HIL_SENSOR packets and its SYSTEM_TIME
@@ -110,6 +111,10 @@ class SensorPath:
             core.attitude_fault = None
             self._q_last = est[0]
             self.answer = (t_ms, est[0], est[1])
+            lag = getattr(self.input.control_gyro_filter, "delay_s", 0.0)
+            if lag != self._rate_lag:  # the filters are designed on the first sample
+                self._rate_lag = lag
+                core.set_rate_lag(lag)
         self._events()
         return True
 
