@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -160,41 +161,60 @@ def best_of(s: ImuStream, fn: Callable[[float], np.ndarray],
     return best
 
 
+def _cpu_us(step: Callable[[int], object], n: int) -> float:
+    """Cost of ``step(i)`` for i < n, us per call, in this thread's CPU time
+    (``time.thread_time``). On a loaded machine the process loses whole time slices (about
+    11 ms at load 9 on 2 cores) at random moments; in wall time a mean over 10,000 samples is
+    then mostly those, not the code's cost. CPU time leaves them out (what the load still
+    costs, cache and memory contention, stays in)."""
+    tt = time.thread_time
+    t0 = tt()
+    for i in range(n):
+        step(i)
+    return (tt() - t0) / n * 1e6
+
+
 def cost_us(s: ImuStream, repeats: int = 3) -> dict[str, float]:
-    """Median-of-rounds cost per update: ours, imufusion, the baseline."""
+    """Cost per update, us: ours (one IMU sample, the 25 Hz fusion amortized), imufusion's and
+    the baseline's (one ``geometry.quaternion.integrate``), each the median over chunks
+    (`_chunked`), in paired rounds (ours and the baseline back to back, so a change of the
+    machine's load hits both); ``ratio`` is the median of the rounds' ratios."""
     n = min(len(s.t), 10000)
     g, a, m, mn, dt = s.gyro.tolist(), s.accel.tolist(), s.mag.tolist(), s.mag_new.tolist(), s.dt
+    mags = [m[i] if mn[i] else None for i in range(n)]
 
     def ours() -> float:
         ekf = AttitudeEkf()
         ekf.initialize(tuple(a[0]), tuple(m[0]))
         upd = ekf.update_imu
-        t0 = time.perf_counter()
-        for i in range(n):
-            upd(g[i], a[i], dt, m[i] if mn[i] else None)
-        return (time.perf_counter() - t0) / n * 1e6
+        return _cpu_us(lambda i: upd(g[i], a[i], dt, mags[i]), n)
 
     def base() -> float:
-        q = qm.IDENTITY
+        q = [qm.IDENTITY]
         integ = qm.integrate
-        t0 = time.perf_counter()
-        for i in range(n):
-            q = integ(q, g[i], dt)
-        return (time.perf_counter() - t0) / n * 1e6
+
+        def one(i: int) -> None:
+            q[0] = integ(q[0], g[i], dt)
+        return _cpu_us(one, n)
 
     def fusion() -> float:
         import imufusion
 
         ahrs = imufusion.Ahrs()
         gd, ag, mg = np.degrees(s.gyro[:n]), s.accel[:n] / G, s.mag[:n]
-        t0 = time.perf_counter()
-        for i in range(n):
-            ahrs.update(gd[i], ag[i], mg[i])
-        return (time.perf_counter() - t0) / n * 1e6
+        upd = ahrs.update
+        return _cpu_us(lambda i: upd(gd[i], ag[i], mg[i]), n)
 
-    out = {}
-    for name, fn in (("ours", ours), ("baseline", base), ("imufusion", fusion)):
-        out[name] = float(np.median([fn() for _ in range(repeats)]))
+    rounds: dict[str, list[float]] = {"ours": [], "baseline": [], "imufusion": []}
+    ratios = []
+    for _ in range(repeats):
+        o, b = ours(), base()
+        rounds["ours"].append(o)
+        rounds["baseline"].append(b)
+        rounds["imufusion"].append(fusion())
+        ratios.append(o / b)
+    out = {name: float(np.median(v)) for name, v in rounds.items()}
+    out["ratio"] = float(np.median(ratios))
     return out
 
 
@@ -204,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--imu", choices=("calibrated", "raw", "both"), default="both")
     p.add_argument("--json", type=Path, help="also write the figures to this file")
+    p.add_argument("--cost", action="store_true",
+                   help="only the cost per update (paired rounds against the baseline)")
+    p.add_argument("--rounds", type=int, default=3, help="cost rounds (median; default 3)")
     args = p.parse_args(argv)
     cal = load_sensor_spec(VEHICLES_DIR / "iris.toml")
     raw = replace(cal, accel_bias_mg=SensorSpec().accel_bias_mg,
@@ -224,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         "ekf": [0.05, 0.2] if not args.quick else [0.2],
     }
     results: dict[str, dict[str, dict[str, float]]] = {}
-    for imu, spec in imus.items():
+    for imu, spec in (imus.items() if not args.cost else ()):
         results[imu] = {}
         print(f"\nIMU: {imu} (accel offset +-{spec.accel_bias_mg:g} mg, scale "
               f"{spec.accel_scale * 100:g} %, cross-axis {spec.accel_misalignment * 100:g} %; "
@@ -246,10 +269,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"{row['ours']:7.3f} {row['imufusion']:10.3f} {row['madgwick']:9.3f} "
                   f"{row['mahony']:7.3f} {row['ekf']:9.3f}", flush=True)
     s = make_stream("steps220", seed=args.seed, spec=cal, duration_s=10.0)
-    c = cost_us(s)
-    print(f"\ncost per update: ours {c['ours']:.2f} us ({c['ours'] / c['baseline']:.1f}x the "
-          f"baseline), imufusion {c['imufusion']:.2f} us; baseline (one "
-          f"geometry.quaternion.integrate) {c['baseline']:.2f} us")
+    c = cost_us(s, max(1, args.rounds))
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
+    print(f"\ncost per update: ours {c['ours']:.2f} us ({c['ratio']:.2f}x the "
+          f"baseline, median of {max(1, args.rounds)} paired rounds), imufusion "
+          f"{c['imufusion']:.2f} us; baseline (one geometry.quaternion.integrate) "
+          f"{c['baseline']:.2f} us; load average {load:.1f}")
+    c["load"] = load
     if args.json:
         args.json.write_text(json.dumps({"results": results, "cost_us": c}, indent=1))
     return 0

@@ -48,15 +48,14 @@ Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
 GRAVITY = 9.80665
-_DIAG = (np.arange(9), np.arange(9))
-_DIAG3 = (np.arange(3), np.arange(3))
-#: the magnetic heading corrects heading and gyro bias only, never tilt or accelerometer bias
 #: the heading needs the tilt: no magnetometer fusion while the tilt is this uncertain (rad^2)
 _MAG_TILT_VAR_MAX = math.radians(5.0) ** 2
-_HEADING_ONLY = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-#: ... and the gyro bias as well while gravity is fused in the same window (the tilt is known,
-#: so a heading residual is not a tilt error in disguise)
-_HEADING_AND_BIAS = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+#: an empty window (see AttitudeEkf._clear_window)
+_EMPTY_WINDOW = (0.0,) * 9 + (0.0, 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0, 0.0, 0, 0.0)
+#: series of cos(a/2) = 1 - a^2/8 + a^4/384 - a^6/46080 and sin(a/2)/a = 1/2 - a^2/48 +
+#: a^4/3840 - a^6/645120
+_C4, _C6 = 1.0 / 384.0, 1.0 / 46080.0
+_S2, _S4, _S6 = 1.0 / 48.0, 1.0 / 3840.0, 1.0 / 645120.0
 
 
 @dataclass
@@ -94,6 +93,13 @@ def _from_euler(roll: float, pitch: float, yaw: float) -> Quat:
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
+def _quad(P: list[list[float]], a: float, b: float, c: float) -> float:
+    """``v^T P[6:9, 6:9] v`` for ``v = (a, b, c)`` (the accelerometer-bias block)."""
+    p6, p7, p8 = P[6], P[7], P[8]
+    return (a * a * p6[6] + b * b * p7[7] + c * c * p8[8]
+            + 2.0 * (a * b * p6[7] + a * c * p6[8] + b * c * p7[8]))
+
+
 def _left_turn(dq: Quat, q: Quat) -> Quat:
     """``dq * q`` (a world-frame turn of ``q``), normalized."""
     aw, ax, ay, az = dq
@@ -126,7 +132,7 @@ class AttitudeEkf:
         self.bg = list(gyro_bias0)
         self.ba = list(accel_bias0)
         self._sigma0 = attitude_sigma0
-        self.P = self._initial_covariance()
+        self._P = self._initial_covariance()
         self.status = FusionStatus()
         self.fusions = 0
         self.accel_rejections = 0
@@ -140,22 +146,25 @@ class AttitudeEkf:
         self._clear_window()
         self._t_window = 0.0
         self._fuse_period = self.p.predict_us * 1e-6
+        self._fuse_due = self._fuse_period - 1e-9
 
-    def _initial_covariance(self) -> np.ndarray:
+    def _initial_covariance(self) -> list[list[float]]:
         p = self.p
-        return np.diag([self._sigma0 ** 2] * 3 + [p.gbias_init ** 2] * 3
-                       + [p.abias_init ** 2] * 3)
+        d = [self._sigma0 ** 2] * 3 + [p.gbias_init ** 2] * 3 + [p.abias_init ** 2] * 3
+        return [[d[i] if i == j else 0.0 for j in range(9)] for i in range(9)]
+
+    @property
+    def P(self) -> np.ndarray:
+        """The error-state covariance (9x9: attitude rad^2 in the world frame, gyro bias,
+        accelerometer bias), a copy."""
+        return np.array(self._P)
 
     def _clear_window(self) -> None:
-        self._fx = self._fy = self._fz = 0.0
-        self._r = [0.0] * 9
-        self._na = 0
+        # the window sums, one tuple (the per-sample step unpacks and repacks it: cheaper than
+        # twenty attribute updates): sum R_i (9, row-major), sum R_i f_i, accel samples,
+        # sum R_i m_i, mag samples, sum dt, samples, rad turned about the world vertical
+        self._w = _EMPTY_WINDOW
         self._clipped = False
-        self._mx = self._my = self._mz = 0.0
-        self._nm = 0
-        self._dt_sum = 0.0
-        self._n_r = 0
-        self._rot = 0.0  # rad turned about the world vertical in the window (scale factor)
 
     # -- start-up ----------------------------------------------------------------------------
     def initialize(self, accel: Vec3, mag: Vec3 | None) -> None:
@@ -169,7 +178,7 @@ class AttitudeEkf:
             self.q = attitude_from_accel_mag(accel, mag, decl)
             self._learn_mag_ref(mag)
         self.initialized = True
-        self.P = self._initial_covariance()
+        self._P = self._initial_covariance()
         self._clear_window()
 
     def _learn_mag_ref(self, mag: Vec3) -> None:
@@ -209,141 +218,165 @@ class AttitudeEkf:
             T = self._t_window
             self._clear_window()
             self._t_window = T
-        bg = self.bg
-        wx = gyro[0] - bg[0]
-        wy = gyro[1] - bg[1]
-        wz = gyro[2] - bg[2]
-        qw, qx, qy, qz = self.q
-        # q * exp(w dt): exact rotation of angle |w| dt about w
-        ax, ay, az = wx * dt, wy * dt, wz * dt
+        b0, b1, b2 = self.bg
+        g0, g1, g2 = gyro
+        ax = (g0 - b0) * dt
+        ay = (g1 - b1) * dt
+        az = (g2 - b2) * dt
+        # q * exp(w dt): the rotation of angle a = |w| dt about w; cos(a/2) and sin(a/2)/a by
+        # their series below 0.1 rad (error < 1e-15; a 1 kHz gyro's full scale is 0.035 rad)
         a2 = ax * ax + ay * ay + az * az
-        if a2 > 1e-12:
+        if a2 < 0.01:
+            c = 1.0 - a2 * (0.125 - a2 * (_C4 - a2 * _C6))
+            s = 0.5 - a2 * (_S2 - a2 * (_S4 - a2 * _S6))
+        else:
             a = math.sqrt(a2)
             s = math.sin(0.5 * a) / a
             c = math.cos(0.5 * a)
-        else:  # series: sin(a/2)/a = 1/2 - a^2/48
-            s = 0.5 - a2 / 48.0
-            c = 1.0 - a2 / 8.0
         dx, dy, dz = ax * s, ay * s, az * s
+        qw, qx, qy, qz = self.q
+        # unit times unit: the norm drifts by round-off only; renormalized at each fusion
         nw = qw * c - qx * dx - qy * dy - qz * dz
         nx = qw * dx + qx * c + qy * dz - qz * dy
         ny = qw * dy - qx * dz + qy * c + qz * dx
         nz = qw * dz + qx * dy - qy * dx + qz * c
-        k = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-        qw, qx, qy, qz = nw * k, nx * k, ny * k, nz * k
-        self.q = (qw, qx, qy, qz)
+        self.q = (nw, nx, ny, nz)
         # rotation matrix of the new attitude (body -> world)
-        xx, yy, zz = qx * qx, qy * qy, qz * qz
-        xy, xz, yz = qx * qy, qx * qz, qy * qz
-        wx_, wy_, wz_ = qw * qx, qw * qy, qw * qz
-        r00, r01, r02 = 1 - 2 * (yy + zz), 2 * (xy - wz_), 2 * (xz + wy_)
-        r10, r11, r12 = 2 * (xy + wz_), 1 - 2 * (xx + zz), 2 * (yz - wx_)
-        r20, r21, r22 = 2 * (xz - wy_), 2 * (yz + wx_), 1 - 2 * (xx + yy)
+        x2, y2, z2 = nx + nx, ny + ny, nz + nz
+        xx, yy, zz = nx * x2, ny * y2, nz * z2
+        xy, xz, yz = nx * y2, nx * z2, ny * z2
+        wx, wy, wz = nw * x2, nw * y2, nw * z2
+        r00, r01, r02 = 1.0 - (yy + zz), xy - wz, xz + wy
+        r10, r11, r12 = xy + wz, 1.0 - (xx + zz), yz - wx
+        r20, r21, r22 = xz - wy, yz + wx, 1.0 - (xx + yy)
+        (s00, s01, s02, s10, s11, s12, s20, s21, s22, fx, fy, fz, na, mx, my, mz, nm, t_sum, n_r,
+         rot) = self._w
         # the turn about the world vertical: a gyro scale-factor error becomes heading error
         d = r20 * ax + r21 * ay + r22 * az
-        self._rot += d if d > 0.0 else -d
-        r = self._r
-        r[0] += r00
-        r[1] += r01
-        r[2] += r02
-        r[3] += r10
-        r[4] += r11
-        r[5] += r12
-        r[6] += r20
-        r[7] += r21
-        r[8] += r22
+        rot += d if d > 0.0 else -d
         if accel is not None:
             f0, f1, f2 = accel
-            self._fx += r00 * f0 + r01 * f1 + r02 * f2
-            self._fy += r10 * f0 + r11 * f1 + r12 * f2
-            self._fz += r20 * f0 + r21 * f1 + r22 * f2
-            self._na += 1
+            fx += r00 * f0 + r01 * f1 + r02 * f2
+            fy += r10 * f0 + r11 * f1 + r12 * f2
+            fz += r20 * f0 + r21 * f1 + r22 * f2
+            na += 1
             if accel_clipped:
                 self._clipped = True
         if mag is not None:
             m0, m1, m2 = mag
-            self._mx += r00 * m0 + r01 * m1 + r02 * m2
-            self._my += r10 * m0 + r11 * m1 + r12 * m2
-            self._mz += r20 * m0 + r21 * m1 + r22 * m2
-            self._nm += 1
-        self._dt_sum += dt
-        self._t_window += dt
-        self._n_r += 1
-        if self._t_window >= self._fuse_period - 1e-9:
+            mx += r00 * m0 + r01 * m1 + r02 * m2
+            my += r10 * m0 + r11 * m1 + r12 * m2
+            mz += r20 * m0 + r21 * m1 + r22 * m2
+            nm += 1
+        self._w = (s00 + r00, s01 + r01, s02 + r02, s10 + r10, s11 + r11, s12 + r12,
+                   s20 + r20, s21 + r21, s22 + r22, fx, fy, fz, na, mx, my, mz, nm, t_sum + dt,
+                   n_r + 1, rot)
+        t = self._t_window + dt
+        if t >= self._fuse_due:
             self._t_window = 0.0
             self._fuse()
             return True
+        self._t_window = t
         return False
 
     # -- every fusion period -----------------------------------------------------------------
     def _fuse(self) -> None:
+        # plain floats on a 9x9 list of rows (P), the observations' sparsity written out: a
+        # fusion is about 1,500 float operations, cheaper than ~30 numpy calls on 3x3 and 9x9
+        # arrays (each a microsecond or more of call overhead) and no allocation of arrays
         p = self.p
-        n_r = self._n_r
-        T = self._dt_sum
+        (r00, r01, r02, r10, r11, r12, r20, r21, r22, fx, fy, fz, n_a, mx, my, mz, n_m, T, n_r,
+         rot) = self._w
         if n_r == 0 or T <= 0.0:
             self._clear_window()
             return
+        qw, qx, qy, qz = self.q
+        k = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        self.q = (qw * k, qx * k, qy * k, qz * k)
         q_before, bg_before, ba_before = self.q, list(self.bg), list(self.ba)
-        P = self.P
-        rs = self._r
+        P = self._P
         k = 1.0 / n_r
-        Rmean = np.array(rs).reshape(3, 3) * k
-        # covariance prediction over the window: d_theta += A d_bg, A = -sum(R_i) dt
-        A = Rmean * (-T)
-        P[0:3, :] += A @ P[3:6, :]
-        P[:, 0:3] += P[:, 3:6] @ A.T
+        # the window's mean rotation matrix (rows)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = (
+            r00 * k, r01 * k, r02 * k, r10 * k, r11 * k, r12 * k, r20 * k, r21 * k, r22 * k)
+        # covariance prediction over the window: d_theta += A d_bg, A = -sum(R_i) dt, i.e.
+        # P <- Phi P Phi^T with Phi = [[I, A, 0], [0, I, 0], [0, 0, I]]: rows 0-2 first, then
+        # columns 0-2 of the result
+        a00, a01, a02 = -T * r00, -T * r01, -T * r02
+        a10, a11, a12 = -T * r10, -T * r11, -T * r12
+        a20, a21, a22 = -T * r20, -T * r21, -T * r22
+        P3, P4, P5 = P[3], P[4], P[5]
+        P0, P1, P2 = P[0], P[1], P[2]
+        for j in range(9):
+            u, v, w = P3[j], P4[j], P5[j]
+            P0[j] += a00 * u + a01 * v + a02 * w
+            P1[j] += a10 * u + a11 * v + a12 * w
+            P2[j] += a20 * u + a21 * v + a22 * w
+        for row in P:
+            u, v, w = row[3], row[4], row[5]
+            row[0] += a00 * u + a01 * v + a02 * w
+            row[1] += a10 * u + a11 * v + a12 * w
+            row[2] += a20 * u + a21 * v + a22 * w
         q_g = p.gyr_noise ** 2 * T
         q_bg = p.gyr_b_noise ** 2 * T
         q_ba = p.acc_b_noise ** 2 * T
         # the gyro's scale-factor error: a heading uncertainty proportional to the angle turned
         # about the vertical (0.5 % of a 180 deg yaw step is 0.9 deg)
-        q_h = q_g + (p.gyr_scale * self._rot) ** 2
-        P[_DIAG] += np.array([q_g, q_g, q_h, q_bg, q_bg, q_bg, q_ba, q_ba, q_ba])
+        q_h = q_g + (p.gyr_scale * rot) ** 2
+        P0[0] += q_g
+        P1[1] += q_g
+        P2[2] += q_h
+        P3[3] += q_bg
+        P4[4] += q_bg
+        P5[5] += q_bg
+        P[6][6] += q_ba
+        P[7][7] += q_ba
+        P[8][8] += q_ba
         st = FusionStatus()
-        grav: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float, float],
-                    float] | None = None  # (H, P H^T, H P H^T, innovation, noise variance)
-        mag_meas: tuple[np.ndarray, float, float] | None = None
+        grav = False  # the gravity observation passed and is fused linearly
+        mag_meas: tuple[float, float, float, float] | None = None  # (h0, h1, y, r)
         align: tuple[float, float, float] | None = None  # bias-corrected mean specific force
         yaw_turn: float | None = None
         g = GRAVITY
+        y0 = y1 = y2 = r_acc = 0.0
+        h2 = 0.0
         # gravity: z = mean(R_i f_i) against (0, 0, -g) + R_mean b_a
-        if self._na > 0:
-            na = self._na
-            zx, zy, zz = self._fx / na, self._fy / na, self._fz / na
-            ba = self.ba
-            rm = Rmean.tolist()
-            y = (zx - (rm[0][0] * ba[0] + rm[0][1] * ba[1] + rm[0][2] * ba[2]),
-                 zy - (rm[1][0] * ba[0] + rm[1][1] * ba[1] + rm[1][2] * ba[2]),
-                 zz + g - (rm[2][0] * ba[0] + rm[2][1] * ba[1] + rm[2][2] * ba[2]))
+        if n_a > 0:
+            na = n_a
+            b0, b1, b2 = self.ba
+            y0 = fx / na - (r00 * b0 + r01 * b1 + r02 * b2)
+            y1 = fy / na - (r10 * b0 + r11 * b1 + r12 * b2)
+            y2 = fz / na + g - (r20 * b0 + r21 * b1 + r22 * b2)
             # magnitude of the bias-corrected specific force: g when only gravity is felt
-            zn = math.sqrt(y[0] * y[0] + y[1] * y[1] + (y[2] - g) ** 2)
+            zn = math.sqrt(y0 * y0 + y1 * y1 + (y2 - g) ** 2)
             r_acc = (p.acc_noise_sample ** 2) / na + (p.grav_noise * g) ** 2
-            H = np.zeros((3, 9))
-            H[0, 1] = g  # [g_f]x with g_f = (0, 0, -g)
-            H[1, 0] = -g
-            H[:, 6:9] = Rmean
-            PHt = P @ H.T
-            S = H @ PHt
-            S_diag = S.diagonal() + r_acc
+            # H = [[g_f]x, 0, R_mean] with g_f = (0, 0, -g): row 0 = (0, g, 0, 0,0,0, R row 0),
+            # row 1 = (-g, 0, 0, 0,0,0, R row 1), row 2 = (0, 0, 0, 0,0,0, R row 2); its
+            # innovation variance's diagonal, for the gates
+            s00 = (g * g * P1[1] + 2.0 * g * (r00 * P1[6] + r01 * P1[7] + r02 * P1[8])
+                   + _quad(P, r00, r01, r02))
+            s11 = (g * g * P0[0] - 2.0 * g * (r10 * P0[6] + r11 * P0[7] + r12 * P0[8])
+                   + _quad(P, r10, r11, r12))
+            s22 = _quad(P, r20, r21, r22)
             # the vertical component sees a tilt error only to second order (g theta^2 / 2):
             # without this term a large error (a bad start) would never pass the gate
-            tilt_var = P[0, 0] + P[1, 1]
-            S_diag[2] += 0.5 * (g * tilt_var) ** 2
-            gate = p.grav_gate
+            tilt_var = P0[0] + P1[1]
+            gg = p.grav_gate * p.grav_gate
             tilt_unknown = tilt_var > _MAG_TILT_VAR_MAX
             if self._realign and not self._clipped and abs(zn - g) <= p.acc_rej:
                 st.accel_reason = "gyro clipped: realigned"
-                align = (y[0], y[1], y[2] - g)
+                align = (y0, y1, y2 - g)
                 self._realign = False
-                P[2, :] = 0.0
-                P[:, 2] = 0.0
-                P[2, 2] = 1.0  # heading unknown: the magnetometer aligns it next
+                for row in P:
+                    row[2] = 0.0
+                P2[:] = [0.0] * 9
+                P2[2] = 1.0  # heading unknown: the magnetometer aligns it next
             elif self._clipped:
                 st.accel_reason = "accel clipping"
             elif abs(zn - g) > p.acc_rej:
                 st.accel_reason = f"accel {zn:.1f} m/s^2, not g"
-            elif (y[0] * y[0] > gate * gate * S_diag[0] or y[1] * y[1] > gate * gate * S_diag[1]
-                  or y[2] * y[2] > gate * gate * S_diag[2]):
+            elif (y0 * y0 > gg * (s00 + r_acc) or y1 * y1 > gg * (s11 + r_acc)
+                  or y2 * y2 > gg * (s22 + r_acc + 0.5 * (g * tilt_var) ** 2)):
                 st.accel_reason = "gravity gate"
             else:
                 st.accel_used = True
@@ -351,17 +384,17 @@ class AttitudeEkf:
                     # aligning: turn the estimate so that the measured gravity is vertical,
                     # exactly (a linear update from a large error leaves a residual that the
                     # accelerometer bias would then absorb); the bias is learned afterwards
-                    align = (y[0], y[1], y[2] - g)
+                    align = (y0, y1, y2 - g)
                 else:
-                    grav = (H, PHt, S, y, r_acc)
+                    grav = True
         # magnetic heading
-        if self._nm > 0:
-            nm = self._nm
-            mx, my, mz = self._mx / nm, self._my / nm, self._mz / nm
+        if n_m > 0:
+            nm = n_m
+            mx, my, mz = mx / nm, my / nm, mz / nm
             h2 = mx * mx + my * my
             strength = math.sqrt(h2 + mz * mz)
             inc = math.atan2(mz, math.sqrt(h2))
-            tilt_known = P[0, 0] + P[1, 1] <= _MAG_TILT_VAR_MAX
+            tilt_known = P0[0] + P1[1] <= _MAG_TILT_VAR_MAX
             if self.mag_strength_ref is None:
                 self.mag_strength_ref = strength
             if self.mag_inclination_ref is None and tilt_known and st.accel_used:
@@ -383,25 +416,25 @@ class AttitudeEkf:
                 # the full sensitivity, tilt terms (mN mD / h^2, mE mD / h^2) included: a tilt
                 # error shifts the measured heading by about tan(inclination) times itself,
                 # and S must know it. The gain on tilt and accelerometer bias is then cut
-                # (`_HEADING_ONLY`, covariance in Joseph form): a heading error is never
+                # (heading-only gain, covariance in Joseph form): a heading error is never
                 # explained as a tilt (with a compensating accelerometer bias the two are
                 # indistinguishable at rest), as PX4's heading fusion keeps mag off tilt.
-                hm = np.zeros(9)
-                hm[0] = mx * mz / h2
-                hm[1] = my * mz / h2
-                hm[2] = -1.0
+                # h = (mN mD / h^2, mE mD / h^2, -1, 0, ...)
+                hm0 = mx * mz / h2
+                hm1 = my * mz / h2
                 r_mag = (p.mag_noise ** 2) / (h2 * nm) + p.head_noise ** 2
-                s_m = float(hm @ P @ hm) + r_mag
+                s_m = (hm0 * hm0 * P0[0] + hm1 * hm1 * P1[1] + P2[2]
+                       + 2.0 * (hm0 * hm1 * P0[1] - hm0 * P0[2] - hm1 * P1[2]) + r_mag)
                 if yh * yh > p.mag_gate * p.mag_gate * s_m:
                     st.mag_reason = f"heading off {math.degrees(yh):.0f} deg"
-                elif P[2, 2] > _MAG_TILT_VAR_MAX:
+                elif P2[2] > _MAG_TILT_VAR_MAX:
                     # heading unknown (a start without magnetometer, a clipped gyro): align it
                     # exactly, as the tilt is aligned to gravity
                     st.mag_used = True
                     yaw_turn = -yh
                 else:
                     st.mag_used = True
-                    mag_meas = (hm, yh, r_mag)
+                    mag_meas = (hm0, hm1, yh, r_mag)
         if align is not None:
             self.alignments += 1
             self._align_tilt(align, P)
@@ -410,48 +443,104 @@ class AttitudeEkf:
             self.alignments += 1
             half = 0.5 * yaw_turn
             self.q = _left_turn((math.cos(half), 0.0, 0.0, math.sin(half)), self.q)
-            P[2, :] = 0.0
-            P[:, 2] = 0.0
-            P[2, 2] = (p.mag_noise / math.sqrt(h2)) ** 2 + p.head_noise ** 2
+            for row in P:
+                row[2] = 0.0
+            P2[:] = [0.0] * 9
+            P2[2] = (p.mag_noise / math.sqrt(h2)) ** 2 + p.head_noise ** 2
             mag_meas = None
-        if grav is not None or mag_meas is not None:
+        if grav or mag_meas is not None:
             # gravity (a 3-vector), then the heading, both innovations taken at the same
             # linearization point: dx accumulates, P shrinks per observation
-            dx = np.zeros(9)
-            if grav is not None:
-                H, PHt, S, y, r_acc = grav
-                S[_DIAG3] += r_acc
-                K = np.linalg.solve(S, PHt.T).T
-                dx = K @ np.array(y)
-                P -= K @ PHt.T
+            dx = [0.0] * 9
+            if grav:
+                # PHt = P H^T (9x3), column by column from H's sparsity
+                c0 = [g * row[1] + r00 * row[6] + r01 * row[7] + r02 * row[8] for row in P]
+                c1 = [-g * row[0] + r10 * row[6] + r11 * row[7] + r12 * row[8] for row in P]
+                c2 = [r20 * row[6] + r21 * row[7] + r22 * row[8] for row in P]
+                # S = H P H^T + r_acc I (symmetric 3x3): H row . PHt column
+                s00 = g * c0[1] + r00 * c0[6] + r01 * c0[7] + r02 * c0[8] + r_acc
+                s01 = g * c1[1] + r00 * c1[6] + r01 * c1[7] + r02 * c1[8]
+                s02 = g * c2[1] + r00 * c2[6] + r01 * c2[7] + r02 * c2[8]
+                s11 = -g * c1[0] + r10 * c1[6] + r11 * c1[7] + r12 * c1[8] + r_acc
+                s12 = -g * c2[0] + r10 * c2[6] + r11 * c2[7] + r12 * c2[8]
+                s22 = r20 * c2[6] + r21 * c2[7] + r22 * c2[8] + r_acc
+                # S^-1 by cofactors (S is positive definite: r_acc > 0)
+                i00 = s11 * s22 - s12 * s12
+                i01 = s02 * s12 - s01 * s22
+                i02 = s01 * s12 - s02 * s11
+                det = s00 * i00 + s01 * i01 + s02 * i02
+                inv = 1.0 / det
+                i00 *= inv
+                i01 *= inv
+                i02 *= inv
+                i11 = (s00 * s22 - s02 * s02) * inv
+                i12 = (s02 * s01 - s00 * s12) * inv
+                i22 = (s00 * s11 - s01 * s01) * inv
+                # K = PHt S^-1; dx = K y; P -= K PHt^T
+                e0 = i00 * y0 + i01 * y1 + i02 * y2  # S^-1 y
+                e1 = i01 * y0 + i11 * y1 + i12 * y2
+                e2 = i02 * y0 + i12 * y1 + i22 * y2
+                k0 = [0.0] * 9
+                k1 = [0.0] * 9
+                k2 = [0.0] * 9
+                for i in range(9):
+                    u, v, w = c0[i], c1[i], c2[i]
+                    dx[i] = u * e0 + v * e1 + w * e2
+                    k0[i] = u * i00 + v * i01 + w * i02
+                    k1[i] = u * i01 + v * i11 + w * i12
+                    k2[i] = u * i02 + v * i12 + w * i22
+                for i in range(9):
+                    a, b, c = k0[i], k1[i], k2[i]
+                    row = P[i]
+                    for j in range(9):
+                        row[j] -= a * c0[j] + b * c1[j] + c * c2[j]
             if mag_meas is not None:
-                h, y0, r = mag_meas
-                ph = P @ h
-                s_ = float(h @ ph) + r
-                kk = ph * (_HEADING_AND_BIAS if st.accel_used else _HEADING_ONLY) / s_
-                dx += kk * (y0 - float(h @ dx))
-                # Joseph form for a gain that is not the optimal one
-                kp = np.outer(kk, ph)
-                P += s_ * np.outer(kk, kk) - kp - kp.T
+                hm0, hm1, yh, r = mag_meas
+                # ph = P h with h = (hm0, hm1, -1, 0, ...)
+                ph = [hm0 * row[0] + hm1 * row[1] - row[2] for row in P]
+                s_ = hm0 * ph[0] + hm1 * ph[1] - ph[2] + r
+                # the gain, cut to heading (and the gyro bias when gravity was fused in the
+                # same window: the tilt is known, so a heading residual is no tilt in disguise)
+                idx = (2, 5) if st.accel_used else (2,)
+                innov = yh - (hm0 * dx[0] + hm1 * dx[1] - dx[2])
+                kk = {i: ph[i] / s_ for i in idx}
+                for i, ki in kk.items():
+                    dx[i] += ki * innov
+                # Joseph form for a gain that is not the optimal one: P += s kk kk^T - kk ph^T
+                # - ph kk^T (kk is zero off idx)
+                for i, ki in kk.items():
+                    row = P[i]
+                    for j in range(9):
+                        row[j] -= ki * ph[j]
+                    for j in range(9):
+                        P[j][i] -= ph[j] * ki
+                    for i2, ki2 in kk.items():
+                        P[i][i2] += s_ * ki * ki2
             self._apply(dx)
-        P += P.T
-        P *= 0.5
+        # symmetrize
+        for i in range(9):
+            row = P[i]
+            for j in range(i + 1, 9):
+                m = 0.5 * (row[j] + P[j][i])
+                row[j] = m
+                P[j][i] = m
         self.status = st
         self.fusions += 1
-        if not st.accel_used and self._na > 0:
+        if not st.accel_used and n_a > 0:
             self.accel_rejections += 1
-        if not st.mag_used and self._nm > 0:
+        if not st.mag_used and n_m > 0:
             self.mag_rejections += 1
         q = self.q
+        total = sum(map(sum, P))
         if not (math.isfinite(q[0] + q[1] + q[2] + q[3]) and math.isfinite(sum(self.bg))
-                and math.isfinite(sum(self.ba)) and math.isfinite(float(P.sum()))
-                and P[0, 0] > 0.0 and P[1, 1] > 0.0 and P[2, 2] > 0.0):
+                and math.isfinite(sum(self.ba)) and math.isfinite(total)
+                and P0[0] > 0.0 and P1[1] > 0.0 and P2[2] > 0.0):
             self.q, self.bg, self.ba = q_before, bg_before, ba_before
-            self.P = self._initial_covariance()
+            self._P = self._initial_covariance()
             self.numeric_resets += 1
         self._clear_window()
 
-    def _align_tilt(self, f_world: Vec3, P: np.ndarray) -> None:
+    def _align_tilt(self, f_world: Vec3, P: list[list[float]]) -> None:
         """Turn the estimate (about a horizontal axis) so that ``f_world`` (the mean specific
         force in the estimated world frame, bias removed) points straight up, as ``(0, 0,
         -g)``; the tilt uncertainty becomes what one accelerometer reading leaves (its
@@ -471,21 +560,23 @@ class AttitudeEkf:
             self.q = _left_turn((math.cos(h), ax * sh, ay * sh, 0.0), self.q)
         var = (self.p.abias_init / GRAVITY) ** 2
         for i in (0, 1):
-            P[i, :] = 0.0
-            P[:, i] = 0.0
-            P[i, i] = var
+            for row in P:
+                row[i] = 0.0
+            P[i][:] = [0.0] * 9
+            P[i][i] = var
 
-    def _apply(self, dx: np.ndarray) -> None:
+    def _apply(self, dx: list[float]) -> None:
         """Inject the error estimate: q <- exp(d_theta) * q, biases += d_b (clamped)."""
-        tx, ty, tz = float(dx[0]), float(dx[1]), float(dx[2])
+        tx, ty, tz = dx[0], dx[1], dx[2]
         a = math.sqrt(tx * tx + ty * ty + tz * tz)
         if a > 1e-12:
             s = math.sin(0.5 * a) / a
             self.q = _left_turn((math.cos(0.5 * a), tx * s, ty * s, tz * s), self.q)
         lg, la = self.p.gyr_b_lim, self.p.abl_lim
+        bg, ba = self.bg, self.ba
         for i in range(3):
-            self.bg[i] = min(lg, max(-lg, self.bg[i] + float(dx[3 + i])))
-            self.ba[i] = min(la, max(-la, self.ba[i] + float(dx[6 + i])))
+            bg[i] = min(lg, max(-lg, bg[i] + dx[3 + i]))
+            ba[i] = min(la, max(-la, ba[i] + dx[6 + i]))
 
     # -- outputs -----------------------------------------------------------------------------
     def rates(self, gyro: Vec3) -> Vec3:
