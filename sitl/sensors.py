@@ -221,6 +221,10 @@ class SensorSample(NamedTuple):
     fields_updated: int
 
 
+#: ``SensorSample(*fields)`` without the generated ``__new__``'s argument handling
+_new_sample = tuple.__new__
+
+
 def isa_pressure(altitude_m: float) -> float:
     """ISA pressure (Pa) at a geopotential altitude AMSL (m), troposphere."""
     return ISA_P0 * (1.0 - ISA_LAPSE * altitude_m / ISA_T0) ** ISA_EXP
@@ -314,6 +318,7 @@ class SensorModel:
         self._count = 0  # physics steps seen
         self._n = 0  # IMU samples made
         self._v_prev: Vec3 | None = None
+        self._vibrating = bool(spec.vibration_accel or spec.vibration_gyro)
         self._mag: Vec3 = (0.0, 0.0, 0.0)
         self._baro: tuple[float, float] = (isa_pressure(home_alt_m), home_alt_m)
         self.last: SensorSample | None = None
@@ -353,8 +358,13 @@ class SensorModel:
         f = _rot_inv(q, (a[0], a[1], a[2] - GRAVITY))
         w = w_body
         spec = self.spec
-        n = self._normals()
-        if spec.vibration_accel or spec.vibration_gyro:
+        i = self._i  # self._normals(), inlined (this runs at the IMU rate)
+        if i >= self.BLOCK:
+            self._noise = self.rng.standard_normal((self.BLOCK, 17)).tolist()
+            i = 0
+        n = self._noise[i]
+        self._i = i + 1
+        if self._vibrating:
             f, w = self._vibrate(f, w, rotor_speed)
         gb, ab = self._gb, self._ab
         gm, am = self._gm, self._am
@@ -382,9 +392,12 @@ class SensorModel:
         gyro = (g0, g1, g2)
         accel = (a0, a1, a2)
         sgw, saw = self._sgw, self._saw
-        for i in range(3):
-            gb[i] += sgw * n[6 + i]
-            ab[i] += saw * n[9 + i]
+        gb[0] += sgw * n[6]
+        gb[1] += sgw * n[7]
+        gb[2] += sgw * n[8]
+        ab[0] += saw * n[9]
+        ab[1] += saw * n[10]
+        ab[2] += saw * n[11]
         fields_updated = FIELDS_ACCEL | FIELDS_GYRO
         m = self._n
         self._n = m + 1
@@ -402,8 +415,8 @@ class SensorModel:
             p = isa_pressure(alt) + self._baro_drift + spec.baro_noise_pa * n[16]
             self._baro = (p, isa_altitude(p))
             fields_updated |= FIELDS_BARO
-        s_ = SensorSample(time_us, accel, gyro, self._mag, self._baro[0], self._baro[1],
-                          spec.temperature_c, fields_updated)
+        s_ = _new_sample(SensorSample, (time_us, accel, gyro, self._mag, self._baro[0],
+                                        self._baro[1], spec.temperature_c, fields_updated))
         self.last = s_
         return s_
 

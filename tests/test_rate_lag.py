@@ -125,3 +125,31 @@ def test_the_core_keeps_the_rate_lag_across_a_parameter_change():
     core.set_params(default_params())  # the law is rebuilt: the lag stays
     assert isinstance(core.controller, SlerpAttitudeController)
     assert core.controller.rate_lag_s == 0.0056
+
+
+@pytest.mark.parametrize("cutoff_hz, notch_hz", [(40.0, 0.0), (90.0, 0.0), (40.0, 120.0)])
+def test_the_control_filter_is_pxs_filters_bit_for_bit(cutoff_hz: float, notch_hz: float) -> None:
+    """The control-rate filter (its low pass inlined on the default path) gives exactly what
+    PX4's LowPassFilter2p (after NotchFilter) gives, from the steady start on the first
+    sample."""
+    from fc.estimation.gyro_filters import LowPassFilter2p, NotchFilter
+
+    rng = np.random.default_rng(2)
+    xs = rng.normal(scale=2.0, size=(2000, 3)).tolist()
+    f = ControlGyroFilter(cutoff_hz, notch_hz, 20.0)
+    lp = [LowPassFilter2p(1000.0, cutoff_hz) for _ in range(3)]
+    nf = [NotchFilter() for _ in range(3)]
+    for k, x in enumerate(xs):
+        got = f((x[0], x[1], x[2]), 0.001)
+        want = []
+        for i in range(3):
+            v = x[i]
+            if notch_hz > 0.0:
+                if k == 0:
+                    nf[i].set_parameters(1000.0, notch_hz, 20.0)
+                    nf[i].reset(v)
+                v = nf[i].apply(v)
+            if k == 0:
+                lp[i].reset(x[i])
+            want.append(lp[i].apply(v))
+        assert got == tuple(want)

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Lockstep speed of the estimator path against the truth path: both processes for real.
 
-    .venv/bin/python tools/bench_sensor_path.py [--seconds 10] [--rounds 3]
+    .venv/bin/python tools/bench_sensor_path.py [--seconds 10] [--rounds 3] [--steady]
 
 Each round flies the same scenario (arm, a 30 deg roll step every second) on the test stand,
 ``python -m sitl --lockstep`` against ``python -m fc --lockstep``, once on the truth path and
@@ -37,6 +37,7 @@ def _port() -> int:
 
 
 def _scenario(seconds: float, folder: Path) -> Path:
+    folder.mkdir(exist_ok=True)
     lines = ['name = "bench"', "thrust = 0.52", f"duration_s = {seconds}", "[[event]]",
              "t = 0.1", "arm = true"]
     t, sign = 0.5, 1
@@ -83,23 +84,36 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per flight")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--steady", action="store_true",
+                    help="leave the process start-up out: each path also flies a 1-s flight, "
+                         "and the figures are the difference (the steady per-period cost)")
     args = ap.parse_args(argv)
-    periods = args.seconds * 500
+    short = 1.0 if args.steady else 0.0
+    if args.steady and args.seconds <= short + 1.0:
+        ap.error("--steady needs --seconds above 2")
+    periods = (args.seconds - short) * 500
     ratios_wall, ratios_cpu = [], []
     with tempfile.TemporaryDirectory() as tmp:
         scen = _scenario(args.seconds, Path(tmp))
+        scen_short = _scenario(short, Path(tmp) / "short") if args.steady else scen
         for r in range(args.rounds):
             wt, ct = run(False, args.seconds, scen)
             we, ce = run(True, args.seconds, scen)
+            if args.steady:  # minus the same flights' first second and start-up
+                w0, c0 = run(False, short, scen_short)
+                w1, c1 = run(True, short, scen_short)
+                wt, ct, we, ce = wt - w0, ct - c0, we - w1, ce - c1
             ratios_wall.append(we / wt)
             ratios_cpu.append(ce / ct)
             print(f"round {r + 1}: truth {wt / periods * 1e6:.0f} us wall, {ct / periods * 1e6:.0f}"
                   f" us CPU per period; estimator {we / periods * 1e6:.0f} us wall, "
                   f"{ce / periods * 1e6:.0f} us CPU; ratio wall {we / wt:.2f}, CPU {ce / ct:.2f}",
                   flush=True)
+    what = ("steady: start-up and the first second left out" if args.steady else
+            "includes process start-up, the same for both")
     print(f"estimator path / truth path, median of {args.rounds}: wall "
           f"{statistics.median(ratios_wall):.2f}x, CPU {statistics.median(ratios_cpu):.2f}x "
-          f"(includes process start-up, the same for both)")
+          f"({what}); load average {os.getloadavg()[0]:.1f}")
     return 0
 
 

@@ -8,6 +8,8 @@ LowPassFilter2p and NotchFilter); this module only wires three of each into the 
 
 from __future__ import annotations
 
+import math
+
 from fc.estimation.gyro_filters import LowPassFilter2p, NotchFilter
 
 Vec3 = tuple[float, float, float]
@@ -61,6 +63,10 @@ class ControlGyroFilter:
         self._use_notch = False
         #: the filters' low-frequency lag, s (`control_gyro_delay_s`); 0 until designed
         self.delay_s = 0.0
+        # the low pass alone (the default), inlined: its coefficients and the three axes'
+        # states (d1, d2 each), the same arithmetic as LowPassFilter2p.apply
+        self._lp_c: tuple[float, float, float, float, float] | None = None
+        self._lp_d = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     def _design(self, dt: float, w: Vec3) -> None:
         self._fs = fs = 1.0 / dt
@@ -72,6 +78,18 @@ class ControlGyroFilter:
                 fs, self.notch_hz, self.notch_bw_hz)
             if self._use_notch:
                 self._nf[i].reset(w[i])
+        lp0 = self._lp[0]
+        if not self._use_notch and lp0.cutoff_freq_hz > 0.0:
+            (b0, b1, b2), (a1, a2) = lp0.coefficients
+            self._lp_c = (b0, b1, b2, a1, a2)
+            k = 1.0 + a1 + a2  # steady state on the first sample, as LowPassFilter2p.reset
+            xs = [v if math.isfinite(v) else 0.0 for v in w]
+            d = [x / k if abs(k) > 1.1920929e-07 and math.isfinite(x / k) else x for x in xs]
+            # ... and reset's own apply of that sample (then __call__ applies it again)
+            e = [x - di * a1 - di * a2 for x, di in zip(xs, d, strict=True)]
+            self._lp_d = (e[0], d[0], e[1], d[1], e[2], d[2])
+        else:
+            self._lp_c = None
         self.delay_s = control_gyro_delay_s(fs, self.cutoff_hz,
                                             self.notch_hz if self._use_notch else 0.0,
                                             self.notch_bw_hz)
@@ -80,6 +98,16 @@ class ControlGyroFilter:
         if self._fs == 0.0 and dt > 0.0:
             self._design(dt, w)
         x, y, z = w
+        c = self._lp_c
+        if c is not None:
+            b0, b1, b2, a1, a2 = c
+            x1, x2, y1, y2, z1, z2 = self._lp_d
+            dx = x - x1 * a1 - x2 * a2
+            dy = y - y1 * a1 - y2 * a2
+            dz = z - z1 * a1 - z2 * a2
+            self._lp_d = (dx, x1, dy, y1, dz, z1)
+            return (dx * b0 + x1 * b1 + x2 * b2, dy * b0 + y1 * b1 + y2 * b2,
+                    dz * b0 + z1 * b1 + z2 * b2)
         if self._use_notch:
             nf = self._nf
             x, y, z = nf[0].apply(x), nf[1].apply(y), nf[2].apply(z)

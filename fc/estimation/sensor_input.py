@@ -78,12 +78,7 @@ class SensorInput:
         self.imu_period_s = imu_period_s
         self.fault: str | None = "no IMU data yet"
         self.control_gyro_filter: Callable[[Vec3, float], Vec3] | None = None
-        p = self.params
-        if p.gyro_cutoff_hz > 0.0 or p.gyro_nf0_hz > 0.0:
-            from fc.estimation.control_gyro import ControlGyroFilter
-
-            self.control_gyro_filter = ControlGyroFilter(p.gyro_cutoff_hz, p.gyro_nf0_hz,
-                                                         p.gyro_nf0_bw_hz)
+        self._build_filter()
         self.rates: Vec3 = (0.0, 0.0, 0.0)
         self._last_us: int | None = None  # time of the last valid sample
         self._last_raw: tuple[float, ...] | None = None
@@ -92,6 +87,24 @@ class SensorInput:
         self._acc_rej_s = self._mag_rej_s = 0.0  # how long each has been rejected
         self._acc_told = self._mag_told = False
         self._frozen = False
+
+    def _build_filter(self) -> None:
+        p = self.params
+        self.control_gyro_filter = None
+        if p.gyro_cutoff_hz > 0.0 or p.gyro_nf0_hz > 0.0:
+            from fc.estimation.control_gyro import ControlGyroFilter
+
+            self.control_gyro_filter = ControlGyroFilter(p.gyro_cutoff_hz, p.gyro_nf0_hz,
+                                                         p.gyro_nf0_bw_hz)
+
+    def set_params(self, params: EstimatorParams) -> None:
+        """New tuning in flight (the ground station's PARAM_SET): the estimate is kept; the
+        control-rate filters are rebuilt if theirs changed (designed on the next sample)."""
+        old, self.params = self.params, params
+        self.ekf.set_params(params)
+        if (params.gyro_cutoff_hz, params.gyro_nf0_hz, params.gyro_nf0_bw_hz) != (
+                old.gyro_cutoff_hz, old.gyro_nf0_hz, old.gyro_nf0_bw_hz):
+            self._build_filter()
 
     def _say(self, severity: int, text: str) -> None:
         self.stats.events.append((severity, text))
@@ -182,7 +195,8 @@ class SensorInput:
                       else "IMU back: EKF restarted")
         st.samples += 1
         fused = ekf.update_imu(gyro, accel if has_acc else None, dt, m, clipped_a, clipped_g)
-        w = ekf.rates(gyro)
+        b0, b1, b2 = ekf.bg  # ekf.rates(gyro), inlined
+        w = (g0 - b0, g1 - b1, g2 - b2)
         f = self.control_gyro_filter
         self.rates = f(w, dt) if f is not None else w
         if fused:
