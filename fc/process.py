@@ -160,7 +160,7 @@ class FlightController:
         if options.attitude_source == "estimator":
             from fc.estimation.fc_link import SensorPath
 
-            self.sensor_path = SensorPath(self.codec_sim, self.core)
+            self.sensor_path = SensorPath(self.codec_sim, self.core, store=self.store)
         elif options.attitude_source != "truth":
             raise ValueError(f"attitude source must be truth or estimator, got "
                              f"{options.attitude_source!r}")

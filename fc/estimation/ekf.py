@@ -148,6 +148,13 @@ class AttitudeEkf:
         self._fuse_period = self.p.predict_us * 1e-6
         self._fuse_due = self._fuse_period - 1e-9
 
+    def set_params(self, params: EstimatorParams) -> None:
+        """New tuning in flight (a PARAM_SET): the state and covariance are kept; the next
+        fusion uses the new values (a new ``EKF2_PREDICT_US`` from the next window)."""
+        self.p = params
+        self._fuse_period = params.predict_us * 1e-6
+        self._fuse_due = self._fuse_period - 1e-9
+
     def _initial_covariance(self) -> list[list[float]]:
         p = self.p
         d = [self._sigma0 ** 2] * 3 + [p.gbias_init ** 2] * 3 + [p.abias_init ** 2] * 3

@@ -31,10 +31,16 @@ class SensorPath:
     Args:
         codec: the flight controller's simulator-side codec (counts the packets).
         core: the FlightCore (its ``attitude_fault``, ``disarm`` and events are used).
-        params: estimator tuning.
+        params: estimator tuning (when no ``store``).
+        store: the parameter store (fc/params/store.py): its ``estimator`` table is followed,
+            so a PARAM_SET of an EKF2_* parameter takes effect at the next tick.
     """
 
-    def __init__(self, codec: Any, core: Any, params: EstimatorParams | None = None) -> None:
+    def __init__(self, codec: Any, core: Any, params: EstimatorParams | None = None,
+                 store: Any = None) -> None:
+        self.store = store
+        if store is not None:
+            params = store.estimator
         self.input = SensorInput(params)
         self.core = core
         self._hil = FastUnpacker(codec, mavlink.MAVLink_hil_sensor_message)
@@ -98,6 +104,9 @@ class SensorPath:
         if got is None or got[1] != SIM_COMPONENT_ID:
             return None
         log(data)
+        store = self.store
+        if store is not None and store.estimator is not self.input.params:
+            self.input.set_params(store.estimator)  # a PARAM_SET (the tables are frozen)
         t_ms = int(got[2][1])
         est = self.input.tick(t_ms * 1000)
         core = self.core

@@ -1,7 +1,11 @@
 """All of the flight controller's parameters behind one name table, with persistence.
 
-Two typed tables are joined: the attitude law's (`fc.params.table.ATTITUDE_PARAMS`, gains, limits,
-airframe estimates) and the process's own (`FC_PARAMS`: timeouts, pre-arm limits). Values
+Three typed tables are joined: the attitude law's (`fc.params.table.ATTITUDE_PARAMS`, gains, limits,
+airframe estimates), the process's own (`FC_PARAMS`: timeouts, pre-arm limits) and the onboard
+estimator's (`fc.estimation.params.ESTIMATOR_PARAMS`: EKF2_* and the sensor path's checks). A
+name both the attitude and the estimator table carry (PX4's ``IMU_GYRO_*`` gyro filters: one
+parameter in PX4, used by the PX4 chain and by the sensor path's control rates) is listed once,
+as the attitude table's, and setting it sets both. Values
 persist in MAVProxy's ``.parm`` format (``NAME VALUE`` per line, ``#`` comments), written
 atomically (temporary file, fsync, rename), so a crash mid-save leaves the old file intact.
 """
@@ -16,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from fc.core import FcConfig
+from fc.estimation.params import ESTIMATOR_PARAMS, EstimatorParams
 from fc.params.table import (
     ATTITUDE_PARAMS,
     AttitudeParams,
@@ -141,10 +146,20 @@ class ParamStore:
         self.path = path
         self.attitude: AttitudeParams = params_from_mapping({})
         self.config = FcConfig()
-        self.specs: tuple[ParamSpec, ...] = tuple(ATTITUDE_PARAMS) + FC_PARAMS
+        self.estimator = EstimatorParams()
+        att_names = {s.name for s in ATTITUDE_PARAMS}
+        #: estimator names the attitude table carries too (set together, listed once)
+        self._shared = {s.name for s in ESTIMATOR_PARAMS if s.name in att_names}
+        own_est = tuple(s for s in ESTIMATOR_PARAMS if s.name not in att_names)
+        self.specs: tuple[ParamSpec, ...] = tuple(ATTITUDE_PARAMS) + FC_PARAMS + own_est
         self.names = [s.name for s in self.specs]
         self._index = {s.name: i for i, s in enumerate(self.specs)}
         self._fc_names = {s.name for s in FC_PARAMS}
+        self._est_names = {s.name for s in own_est}
+        # the shared ones start from the attitude table's values
+        for name in self._shared:
+            self.estimator = table_with(self.estimator, ESTIMATOR_PARAMS, name,
+                                        self.value(name))
 
     # -- reading -----------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -156,7 +171,8 @@ class ParamStore:
 
     def value(self, name: str) -> float:
         spec = self.specs[self._index[name]]
-        obj: Any = self.config if name in self._fc_names else self.attitude
+        obj: Any = (self.config if name in self._fc_names else
+                    self.estimator if name in self._est_names else self.attitude)
         return float(getattr(obj, spec.field))
 
     def entry(self, key: str | int) -> ParamEntry | None:
@@ -184,6 +200,13 @@ class ParamStore:
             raise ParamError(f"unknown parameter {name!r}")
         if name in self._fc_names:
             self.config = table_with(self.config, FC_PARAMS, name, value)
+        elif name in self._est_names:
+            self.estimator = table_with(self.estimator, ESTIMATOR_PARAMS, name, value)
+        elif name in self._shared:  # both or neither
+            attitude = with_param(self.attitude, name, value)
+            self.estimator = table_with(self.estimator, ESTIMATOR_PARAMS, name,
+                                        float(getattr(attitude, spec.field)))
+            self.attitude = attitude
         else:
             self.attitude = with_param(self.attitude, name, value)
 
