@@ -95,3 +95,24 @@ def test_scalar_fusion_equals_the_matrix_equations(seed: int) -> None:
     assert ekf.ba == pytest.approx(ba0 + dx[6:9], rel=1e-7, abs=1e-12)
     assert ekf.P == pytest.approx(P_ref, rel=1e-6, abs=1e-14)
     assert np.all(np.linalg.eigvalsh(ekf.P) > 0.0)
+
+
+@pytest.mark.parametrize("alpha", [50.0, 250.0, -400.0])  # rad/s^2
+def test_gyro_samples_are_integrated_to_second_order(alpha: float) -> None:
+    """A body spun up from rest at constant angular acceleration about an oblique axis,
+    sampled at 1 kHz (each sample the rate at its instant, as the simulator's gyro): the
+    estimator's attitude turns by alpha t^2 / 2 to round-off, where integrating each sample's
+    rate over the interval before it would lead by alpha t dt / 2."""
+    axis = np.array([0.6, -0.48, 0.64])
+    dt, n = 0.001, 100
+    ekf = AttitudeEkf(q0=qm.IDENTITY)
+    ekf.update_imu((0.0, 0.0, 0.0), None, dt)  # the sample at t = 0: at rest
+    for k in range(1, n + 1):
+        w = alpha * k * dt * axis
+        ekf.update_imu((float(w[0]), float(w[1]), float(w[2])), None, dt)
+    t = n * dt
+    angle = 0.5 * alpha * t * t
+    want = qm.from_axis_angle(tuple(axis), angle)
+    err = 2.0 * math.acos(min(1.0, abs(sum(a * b for a, b in zip(ekf.q, want, strict=True)))))
+    lead = abs(0.5 * alpha * t * dt)  # the end-sample rule's error at t
+    assert err < 1e-3 * lead

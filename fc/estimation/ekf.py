@@ -141,6 +141,7 @@ class AttitudeEkf:
         self.alignments = 0  # exact re-alignments of tilt or heading (start, clipped gyro)
         self.clipped_samples = 0
         self._realign = False  # a clipped gyro: align tilt and heading at the next chance
+        self._g_prev: Vec3 | None = None  # the previous gyro sample (trapezoid)
         self.mag_strength_ref: float | None = None  # gauss, from the first reading
         self.mag_inclination_ref: float | None = None  # rad, once the tilt is known
         self._clear_window()
@@ -227,6 +228,14 @@ class AttitudeEkf:
             self._t_window = T
         b0, b1, b2 = self.bg
         g0, g1, g2 = gyro
+        hp = self._g_prev
+        self._g_prev = gyro
+        if hp is not None:
+            # the rate over the interval: the mean of its two end samples (trapezoid, second
+            # order for a sampled rate; the end sample alone leads the attitude while the body
+            # accelerates, by half the rate change times the interval: 0.36 deg on a 720 deg/s
+            # step at 1 kHz, given back while it brakes)
+            g0, g1, g2 = 0.5 * (g0 + hp[0]), 0.5 * (g1 + hp[1]), 0.5 * (g2 + hp[2])
         ax = (g0 - b0) * dt
         ay = (g1 - b1) * dt
         az = (g2 - b2) * dt
