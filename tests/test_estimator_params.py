@@ -132,3 +132,23 @@ def test_estimator_parameters_persist_in_the_parm_file(tmp_path: Path) -> None:
     # the bad line refused (the default kept), the good ones applied
     assert bad.estimator.head_noise == EstimatorParams().head_noise
     assert bad.estimator.mag_gate == 5.0
+
+
+def test_px4s_chain_gets_the_rates_unfiltered_the_slerp_law_filtered() -> None:
+    """PX4's chain filters the rates itself (its GyroPipeline, as on the truth path): on the
+    sensor path it must get them before the control filters, or it would filter twice."""
+    from fc.control.px4.chain import Px4Chain
+    from fc.params.table import with_param
+
+    for controller in (0, 1):
+        b = Bench()
+        b.core.set_params(with_param(b.store.attitude, "ATT_CONTROLLER", controller))
+        assert isinstance(b.core.controller, Px4Chain) == (controller == 1)
+        path = SensorPath(MavCodec(1, 1), b.core, store=b.store)
+        sim = Sim()
+        sim.core.on_actuator(0, (0.8, 0.2, 0.8, 0.2), 128)  # spin it: rates that change
+        for _ in range(20):
+            assert path.on_datagram(sim.period(), lambda p: None) is True
+            want = path.input.rates_raw if controller == 1 else path.input.rates
+            assert path.answer[2] == want
+        assert path.input.rates != path.input.rates_raw

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from fc.control.px4.chain import Px4Chain
 from fc.estimation.params import EstimatorParams
 from fc.estimation.sensor_input import SensorInput
 from protocol.mavlink import FastUnpacker, mavlink
@@ -119,7 +120,10 @@ class SensorPath:
         else:
             core.attitude_fault = None
             self._q_last = est[0]
-            self.answer = (t_ms, est[0], est[1])
+            # PX4's chain filters the rates itself (its GyroPipeline at IMU_GYRO_CUTOFF, as
+            # on the truth path): it gets them unfiltered, or it would filter them twice
+            rates = self.input.rates_raw if isinstance(core.controller, Px4Chain) else est[1]
+            self.answer = (t_ms, est[0], rates)
             lag = getattr(self.input.control_gyro_filter, "delay_s", 0.0)
             if lag != self._rate_lag:  # the filters are designed on the first sample
                 self._rate_lag = lag

@@ -80,6 +80,9 @@ class SensorInput:
         self.control_gyro_filter: Callable[[Vec3, float], Vec3] | None = None
         self._build_filter()
         self.rates: Vec3 = (0.0, 0.0, 0.0)
+        #: the last sample's bias-corrected rates before the control filters, rad/s (for a
+        #: controller with its own gyro pipeline: PX4's chain)
+        self.rates_raw: Vec3 = (0.0, 0.0, 0.0)
         self._last_us: int | None = None  # time of the last valid sample
         self._last_raw: tuple[float, ...] | None = None
         self._same = 0
@@ -196,7 +199,7 @@ class SensorInput:
         st.samples += 1
         fused = ekf.update_imu(gyro, accel if has_acc else None, dt, m, clipped_a, clipped_g)
         b0, b1, b2 = ekf.bg  # ekf.rates(gyro), inlined
-        w = (g0 - b0, g1 - b1, g2 - b2)
+        self.rates_raw = w = (g0 - b0, g1 - b1, g2 - b2)
         f = self.control_gyro_filter
         self.rates = f(w, dt) if f is not None else w
         if fused:
