@@ -68,13 +68,16 @@ class SensorPath:
         parts = []
         i = 0
         while i < n:
-            if n - i < 12 or data[i] != 253:
+            # a MAVLink 2 packet of one of the bundle's ids (all < 256), else the generic
+            # decoder takes the whole datagram
+            if (n - i < 12 or data[i] != 253 or data[i + 7] not in _IDS or data[i + 8]
+                    or data[i + 9]):
                 return None
             j = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
             parts.append(data[i:j])
             i = j
-        if i != n or not all(p[7] in _IDS and p[8] == 0 and p[9] == 0 for p in parts):
-            return None  # something else in the bundle: the generic decoder takes it all
+        if i != n:
+            return None
         ticked = False
         for p in parts:
             if p[7] == _TRUTH_ID:

@@ -167,9 +167,15 @@ class SensorInput:
                 if st.gaps == 1 or st.gaps % 100 == 0:
                     self._say(SEVERITY_WARNING, f"IMU dropout: {dt * 1000:.0f} ms gap ({st.gaps})")
         self._last_us = time_usec
-        clipped_g = abs(g0) >= GYRO_CLIP or abs(g1) >= GYRO_CLIP or abs(g2) >= GYRO_CLIP
-        clipped_a = has_acc and (abs(accel[0]) >= ACCEL_CLIP or abs(accel[1]) >= ACCEL_CLIP
-                                 or abs(accel[2]) >= ACCEL_CLIP)
+        # |x| >= clip, as chained comparisons (the values are finite here; no calls)
+        gc, ac = GYRO_CLIP, -GYRO_CLIP
+        clipped_g = not (ac < g0 < gc and ac < g1 < gc and ac < g2 < gc)
+        if has_acc:
+            a0, a1, a2 = accel
+            gc, ac = ACCEL_CLIP, -ACCEL_CLIP
+            clipped_a = not (ac < a0 < gc and ac < a1 < gc and ac < a2 < gc)
+        else:
+            clipped_a = False
         if clipped_g:
             st.gyro_clipped += 1
             if st.gyro_clipped == 1 or st.gyro_clipped % 1000 == 0:
