@@ -310,7 +310,7 @@ class SlerpAttitudeController:
         self._lag_smp = [0.0 for _ in _LAG_SCALES]
         self._lag_spp = [0.0 for _ in _LAG_SCALES]
         self._lag_smm = 0.0
-        self._rate_lag_models = [0.0] * 9  # the three torque models through the rate lag
+        self._rate_lag_models = (0.0,) * 9  # the three torque models through the rate lag
         self._rate_lag_dt = -1.0
         self._rate_lag_f = 1.0
         self._lag_scale = 1.0
@@ -525,15 +525,18 @@ class SlerpAttitudeController:
             self._rate_lag_f = dt / (self._rate_lag + dt)
         f = self._rate_lag_f
         h = 0.5 * f
-        s = self._rate_lag_models
-        ins = (self._tax, self._tay, self._taz, lm[0], lm[1], lm[2], lm[3], lm[4], lm[5])
-        out = [0.0] * 9
-        for i in range(9):
-            o = s[i]
-            d = ins[i] - o
-            out[i] = o + h * d
-            s[i] = o + f * d
-        return (out[0], out[1], out[2]), (out[3], out[4], out[5]), (out[6], out[7], out[8])
+        s0, s1, s2, s3, s4, s5, s6, s7, s8 = self._rate_lag_models
+        l0, l1, l2, l3, l4, l5 = lm
+        # unrolled (this runs every step on the sensor path): each model's state s moves by
+        # f (s_in - s); the interval's mean is s + f/2 (s_in - s)
+        d0, d1, d2 = self._tax - s0, self._tay - s1, self._taz - s2
+        d3, d4, d5 = l0 - s3, l1 - s4, l2 - s5
+        d6, d7, d8 = l3 - s6, l4 - s7, l5 - s8
+        self._rate_lag_models = (s0 + f * d0, s1 + f * d1, s2 + f * d2, s3 + f * d3,
+                                 s4 + f * d4, s5 + f * d5, s6 + f * d6, s7 + f * d7,
+                                 s8 + f * d8)
+        return ((s0 + h * d0, s1 + h * d1, s2 + h * d2), (s3 + h * d3, s4 + h * d4, s5 + h * d5),
+                (s6 + h * d6, s7 + h * d7, s8 + h * d8))
 
     def set_saturated(self, saturated: bool, achieved_torque: Vec3 | None = None) -> None:
         """Report the mixer's result for the last demand: ``saturated`` freezes the integrator;
