@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from fc.control.px4.chain import Px4Chain
 from fc.estimation.params import EstimatorParams
 from fc.estimation.sensor_input import SensorInput
 from protocol.mavlink import FastUnpacker, mavlink
@@ -31,10 +32,16 @@ class SensorPath:
     Args:
         codec: the flight controller's simulator-side codec (counts the packets).
         core: the FlightCore (its ``attitude_fault``, ``disarm`` and events are used).
-        params: estimator tuning.
+        params: estimator tuning (when no ``store``).
+        store: the parameter store (fc/params/store.py): its ``estimator`` table is followed,
+            so a PARAM_SET of an EKF2_* parameter takes effect at the next tick.
     """
 
-    def __init__(self, codec: Any, core: Any, params: EstimatorParams | None = None) -> None:
+    def __init__(self, codec: Any, core: Any, params: EstimatorParams | None = None,
+                 store: Any = None) -> None:
+        self.store = store
+        if store is not None:
+            params = store.estimator
         self.input = SensorInput(params)
         self.core = core
         self._hil = FastUnpacker(codec, mavlink.MAVLink_hil_sensor_message)
@@ -44,6 +51,7 @@ class SensorPath:
         self._q_last: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
         self.foreign_ids = 0  # HIL_SENSOR of another sensor id (only id 0 is used)
         self.bad_packets = 0  # packets in a bundle that failed their checks (CRC, length)
+        self._rate_lag = 0.0  # the control-gyro filters' lag the core was told, s
 
     def on_datagram(self, data: bytes, log: Callable[[bytes], None]) -> bool | None:
         """One datagram from the simulator: the period's HIL_SENSOR packets and its SYSTEM_TIME
@@ -60,13 +68,16 @@ class SensorPath:
         parts = []
         i = 0
         while i < n:
-            if n - i < 12 or data[i] != 253:
+            # a MAVLink 2 packet of one of the bundle's ids (all < 256), else the generic
+            # decoder takes the whole datagram
+            if (n - i < 12 or data[i] != 253 or data[i + 7] not in _IDS or data[i + 8]
+                    or data[i + 9]):
                 return None
             j = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
             parts.append(data[i:j])
             i = j
-        if i != n or not all(p[7] in _IDS and p[8] == 0 and p[9] == 0 for p in parts):
-            return None  # something else in the bundle: the generic decoder takes it all
+        if i != n:
+            return None
         ticked = False
         for p in parts:
             if p[7] == _TRUTH_ID:
@@ -97,6 +108,9 @@ class SensorPath:
         if got is None or got[1] != SIM_COMPONENT_ID:
             return None
         log(data)
+        store = self.store
+        if store is not None and store.estimator is not self.input.params:
+            self.input.set_params(store.estimator)  # a PARAM_SET (the tables are frozen)
         t_ms = int(got[2][1])
         est = self.input.tick(t_ms * 1000)
         core = self.core
@@ -109,7 +123,14 @@ class SensorPath:
         else:
             core.attitude_fault = None
             self._q_last = est[0]
-            self.answer = (t_ms, est[0], est[1])
+            # PX4's chain filters the rates itself (its GyroPipeline at IMU_GYRO_CUTOFF, as
+            # on the truth path): it gets them unfiltered, or it would filter them twice
+            rates = self.input.rates_raw if isinstance(core.controller, Px4Chain) else est[1]
+            self.answer = (t_ms, est[0], rates)
+            lag = getattr(self.input.control_gyro_filter, "delay_s", 0.0)
+            if lag != self._rate_lag:  # the filters are designed on the first sample
+                self._rate_lag = lag
+                core.set_rate_lag(lag)
         self._events()
         return True
 

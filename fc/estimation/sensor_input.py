@@ -78,13 +78,11 @@ class SensorInput:
         self.imu_period_s = imu_period_s
         self.fault: str | None = "no IMU data yet"
         self.control_gyro_filter: Callable[[Vec3, float], Vec3] | None = None
-        p = self.params
-        if p.gyro_cutoff_hz > 0.0 or p.gyro_nf0_hz > 0.0:
-            from fc.estimation.control_gyro import ControlGyroFilter
-
-            self.control_gyro_filter = ControlGyroFilter(p.gyro_cutoff_hz, p.gyro_nf0_hz,
-                                                         p.gyro_nf0_bw_hz)
+        self._build_filter()
         self.rates: Vec3 = (0.0, 0.0, 0.0)
+        #: the last sample's bias-corrected rates before the control filters, rad/s (for a
+        #: controller with its own gyro pipeline: PX4's chain)
+        self.rates_raw: Vec3 = (0.0, 0.0, 0.0)
         self._last_us: int | None = None  # time of the last valid sample
         self._last_raw: tuple[float, ...] | None = None
         self._same = 0
@@ -92,6 +90,24 @@ class SensorInput:
         self._acc_rej_s = self._mag_rej_s = 0.0  # how long each has been rejected
         self._acc_told = self._mag_told = False
         self._frozen = False
+
+    def _build_filter(self) -> None:
+        p = self.params
+        self.control_gyro_filter = None
+        if p.gyro_cutoff_hz > 0.0 or p.gyro_nf0_hz > 0.0:
+            from fc.estimation.control_gyro import ControlGyroFilter
+
+            self.control_gyro_filter = ControlGyroFilter(p.gyro_cutoff_hz, p.gyro_nf0_hz,
+                                                         p.gyro_nf0_bw_hz)
+
+    def set_params(self, params: EstimatorParams) -> None:
+        """New tuning in flight (the ground station's PARAM_SET): the estimate is kept; the
+        control-rate filters are rebuilt if theirs changed (designed on the next sample)."""
+        old, self.params = self.params, params
+        self.ekf.set_params(params)
+        if (params.gyro_cutoff_hz, params.gyro_nf0_hz, params.gyro_nf0_bw_hz) != (
+                old.gyro_cutoff_hz, old.gyro_nf0_hz, old.gyro_nf0_bw_hz):
+            self._build_filter()
 
     def _say(self, severity: int, text: str) -> None:
         self.stats.events.append((severity, text))
@@ -151,9 +167,15 @@ class SensorInput:
                 if st.gaps == 1 or st.gaps % 100 == 0:
                     self._say(SEVERITY_WARNING, f"IMU dropout: {dt * 1000:.0f} ms gap ({st.gaps})")
         self._last_us = time_usec
-        clipped_g = abs(g0) >= GYRO_CLIP or abs(g1) >= GYRO_CLIP or abs(g2) >= GYRO_CLIP
-        clipped_a = has_acc and (abs(accel[0]) >= ACCEL_CLIP or abs(accel[1]) >= ACCEL_CLIP
-                                 or abs(accel[2]) >= ACCEL_CLIP)
+        # |x| >= clip, as chained comparisons (the values are finite here; no calls)
+        gc, ac = GYRO_CLIP, -GYRO_CLIP
+        clipped_g = not (ac < g0 < gc and ac < g1 < gc and ac < g2 < gc)
+        if has_acc:
+            a0, a1, a2 = accel
+            gc, ac = ACCEL_CLIP, -ACCEL_CLIP
+            clipped_a = not (ac < a0 < gc and ac < a1 < gc and ac < a2 < gc)
+        else:
+            clipped_a = False
         if clipped_g:
             st.gyro_clipped += 1
             if st.gyro_clipped == 1 or st.gyro_clipped % 1000 == 0:
@@ -182,7 +204,8 @@ class SensorInput:
                       else "IMU back: EKF restarted")
         st.samples += 1
         fused = ekf.update_imu(gyro, accel if has_acc else None, dt, m, clipped_a, clipped_g)
-        w = ekf.rates(gyro)
+        b0, b1, b2 = ekf.bg  # ekf.rates(gyro), inlined
+        self.rates_raw = w = (g0 - b0, g1 - b1, g2 - b2)
         f = self.control_gyro_filter
         self.rates = f(w, dt) if f is not None else w
         if fused:
