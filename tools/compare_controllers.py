@@ -208,9 +208,13 @@ def _sel(res: Results, rate: int, case: str = "nominal") -> dict[tuple[str, str]
     return {(r.law, r.step): r.result for r in res.rows if r.rate == rate and r.case == case}
 
 
+AXES_OPTIMA: dict[tuple[str, int], float] = {}
+"""Lag-aware optima of the other steps (``--axes-optimum``: tools/optimal_limit.py --axes)."""
+
+
 def _opt_of(res: Results, step: Step, rate: int) -> float:
     if step.category not in ("roll", "pitch"):
-        return math.nan
+        return AXES_OPTIMA.get((step.name, rate), math.nan)
     return res.optimum.get((step.category, float(step.angle), rate), math.nan)
 
 
@@ -351,6 +355,17 @@ def targets_table(res: Results) -> str:
         n_ok = sum(1 for x, _ in q if x <= 1.05)
         rows.append(("within 5 % of the lag-aware optimum, roll/pitch 10-180, every rate",
                      n_ok == len(q), f"{n_ok}/{len(q)} within; worst {w[0]:.3f} ({w[1]})"))
+    if AXES_OPTIMA:  # yaw, random-axis and combined steps (analysis/optimal_axes.py)
+        q = [(_sel(res, r)[("SLERP", st.name)].settling_s / AXES_OPTIMA[(st.name, r)],
+              f"{st.name}, {r} dps") for r in RATES for st in steps()
+             if (st.name, r) in AXES_OPTIMA]
+        n_all = sum(1 for st in steps() if st.category not in ("roll", "pitch")) * len(RATES)
+        if q:
+            w = max(q)
+            n_ok = sum(1 for x, _ in q if x <= 1.05)
+            rows.append(("within 5 % of the lag-aware optimum, yaw / random-axis / combined",
+                         n_ok == n_all, f"{n_ok}/{len(q)} within ({len(q)} of {n_all} "
+                         f"optima computed); worst {w[0]:.3f} ({w[1]})"))
     # 3. moving targets: RMS at most half PX4's
     q = [(res.tracks[(0, r, t)].rms_deg / res.tracks[(1, r, t)].rms_deg, f"{t}, {r} dps")
          for r in RATES for t in TRACKS]
@@ -432,6 +447,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ap.add_argument("--no-optimum", action="store_true",
                     help="skip the lag-aware optimum (IPOPT, most of the time)")
+    ap.add_argument("--axes-optimum", type=Path,
+                    help="the yaw/random/combined optima of tools/optimal_limit.py --axes --json")
     ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "CONTROL.md")
     ap.add_argument("--save", type=Path, help="also keep the flown results in this pickle")
     ap.add_argument("--load", type=Path,
@@ -440,6 +457,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.jobs < 1:
         print("--jobs must be >= 1", file=sys.stderr)
         return 2
+    if args.axes_optimum is not None:
+        from analysis.optimal import OptimalStepError
+        from analysis.optimal_axes import load_axes_optima
+
+        try:
+            AXES_OPTIMA.update(load_axes_optima(args.axes_optimum))
+        except OptimalStepError as e:
+            print(str(e), file=sys.stderr)
+            return 2
     command = "python tools/compare_controllers.py " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     if args.load is not None:

@@ -9,6 +9,16 @@ MC_*RATE_MAX), and each law's settling time over the best optimum. Prints a mark
 
     .venv/bin/python tools/optimal_limit.py --jobs 2
     .venv/bin/python tools/optimal_limit.py --steps roll:135 --collective hover --rate 720
+
+``--axes`` does the same for the steps of tools/compare_controllers.py that are not a roll or
+pitch (yaw 30-180, 90 and 180 deg about the three fixed random axes, the combined targets) with
+analysis/optimal_axes.py (the full rigid body, four rotor states; IPOPT started from the flown
+SLERP law, ``--start bang`` from the lag-free bang-cruise-bang profile), at every ``--rates``
+limit; ``--json FILE`` keeps the optima for ``tools/compare_controllers.py --axes-optimum FILE``.
+A solve takes IPOPT 0.5 to 5 minutes on this machine.
+
+    .venv/bin/python tools/optimal_limit.py --axes --jobs 2 --json docs/optimal_axes.json
+    .venv/bin/python tools/optimal_limit.py --axes --steps "yaw 90" --rates 220 --start flown,bang
 """
 
 from __future__ import annotations
@@ -18,7 +28,7 @@ import math
 import shlex
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,8 +76,137 @@ def _flown(veh: str, axis: str, deg: float, rate: float) -> tuple[float, float, 
     return bound, out[0], out[1]
 
 
+AxesJob = tuple[str, str, int, str]  # vehicle, step name, rate dps, start
+
+
+def _axes_optimum(job: AxesJob, max_iter: int) -> tuple[AxesJob, dict[str, object]]:
+    from analysis.optimal_axes import axes_step_goal, bang_guess, flown_guess, time_optimal_rotation
+
+    veh, name, rate, start = job
+    v = load_vehicle(veh)
+    goal = axes_step_goal(name)
+    t0 = time.perf_counter()
+    try:
+        guess = (flown_guess(v, goal, float(rate)) if start == "flown"
+                 else bang_guess(v, goal, rate * DEG))
+        o = time_optimal_rotation(v, goal, rate * DEG, guess, max_iter=max_iter)
+        rec: dict[str, object] = {
+            "band_time_s": o.band_time_s, "status": o.status, "iterations": o.iterations,
+            "peak_rate_dps": o.peak_rate / DEG, "replay_error_deg": o.replay_error_rad / DEG,
+            "gc_dev_deg": float(o.great_circle_dev.max()) / DEG,
+            "guess_band_time_s": o.guess_band_time_s}
+    except OptimalStepError as e:
+        print(f"{name} at {rate} deg/s from the {start} start: {e}", file=sys.stderr)
+        rec = {"band_time_s": math.nan, "status": f"failed: {e}"[:200]}
+    rec["wall_s"] = time.perf_counter() - t0
+    return job, rec
+
+
+def _flown_goal(veh: str, goal: qm.Quat, rate: float) -> tuple[float, float, float]:
+    """(lag-free band time, SLERP settling, PX4 settling), s, for any goal."""
+    v = load_vehicle(veh)
+    bound = step_bound(v, qm.IDENTITY, goal, rate_max=rate * DEG).band_s
+    out = []
+    for law in (0, 1):
+        p = params_for_vehicle(v, overrides={
+            "ATT_RATE_MAX": rate, "MC_ROLLRATE_MAX": rate, "MC_PITCHRATE_MAX": rate,
+            "MC_YAWRATE_MAX": rate, "ATT_CONTROLLER": law})
+        out.append(fly_step(v, p, qm.IDENTITY, goal, 4.0).settling_s)
+    return bound, out[0], out[1]
+
+
+def axes_main(a: argparse.Namespace, argv: list[str] | None) -> int:
+    from analysis.optimal_axes import AXES_STEPS
+
+    names = list(AXES_STEPS) if a.steps == DEFAULT_STEPS else [
+        s.strip() for s in a.steps.split(",") if s.strip()]
+    bad = [n for n in names if n not in AXES_STEPS]
+    if bad or not names:
+        print(f"bad --steps {a.steps!r} with --axes: names among {', '.join(AXES_STEPS)}",
+              file=sys.stderr)
+        return 2
+    try:
+        rates = [int(r) for r in a.rates.split(",")]
+        if any(not 1 <= r <= 1800 for r in rates):
+            raise ValueError
+    except ValueError:
+        print(f"bad --rates {a.rates!r}: comma-separated deg/s in 1..1800", file=sys.stderr)
+        return 2
+    starts = [s for s in a.start.split(",") if s]
+    if not starts or any(s not in ("flown", "bang") for s in starts):
+        print(f"bad --start {a.start!r}: flown, bang or flown,bang", file=sys.stderr)
+        return 2
+    jobs = [(a.vehicle, n, r, s) for r in rates for n in names for s in starts]
+    args = " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
+    print(f"`python tools/optimal_limit.py {args}` ({a.vehicle}; times in s; body-rate "
+          "magnitude limited, collective at hover; rows in the order the solves end)\n")
+    head = ["rate dps", "step", "lag-free bound"] + [f"optimum ({s} start)" for s in starts] + [
+        "IPOPT", "peak dps", "gc dev deg", "SLERP", "SLERP / optimum", "PX4", "PX4 / optimum",
+        "IPOPT wall s"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head), flush=True)
+    opt: dict[AxesJob, dict[str, object]] = {}
+    with ProcessPoolExecutor(max_workers=max(1, a.jobs)) as ex:
+        futs = [ex.submit(_axes_optimum, j, a.max_iter) for j in jobs]
+        for f in as_completed(futs):
+            job, rec = f.result()
+            opt[job] = rec
+            _, n, r, _ = job
+            if all((a.vehicle, n, r, s) in opt for s in starts):
+                _axes_row(a, n, r, starts, opt)
+    return 0
+
+
+def _axes_row(a: argparse.Namespace, n: str, r: int, starts: list[str],
+              opt: dict[AxesJob, dict[str, object]]) -> None:
+    """Print one step's row and merge its optimum into ``--json``."""
+    from analysis.optimal_axes import axes_step_goal, optimum_key
+
+    bound, slerp, px4 = _flown_goal(a.vehicle, axes_step_goal(n), float(r))
+    recs = [opt[(a.vehicle, n, r, s)] for s in starts]
+    ts = [float(x["band_time_s"]) for x in recs]  # type: ignore[arg-type]
+    fin = [(t, x) for t, x in zip(ts, recs, strict=True) if math.isfinite(t)]
+    best_t, best = min(fin, key=lambda p: p[0]) if fin else (math.nan, recs[0])
+
+    def num(key: str, fmt: str) -> str:
+        v = best.get(key)
+        return format(float(v), fmt) if isinstance(v, int | float) else "-"
+
+    cells = [str(r), n, f"{bound:.4f}"] + [f"{t:.4f}" for t in ts] + [
+        str(best.get("status", "-")), num("peak_rate_dps", ".0f"), num("gc_dev_deg", ".2f"),
+        f"{slerp:.4f}", f"{slerp / best_t:.3f}", f"{px4:.4f}", f"{px4 / best_t:.3f}",
+        f"{sum(float(x['wall_s']) for x in recs):.0f}"]  # type: ignore[arg-type]
+    print("| " + " | ".join(cells) + " |", flush=True)
+    if a.json is None:
+        return
+    import json
+
+    data: dict[str, object] = {}
+    if a.json.exists():  # merge: runs per rate limit or per step fill one file
+        try:
+            data = json.loads(a.json.read_text()).get("optima", {})
+        except (OSError, ValueError, AttributeError) as e:
+            print(f"cannot merge into {a.json}: {e}", file=sys.stderr)
+            return
+    data[optimum_key(n, r)] = {**best, "band_time_s": best_t, "bound_s": bound,
+                               "slerp_s": slerp, "px4_s": px4,
+                               "starts": dict(zip(starts, ts, strict=True))}
+    a.json.write_text(json.dumps({"vehicle": a.vehicle, "command":
+                                  "python tools/optimal_limit.py --axes --jobs 2 --json FILE",
+                                  "optima": data}, indent=1, sort_keys=True) + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--axes", action="store_true",
+                    help="yaw, random-axis and combined steps (analysis/optimal_axes.py)")
+    ap.add_argument("--rates", default="220,720,1000",
+                    help="with --axes: body-rate limits, deg/s (default 220,720,1000)")
+    ap.add_argument("--start", default="flown",
+                    help="with --axes: IPOPT's start, flown, bang or flown,bang")
+    ap.add_argument("--json", type=Path, help="with --axes: write the optima to this file")
+    ap.add_argument("--max-iter", type=int, default=250,
+                    help="with --axes: IPOPT's iteration limit per solve (default 250)")
     ap.add_argument("--vehicle", default="iris")
     ap.add_argument("--steps", default=DEFAULT_STEPS, help="axis:deg,... (axes roll, pitch)")
     ap.add_argument("--collective", default="hover,free", help="hover, free or both")
@@ -75,6 +214,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=RATE_DPS,
                     help=f"body-rate limit, deg/s (default {RATE_DPS:g})")
     a = ap.parse_args(argv)
+    if a.axes:
+        try:
+            load_vehicle(a.vehicle)
+        except VehicleError as e:
+            print(f"cannot load vehicle {a.vehicle!r}: {e}", file=sys.stderr)
+            return 2
+        return axes_main(a, argv)
     try:
         steps = [(s.split(":")[0], float(s.split(":")[1])) for s in a.steps.split(",")]
         if any(ax not in AXES or not 2.0 < d <= 180.0 for ax, d in steps):

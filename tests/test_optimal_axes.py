@@ -1,0 +1,173 @@
+"""The lag-aware time-optimal step about any axis (analysis.optimal_axes): it reproduces the
+roll/pitch optimum of analysis.optimal, its commands fly the same trajectory through the real
+simulator step, and it lies between the lag-free bound and the flown SLERP law.
+
+The solves here are small steps (tens of ms of motion, a few seconds of IPOPT each). The large
+steps of the comparison (minutes each) run with OPTIMAL_LONG=1."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis.bounds import step_bound
+from analysis.optimal import OptimalStepError, time_optimal_step
+from analysis.optimal_axes import (
+    AXES_STEPS,
+    OptimalRotation,
+    axes_step_goal,
+    bang_guess,
+    flown_guess,
+    random_axis,
+    replay_guess,
+    time_optimal_rotation,
+)
+from analysis.stepsim import fly_step, params_for_vehicle
+from geometry import quaternion as qm
+from sitl.vehicle import GRAVITY, load_vehicle
+
+ROOT = Path(__file__).resolve().parents[1]
+DEG = math.pi / 180.0
+RATE = 220.0
+BAND = 2.0 * DEG
+long_solve = pytest.mark.skipif(not os.environ.get("OPTIMAL_LONG"),
+                                reason="a long IPOPT solve: set OPTIMAL_LONG=1")
+
+
+@pytest.fixture(scope="module")
+def iris():
+    return load_vehicle("iris")
+
+
+@pytest.fixture(scope="module")
+def off_axis(iris) -> tuple[tuple[float, float, float, float], OptimalRotation]:
+    """A 10-deg step about the comparison's random axis A (roll, pitch and yaw at once)."""
+    goal = qm.from_axis_angle(random_axis(0), 10.0 * DEG)
+    return goal, time_optimal_rotation(iris, goal, RATE * DEG, flown_guess(iris, goal, RATE))
+
+
+def _flown(iris, goal) -> float:
+    p = params_for_vehicle(iris, overrides={"ATT_RATE_MAX": RATE})
+    return fly_step(iris, p, qm.IDENTITY, goal, 1.5).settling_s
+
+
+def test_a_roll_step_reproduces_the_single_axis_optimum(iris):
+    goal = qm.from_axis_angle((1.0, 0.0, 0.0), 10.0 * DEG)
+    one = time_optimal_step(iris, "roll", 10.0 * DEG, RATE * DEG)
+    full = time_optimal_rotation(iris, goal, RATE * DEG, flown_guess(iris, goal, RATE))
+    # the full problem contains the pair-split one (each rotor free, any path): never slower,
+    # and the roll optimum is (close to) its optimum too
+    assert full.band_time_s <= one.band_time_s + 1e-5
+    assert full.band_time_s >= 0.99 * one.band_time_s
+    assert np.max(np.abs(full.w[:, 1:])) < 0.1 * np.max(full.w[:, 0])  # still a roll
+
+
+def test_the_simulator_flies_the_optimum(iris, off_axis):
+    goal, o = off_axis
+    # the smoothed lag switch is the model's only difference from the simulator
+    assert o.replay_error_rad < 0.05 * DEG
+    g = np.asarray(o.q_goal)
+    ang = 2.0 * np.arccos(np.clip(np.abs(o.replay_q @ g), 0.0, 1.0))
+    assert np.all(ang[o.band_index:] < BAND + 0.05 * DEG)
+    assert ang[o.band_index - 5] > BAND  # it was outside the band shortly before
+    assert qm.angle_between(tuple(o.replay_q[-1]), goal) < BAND
+
+
+def test_the_optimum_lies_between_the_bound_and_the_flown_law(iris, off_axis):
+    goal, o = off_axis
+    bound = step_bound(iris, qm.IDENTITY, goal, rate_max=RATE * DEG).band_s
+    assert bound < o.band_time_s < _flown(iris, goal)
+    assert o.band_time_s - bound > 0.25 * min(iris.tau_up, iris.tau_down)  # the lag costs
+
+
+def test_the_optimum_keeps_its_constraints(iris, off_axis):
+    _, o = off_axis  # IPOPT may stop at its iteration limit: feasible to its tolerance
+    assert o.status in ("converged", "converged (acceptable)", "iteration limit")
+    assert np.max(np.linalg.norm(o.w, axis=1)) <= RATE * DEG * (1 + 1e-4)
+    assert np.all(o.angle_to_goal[o.band_index:] <= BAND + 1e-3 * DEG)
+    assert np.max(np.abs(o.w[-1])) < 1e-4
+    assert o.t[o.band_index] == pytest.approx(o.band_time_s)
+    w_h2 = iris.mass * GRAVITY / (4 * iris.k_f)
+    for u in o.commands:  # collective held: commanded thrust = weight at every period
+        w = [iris.rotor_speed_for(float(c)) for c in u]
+        assert sum(x * x for x in w) == pytest.approx(4 * w_h2, rel=1e-4)
+
+
+@long_solve
+def test_a_box_limit_is_never_slower_than_the_norm(iris, off_axis):
+    goal, o = off_axis
+    box = time_optimal_rotation(iris, goal, RATE * DEG, flown_guess(iris, goal, RATE),
+                                rate_limit="box")
+    assert box.band_time_s <= o.band_time_s + 1e-5
+    assert np.max(np.abs(box.w)) <= RATE * DEG * (1 + 1e-6)
+
+
+def test_replay_of_the_guess_is_the_flown_law(iris):
+    goal = qm.from_axis_angle((0.0, 0.0, 1.0), 10.0 * DEG)
+    g = flown_guess(iris, goal, RATE)
+    p = params_for_vehicle(iris, overrides={"ATT_RATE_MAX": RATE})
+    r = fly_step(iris, p, qm.IDENTITY, goal, 1.0)
+    n = min(len(r.q), g.x.shape[1])
+    assert np.max(np.abs(g.x[0:4, :n].T - r.q[:n])) < 1e-9  # the same simulator, same commands
+    b = bang_guess(iris, goal, RATE * DEG)
+    assert b.x.shape == (11, len(b.commands) + 1)
+    again = replay_guess(iris, b.commands, b.band_time_s, b.band_index, 0.002, "again")
+    assert np.array_equal(again.x, b.x)
+
+
+def test_the_steps_are_the_comparisons():
+    sys.path.insert(0, str(ROOT / "tools"))
+    import compare_controllers as cc
+
+    theirs = {s.name: s.goal for s in cc.steps() if s.category not in ("roll", "pitch")}
+    assert set(theirs) == set(AXES_STEPS)
+    for name, goal in theirs.items():
+        assert qm.angle_between(goal, axes_step_goal(name)) < 1e-6
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"collective": "up"}, "collective"),
+    ({"rate_limit": "cube"}, "rate_limit"),
+    ({"rate_max": -1.0}, "rate_max"),
+    ({"dt_ctrl": 0.0}, "dt_ctrl"),
+    ({"q_goal": qm.from_axis_angle((0.0, 0.0, 1.0), 1.0 * DEG)}, "band"),
+])
+def test_bad_arguments_are_refused(iris, kwargs, match):
+    goal = qm.from_axis_angle((0.0, 0.0, 1.0), 10.0 * DEG)
+    g = bang_guess(iris, goal, RATE * DEG)
+    args = {"q_goal": goal, "rate_max": RATE * DEG, **kwargs}
+    with pytest.raises(OptimalStepError, match=match):
+        time_optimal_rotation(iris, guess=g, **args)
+    with pytest.raises(OptimalStepError, match="no step"):
+        axes_step_goal("yaw 7")
+
+
+@long_solve
+@pytest.mark.parametrize("name", ["yaw 90", "roll 60 + yaw 90"])
+def test_large_steps_lie_between_the_bound_and_the_flown_law(iris, name):
+    goal = axes_step_goal(name)
+    o = time_optimal_rotation(iris, goal, RATE * DEG, flown_guess(iris, goal, RATE))
+    bound = step_bound(iris, qm.IDENTITY, goal, rate_max=RATE * DEG).band_s
+    assert bound < o.band_time_s < _flown(iris, goal)
+    assert o.replay_error_rad < 0.1 * DEG
+
+
+def _tool(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "tools/optimal_limit.py", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--axes", "--steps", "yaw 7"), "bad --steps"),
+    (("--axes", "--rates", "fast"), "bad --rates"),
+    (("--axes", "--start", "middle"), "bad --start"),
+])
+def test_the_tool_refuses_bad_axes_arguments(args, message):
+    r = _tool(*args)
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
