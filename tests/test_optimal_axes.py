@@ -149,6 +149,14 @@ def test_bad_arguments_are_refused(iris, kwargs, match):
 
 
 @long_solve
+def test_a_free_collective_is_never_slower(iris, off_axis):
+    goal, o = off_axis
+    free = time_optimal_rotation(iris, goal, RATE * DEG, flown_guess(iris, goal, RATE),
+                                 collective="free")
+    assert free.band_time_s <= o.band_time_s + 1e-5
+
+
+@long_solve
 @pytest.mark.parametrize("name", ["yaw 90", "roll 60 + yaw 90"])
 def test_large_steps_lie_between_the_bound_and_the_flown_law(iris, name):
     goal = axes_step_goal(name)
@@ -171,3 +179,28 @@ def _tool(*args: str) -> subprocess.CompletedProcess[str]:
 def test_the_tool_refuses_bad_axes_arguments(args, message):
     r = _tool(*args)
     assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_optima_file_is_read_with_its_fill_rule(tmp_path):
+    import json
+
+    from analysis.optimal_axes import load_axes_optima, optimum_key
+
+    f = tmp_path / "optima.json"
+    f.write_text(json.dumps({"optima": {
+        optimum_key("yaw 30", 720): {"band_time_s": 0.32, "peak_rate_dps": 150.0},
+        optimum_key("yaw 90", 220): {"band_time_s": 0.61, "peak_rate_dps": 220.0},
+        optimum_key("yaw 60", 220): {"band_time_s": float("nan"), "status": "failed"},
+    }}))
+    got = load_axes_optima(f)
+    # 720's optimum never reached 720 deg/s: the same trajectory is optimal at 1000
+    assert got[("yaw 30", 720)] == got[("yaw 30", 1000)] == 0.32
+    # 220's rode its limit: nothing is said about the higher limits
+    assert ("yaw 90", 720) not in got and got[("yaw 90", 220)] == 0.61
+    assert ("yaw 60", 220) not in got
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(OptimalStepError, match="cannot read"):
+        load_axes_optima(bad)
+    with pytest.raises(OptimalStepError, match="cannot read"):
+        load_axes_optima(tmp_path / "missing.json")

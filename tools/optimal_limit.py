@@ -115,6 +115,44 @@ def _flown_goal(veh: str, goal: qm.Quat, rate: float) -> tuple[float, float, flo
     return bound, out[0], out[1]
 
 
+def axes_render(path: Path) -> int:
+    """Print the table of a ``--json`` file: per step and rate, the lag-free bound, the
+    optimum, both laws over it, and the bound over it (what a law that keeps to the great
+    circle can at best reach, as far as the bound is one)."""
+    import json
+
+    from analysis.optimal_axes import AXES_STEPS, optimum_key
+
+    try:
+        optima = json.loads(path.read_text())["optima"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"cannot read {path}: {e}", file=sys.stderr)
+        return 2
+    rates = sorted({int(k.rsplit(" @ ", 1)[1]) for k in optima})
+    print("| rate dps | step | lag-free bound s | optimum s | gc dev deg | peak dps | SLERP s "
+          "| SLERP / optimum | within 5 % | bound / optimum | PX4 s | PX4 / optimum | IPOPT |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---|")
+    n_ok = n = 0
+    for r in rates:
+        for name in AXES_STEPS:
+            rec = optima.get(optimum_key(name, r))
+            if rec is None:
+                continue
+            t = float(rec["band_time_s"])
+            if not math.isfinite(t):
+                print(f"| {r} | {name} | - | failed | | | | | | | | | {rec.get('status')} |")
+                continue
+            q = rec["slerp_s"] / t
+            n += 1
+            n_ok += q <= 1.05
+            print(f"| {r} | {name} | {rec['bound_s']:.4f} | {t:.4f} | {rec['gc_dev_deg']:.1f} "
+                  f"| {rec['peak_rate_dps']:.0f} | {rec['slerp_s']:.4f} | {q:.3f} | "
+                  f"{'yes' if q <= 1.05 else 'NO'} | {rec['bound_s'] / t:.3f} | "
+                  f"{rec['px4_s']:.4f} | {rec['px4_s'] / t:.2f} | {rec['status']} |")
+    print(f"\n{n_ok}/{n} within 5 % of the optimum.")
+    return 0
+
+
 def axes_main(a: argparse.Namespace, argv: list[str] | None) -> int:
     from analysis.optimal_axes import AXES_STEPS
 
@@ -205,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--start", default="flown",
                     help="with --axes: IPOPT's start, flown, bang or flown,bang")
     ap.add_argument("--json", type=Path, help="with --axes: write the optima to this file")
+    ap.add_argument("--render", type=Path,
+                    help="with --axes: print the table of a --json file (no solving)")
     ap.add_argument("--max-iter", type=int, default=250,
                     help="with --axes: IPOPT's iteration limit per solve (default 250)")
     ap.add_argument("--vehicle", default="iris")
@@ -220,6 +260,8 @@ def main(argv: list[str] | None = None) -> int:
         except VehicleError as e:
             print(f"cannot load vehicle {a.vehicle!r}: {e}", file=sys.stderr)
             return 2
+        if a.render is not None:
+            return axes_render(a.render)
         return axes_main(a, argv)
     try:
         steps = [(s.split(":")[0], float(s.split(":")[1])) for s in a.steps.split(",")]
