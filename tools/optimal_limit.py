@@ -117,8 +117,10 @@ def _flown_goal(veh: str, goal: qm.Quat, rate: float) -> tuple[float, float, flo
 
 def axes_render(path: Path) -> int:
     """Print the table of a ``--json`` file: per step and rate, the lag-free bound, the
-    optimum, both laws over it, and the bound over it (what a law that keeps to the great
-    circle can at best reach, as far as the bound is one)."""
+    optimum, both laws over it, the bound over it (what a law that keeps to the great circle
+    can at best reach, as far as the bound is one) and the replay error (the optimum's
+    commands flown through the simulator's RK4 step: its largest distance from the
+    optimum's attitude; large when IPOPT stopped far from feasible)."""
     import json
 
     from analysis.optimal_axes import AXES_STEPS, optimum_key
@@ -130,8 +132,9 @@ def axes_render(path: Path) -> int:
         return 2
     rates = sorted({int(k.rsplit(" @ ", 1)[1]) for k in optima})
     print("| rate dps | step | lag-free bound s | optimum s | gc dev deg | peak dps | SLERP s "
-          "| SLERP / optimum | within 5 % | bound / optimum | PX4 s | PX4 / optimum | IPOPT |")
-    print("|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---|")
+          "| SLERP / optimum | within 5 % | bound / optimum | PX4 s | PX4 / optimum | IPOPT "
+          "| replay deg |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---|---:|")
     n_ok = n = 0
     for r in rates:
         for name in AXES_STEPS:
@@ -140,7 +143,7 @@ def axes_render(path: Path) -> int:
                 continue
             t = float(rec["band_time_s"])
             if not math.isfinite(t):
-                print(f"| {r} | {name} | - | failed | | | | | | | | | {rec.get('status')} |")
+                print(f"| {r} | {name} | - | failed | | | | | | | | | {rec.get('status')} | |")
                 continue
             q = rec["slerp_s"] / t
             n += 1
@@ -148,7 +151,8 @@ def axes_render(path: Path) -> int:
             print(f"| {r} | {name} | {rec['bound_s']:.4f} | {t:.4f} | {rec['gc_dev_deg']:.1f} "
                   f"| {rec['peak_rate_dps']:.0f} | {rec['slerp_s']:.4f} | {q:.3f} | "
                   f"{'yes' if q <= 1.05 else 'NO'} | {rec['bound_s'] / t:.3f} | "
-                  f"{rec['px4_s']:.4f} | {rec['px4_s'] / t:.2f} | {rec['status']} |")
+                  f"{rec['px4_s']:.4f} | {rec['px4_s'] / t:.2f} | {rec['status']} | "
+                  f"{rec['replay_error_deg']:.2f} |")
     print(f"\n{n_ok}/{n} within 5 % of the optimum.")
     return 0
 
