@@ -204,3 +204,26 @@ def test_the_optima_file_is_read_with_its_fill_rule(tmp_path):
         load_axes_optima(bad)
     with pytest.raises(OptimalStepError, match="cannot read"):
         load_axes_optima(tmp_path / "missing.json")
+
+
+def test_the_tool_renders_a_kept_file(tmp_path):
+    import json
+
+    from analysis.optimal_axes import optimum_key
+
+    rec = {"band_time_s": 0.6, "bound_s": 0.58, "slerp_s": 0.66, "px4_s": 2.0,
+           "gc_dev_deg": 5.0, "peak_rate_dps": 220.0, "status": "converged",
+           "replay_error_deg": 0.01}
+    f = tmp_path / "o.json"
+    f.write_text(json.dumps({"optima": {optimum_key("yaw 90", 220): rec,
+                                        optimum_key("yaw 30", 220): {**rec, "slerp_s": 0.62}}}))
+    r = _tool("--axes", "--render", str(f))
+    assert r.returncode == 0, r.stderr
+    row = next(line for line in r.stdout.splitlines() if "| yaw 90 |" in line)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert float(cells[7]) == pytest.approx(0.66 / 0.6, abs=1e-3) and cells[8] == "NO"
+    assert "1/2 within 5 %" in r.stdout
+    bad = tmp_path / "bad.json"
+    bad.write_text("[]")
+    r = _tool("--axes", "--render", str(bad))
+    assert r.returncode == 2 and "cannot read" in r.stderr and "Traceback" not in r.stderr
