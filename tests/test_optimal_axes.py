@@ -157,12 +157,23 @@ def test_a_free_collective_is_never_slower(iris, off_axis):
 
 
 @long_solve
-@pytest.mark.parametrize("name", ["yaw 90", "roll 60 + yaw 90"])
-def test_large_steps_lie_between_the_bound_and_the_flown_law(iris, name):
-    goal = axes_step_goal(name)
+def test_a_large_yaw_lies_between_the_bound_and_the_flown_law(iris):
+    goal = axes_step_goal("yaw 90")
     o = time_optimal_rotation(iris, goal, RATE * DEG, flown_guess(iris, goal, RATE))
     bound = step_bound(iris, qm.IDENTITY, goal, rate_max=RATE * DEG).band_s
     assert bound < o.band_time_s < _flown(iris, goal)
+    assert o.replay_error_rad < 0.1 * DEG
+
+
+@long_solve
+def test_a_combined_step_leaves_the_great_circle_and_beats_the_eigen_axis_bound(iris):
+    # the eigen-axis bound is no bound for a free path: the strong roll torque does part of
+    # the yaw (docs/CONTROL.md, "The limit about any axis")
+    goal = axes_step_goal("roll 60 + yaw 90")
+    o = time_optimal_rotation(iris, goal, RATE * DEG, flown_guess(iris, goal, RATE))
+    bound = step_bound(iris, qm.IDENTITY, goal, rate_max=RATE * DEG).band_s
+    assert o.band_time_s < bound < _flown(iris, goal)
+    assert np.max(o.great_circle_dev) > 5.0 * DEG
     assert o.replay_error_rad < 0.1 * DEG
 
 
