@@ -175,7 +175,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of the random generator for disturbances and noise (default "
                         "%(default)d)")
     d.add_argument("--tlog", default=None, metavar="FILE",
-                   help="write the simulator's side of the link to a .tlog")
+                   help="write the simulator's side of the link to a .tlog (lockstep: stamped "
+                        "with the run's start plus the simulated time, as the flight "
+                        "controller's tlog)")
+    d.add_argument("--tlog-wall-clock", action="store_true",
+                   help="lockstep: stamp --tlog records with the wall clock instead")
     d.add_argument("-q", "--quiet", action="store_true",
                    help="only warnings and errors (no summary line)")
     d.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -245,8 +249,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             from protocol.tlog import TlogWriter
         except ImportError:
             return _fail("--tlog: protocol/tlog.py (TlogWriter) is not available")
+        # lockstep: stamps on the simulated time from the start of the run (DESIGN.md), as
+        # the flight controller's tlog; `core` is bound below, before the first record
+        clock = None
+        if args.lockstep and not args.tlog_wall_clock:
+            from protocol.tlog import SimClock
+
+            clock = SimClock(lambda: core.time_s)
         try:
-            tlog = TlogWriter(args.tlog).open()
+            tlog = TlogWriter(args.tlog, clock_us=clock).open()
         except OSError as exc:
             return _fail(f"--tlog: cannot open {args.tlog}: {exc.strerror or exc}")
     try:

@@ -710,6 +710,40 @@ def test_process_writes_a_tlog_of_both_directions(
     assert seen.get("HEARTBEAT", 0) >= 2  # ours and the FC's
 
 
+def test_process_lockstep_tlog_stamps_simulated_time(
+    sim_factory: Callable[..., Sim], tmp_path: Path
+) -> None:
+    """In lockstep the simulator's tlog stamps each record with the run's start plus the
+    simulated time, as the flight controller's does (DESIGN.md): the stamps of its
+    ATTITUDE_QUATERNION records advance exactly as their time_boot_ms, however long the
+    (deliberately slow) flight controller took to answer; --tlog-wall-clock keeps the wall."""
+    from protocol.tlog import read_tlog
+
+    def slow_answer(_t: int) -> list[float]:
+        time.sleep(0.01)
+        return [0.0] * 4
+
+    spans = {}
+    for flag in ([], ["--tlog-wall-clock"]):
+        path = tmp_path / f"sim{len(flag)}.tlog"
+        sim = sim_factory("--lockstep", "--tlog", str(path), *flag)
+        sim.heartbeat()
+        # 20 periods (40 ms simulated) answered 10 ms of wall clock apart at least
+        sim.fly(20, slow_answer, mode=0)
+        rc, _ = sim.stop()
+        assert rc == 0
+        aq = read_tlog(path, message_types=["ATTITUDE_QUATERNION"])["ATTITUDE_QUATERNION"]
+        stamp_ms = (aq.timestamp_us - aq.timestamp_us[0]) * 1e-3
+        boot_ms = (aq["time_boot_ms"] - aq["time_boot_ms"][0]).astype(float)
+        assert len(aq.timestamp_us) >= 20
+        spans[len(flag)] = (float(stamp_ms[-1]), float(boot_ms[-1]), stamp_ms, boot_ms)
+    _, _, st, bt = spans[0]
+    assert abs(st - bt).max() <= 1.0, (st, bt)  # sim time (us stamps, ms messages)
+    stamp_wall, boot_wall, _, _ = spans[1]
+    assert boot_wall >= 38.0
+    assert stamp_wall >= 10.0 * boot_wall / 2.0 - 1.0  # the wall clock: 10 ms per 2 ms period
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [
