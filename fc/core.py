@@ -188,6 +188,9 @@ class FlightCore:
         self._impact_said = False
         #: why the attitude is invalid (the estimator path's sensor fault), or None
         self.attitude_fault: str | None = None
+        #: lockstep: the simulation clock is the only clock (DESIGN.md), so the pre-arm
+        #: freshness check counts simulated time (set by the process shell)
+        self.lockstep = False
 
     # -- configuration -----------------------------------------------------------------------
     def _build(self) -> None:
@@ -464,7 +467,12 @@ class FlightCore:
             if self.last_q is None or self.telemetry_lost:
                 return False, "Arming denied: no attitude telemetry"
             assert self.last_telemetry_wall is not None
-            if t_wall - self.last_telemetry_wall > self.config.telemetry_timeout_s:
+            # in lockstep the flight controller's clock is the last telemetry's simulated time:
+            # its age there is zero however long the machine took (a silent simulator is
+            # telemetry_lost above); in real time the age is wall-clock time
+            if not self.lockstep and (
+                t_wall - self.last_telemetry_wall > self.config.telemetry_timeout_s
+            ):
                 return False, "Arming denied: attitude telemetry stale"
             r, p, _ = qm.to_euler(self.last_q)
             tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(r) * math.cos(p)))))

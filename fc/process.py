@@ -117,6 +117,7 @@ class FlightController:
         self.opt = options
         self.store = ParamStore(options.params_path)
         self.core = FlightCore(self.store.attitude, self.store.config)
+        self.core.lockstep = options.lockstep
         if options.link_delay_comp and not options.lockstep:
             self.core.enable_link_delay()
         self.codec_sim = MavCodec(options.system_id, 1)

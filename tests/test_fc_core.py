@@ -79,6 +79,20 @@ def test_arm_refused_when_telemetry_stale() -> None:
     assert not ok and "stale" in reason
 
 
+def test_arm_in_lockstep_counts_simulated_time_not_the_wall_clock() -> None:
+    """Lockstep: a period that took 5 s of wall clock (a loaded machine) leaves the telemetry
+    fresh in simulated time, the only clock there; a silent simulator still refuses."""
+    core, clk = make_core(telemetry_timeout_s=0.3)
+    core.lockstep = True
+    clk.telemetry(seconds=0.01, wall_ratio=500.0)  # 1 s of wall clock per 2 ms period
+    ok, reason = core.arm(clk.t_wall + 5.0)
+    assert ok and core.armed, reason
+    core.disarm()
+    core.check_failsafes(clk.t_wall + 5.0)  # the simulator silent: telemetry lost
+    ok, reason = core.arm(clk.t_wall + 5.0)
+    assert not ok and "no attitude telemetry" in reason
+
+
 def test_motors_zero_while_disarmed_and_spinning_when_armed() -> None:
     core, clk = make_core()
     step = clk.telemetry()

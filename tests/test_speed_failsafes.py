@@ -5,6 +5,10 @@ SET_ATTITUDE_TARGET at 2 Hz of its own (wall) clock (0.5 s apart, well within CO
 set to 2 s here) then looks like a stream with gaps of several seconds in simulation time; a
 setpoint-loss timeout counted in simulation time alone would trip (the trap other SITLs fall
 into). Ours needs both clocks to pass the timeout (docs/FLIGHT_CONTROLLER.md).
+
+The ground station paces its stream by both clocks (1.5 timeouts of simulated time apart, at
+most 0.75 timeouts of wall clock), so the trap is set on a slow, loaded machine too: at any
+lockstep speed above about 1.4x real time, not only above 4x.
 """
 
 from __future__ import annotations
@@ -22,10 +26,12 @@ from geometry import quaternion as qm
 from protocol.tlog import read_tlog
 from tests.sitl_pair import SitlPair
 
-SETPOINT_PERIOD_S = 0.5  # wall clock
+SETPOINT_PERIOD_S = 0.5  # wall clock (arming)
 # COM_OF_LOSS_T for this test: a 2 s wall-clock stream gap (a stall of this test process on a
 # busy machine) is far off, while in simulation time the stream's gaps still pass it
 LOSS_TIMEOUT_S = 4 * FcConfig().setpoint_timeout_s
+TRAPS = 3  # setpoint gaps longer than the timeout in simulation time, shorter in wall time
+TRAP_DEADLINE_S = 20.0  # wall clock for them (about 1 s at 7x real time)
 
 
 @pytest.fixture
@@ -64,6 +70,36 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
                     seen.append(m)
             return seen
 
+        def stream_by_both_clocks() -> tuple[list, list[tuple[float, float]]]:  # type: ignore[type-arg]
+            """Stream setpoints paced by simulated time (1.5 timeouts apart, read from the
+            vehicle's ATTITUDE_QUATERNION) but never more than 0.75 timeouts of wall clock
+            apart, until TRAPS gaps were longer than the timeout in simulation time while
+            shorter in wall time (or TRAP_DEADLINE_S of wall clock passed). Returns the
+            messages seen and the (sim, wall) length of each such gap."""
+            seen: list = []  # type: ignore[type-arg]
+            traps: list[tuple[float, float]] = []
+            t_end = time.monotonic() + TRAP_DEADLINE_S
+            setpoint()
+            sp_wall, sp_sim, t_sim = time.monotonic(), None, None
+            while len(traps) < TRAPS and time.monotonic() < t_end:
+                m = gcs.recv_match(blocking=True, timeout=0.02)
+                if m is not None:
+                    seen.append(m)
+                    if m.get_type() == "ATTITUDE_QUATERNION":
+                        t_sim = m.time_boot_ms / 1000.0
+                        if sp_sim is None:
+                            sp_sim = t_sim
+                now = time.monotonic()
+                gap_sim = None if t_sim is None or sp_sim is None else t_sim - sp_sim
+                if (gap_sim is not None and gap_sim >= 1.5 * LOSS_TIMEOUT_S) \
+                        or now - sp_wall >= 0.75 * LOSS_TIMEOUT_S:
+                    setpoint()
+                    if gap_sim is not None and gap_sim > LOSS_TIMEOUT_S \
+                            and now - sp_wall < LOSS_TIMEOUT_S:
+                        traps.append((round(gap_sim, 2), round(now - sp_wall, 2)))
+                    sp_wall, sp_sim = now, t_sim
+            return seen, traps
+
         # arm once the vehicle reports its attitude (the pre-arm check wants telemetry; an arm
         # sent before it is denied, and the vehicle would then sit level on the stand)
         assert gcs.recv_match(type="ATTITUDE_QUATERNION", blocking=True, timeout=10) is not None
@@ -76,16 +112,15 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
         assert acks and acks[-1].result == mavlink.MAV_RESULT_ACCEPTED, (
             [m.to_dict() for m in seen if m.get_type() in ("COMMAND_ACK", "STATUSTEXT")])
         gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
-        seen = drain_until(time.monotonic() + 4.0, stream=True)
+        seen, traps = stream_by_both_clocks()
         att = [m for m in seen if m.get_type() == "ATTITUDE_QUATERNION"]
         assert len(att) > 10
-        sim_span = (att[-1].time_boot_ms - att[0].time_boot_ms) / 1000.0
-        # the trap is only set when the setpoints are further apart than the timeout in
-        # simulation time, i.e. the pair runs faster than 2 / 0.5 = 4x real time
-        speed = sim_span / 4.0
-        assert speed * SETPOINT_PERIOD_S > LOSS_TIMEOUT_S, (
-            f"lockstep ran at {speed:.1f}x real time: setpoints were not more than "
-            f"{LOSS_TIMEOUT_S} s of simulation time apart, so the test proves nothing")
+        # the trap is set when consecutive setpoints are further apart than the timeout in
+        # simulation time but not in wall time (any lockstep faster than about 1.4x real time)
+        assert len(traps) >= TRAPS, (
+            f"only {len(traps)} setpoint gaps of more than {LOSS_TIMEOUT_S} s of simulation "
+            f"time within {LOSS_TIMEOUT_S} s of wall time (gaps sim/wall: {traps}): the "
+            "lockstep pair ran too slowly for the test to prove anything")
         texts = [m.text for m in seen if m.get_type() == "STATUSTEXT"]
         assert not any("lost" in t for t in texts), texts
         modes = {(m.custom_mode >> 16) & 0xFF for m in seen if m.get_type() == "HEARTBEAT"}
