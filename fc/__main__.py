@@ -161,6 +161,12 @@ def build_parser() -> argparse.ArgumentParser:
         "pymavlink's bundled dialects lack it, so its tools show it as UNKNOWN_291",
     )
     p.add_argument(
+        "--gcs-packet-per-datagram",
+        action="store_true",
+        help="send each ground-station MAVLink packet in a datagram of its own (default: one "
+        "datagram per control period carrying all its packets, see fc/link/bundle.py)",
+    )
+    p.add_argument(
         "--attitude-source",
         choices=("truth", "estimator"),
         default="truth",
@@ -259,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         esc_status=args.esc_status,
         tlog_wall_clock=args.tlog_wall_clock,
         attitude_source=args.attitude_source,
+        gcs_bundle=not args.gcs_packet_per_datagram,
         # as the simulator: no spinning when a CAN hub (a third process) shares the CPUs
         spin_wait_s=0.0 if bus_has_relay_process(args.can) else args.lockstep_spin_us / 1e6,
     )

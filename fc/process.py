@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from fc.airframe import VehicleRecord
 from fc.core import MAV_SEVERITY_WARNING, FlightCore, MainMode, Vertical
+from fc.link.bundle import PacketBundle
 from fc.link.gcs import GcsProtocol
 from fc.params.store import ParamStore
 from fc.params.table import ParamError
@@ -108,6 +109,9 @@ class FcOptions:
     #: "truth": steer on the simulator's ATTITUDE_QUATERNION; "estimator": on the onboard
     #: estimate from HIL_SENSOR (fc/estimation/, ticked by the simulator's SYSTEM_TIME)
     attitude_source: str = "truth"
+    #: one datagram per control period and ground station for all its MAVLink packets
+    #: (fc/link/bundle.py); off: a datagram per packet
+    gcs_bundle: bool = True
 
 
 class FlightController:
@@ -154,6 +158,10 @@ class FlightController:
         self.last_answer: tuple[int, bytes] | None = None  # (t_ms, packet) for lockstep resends
         self.t_sim = 0.0
         self._next_sim_heartbeat = 0.0
+        # the control period's ground-station packets, sent together at its end (None: send
+        # each packet at once, as outside the control step)
+        self._gcs_bundle: PacketBundle | None = None
+        self._bundle = PacketBundle() if options.gcs_bundle else None
         self.errors: list[str] = []
         self.can: Any = None  # fc.link.can_output.CanOutput when a CAN bus is configured
         self._can_fd: int | None = None  # the bus's descriptor when the loop waits on it
@@ -258,9 +266,21 @@ class FlightController:
 
     def _gcs_broadcast(self, msg: Any) -> None:
         buf = self.codec_gcs.encode(msg)
-        for link in self.gcs_links:
-            link.send(buf)
+        bundle = self._gcs_bundle
+        if bundle is not None:
+            bundle.add(buf)
+        else:
+            for link in self.gcs_links:
+                link.send(buf)
         self._log(buf)
+
+    def _gcs_send_bundle(self) -> None:
+        """Send the control period's ground-station packets: one datagram per link."""
+        bundle, self._gcs_bundle = self._gcs_bundle, None
+        if bundle is not None:
+            for datagram in bundle.take():
+                for link in self.gcs_links:
+                    link.send(datagram)
 
     def _gcs_reply(self, msg: Any, link: UdpLink, addr: tuple[str, int]) -> None:
         buf = self.codec_gcs.encode(msg)
@@ -362,16 +382,20 @@ class FlightController:
         for sink in self.opt.extra_outputs:
             sink(m, armed, t_sim)
         self.steps += 1
-        if self.core.target_changed:
-            self.core.target_changed = False
-            tgt = self.gcs.make_message(mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, t_sim)
-            self._gcs_broadcast(tgt)
-        for s in self.gcs.streams(t_sim, t_wall):
-            self._gcs_broadcast(s)
-        if self.can is not None:
-            # where the loop waits on the bus's descriptor, it reads the bus when that is ready
-            self._service_can(t_sim, t_wall, read=self._can_fd is None)
-        self._flush_events()
+        self._gcs_bundle = self._bundle
+        try:
+            if self.core.target_changed:
+                self.core.target_changed = False
+                tgt = self.gcs.make_message(mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, t_sim)
+                self._gcs_broadcast(tgt)
+            for s in self.gcs.streams(t_sim, t_wall):
+                self._gcs_broadcast(s)
+            if self.can is not None:
+                # where the loop waits on the bus's descriptor, it reads the bus when ready
+                self._service_can(t_sim, t_wall, read=self._can_fd is None)
+            self._flush_events()
+        finally:
+            self._gcs_send_bundle()
 
     def _service_can(self, t_sim: float, t_wall: float, read: bool = True) -> None:
         """Read ESC status from the bus; tell the ground station about ESC health changes."""
