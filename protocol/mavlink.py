@@ -443,3 +443,20 @@ class UdpLink:
                 sock.sendto(data, d)
             except OSError:
                 self.send_errors += 1
+
+
+def split_v2_packets(data: bytes) -> list[tuple[int, int]]:
+    """Where the MAVLink 2 packets of one datagram are, by framing alone (no CRC check):
+    ``(message ID, offset)`` of each packet laid back to back from the start (a sender may put
+    several in one datagram, as the flight controller does each control period); stops at the
+    first byte that does not start a whole MAVLink 2 packet. For tools that only count or
+    stamp packets; `MavCodec.decode` checks and decodes."""
+    out: list[tuple[int, int]] = []
+    i, n = 0, len(data)
+    while i + 12 <= n and data[i] == 253:
+        size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        if i + size > n:
+            break
+        out.append((data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16), i))
+        i += size
+    return out

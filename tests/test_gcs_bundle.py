@@ -15,7 +15,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from fc.link.bundle import MAX_DATAGRAM_BYTES, PacketBundle
-from protocol.mavlink import MavCodec
+from protocol.mavlink import MavCodec, split_v2_packets
 from tests.sitl_pair import SitlPair
 
 
@@ -112,3 +112,18 @@ def test_packet_per_datagram_flag_sends_each_packet_alone(tmp_path: Path) -> Non
     datagrams, logged = _fly_and_listen(tmp_path, ["--gcs-packet-per-datagram"], 100)
     assert {len(d) for d in datagrams} == {1}
     assert _in_order([d[0] for d in datagrams], logged)
+
+
+def test_split_v2_packets_finds_each_packet_of_a_datagram_signed_or_not() -> None:
+    plain = MavCodec(1, 1)
+    signed = MavCodec(1, 1, signing_key=bytes(range(32)))
+    msgs = [mavlink.MAVLink_attitude_message(5, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0),
+            mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3),
+            mavlink.MAVLink_statustext_message(6, b"hello", 0, 0)]
+    packets = [plain.encode(msgs[0]), signed.encode(msgs[1]), plain.encode(msgs[2])]
+    data = b"".join(packets)
+    found = split_v2_packets(data)
+    offsets = [sum(map(len, packets[:k])) for k in range(len(packets))]
+    assert found == [(m.get_msgId(), o) for m, o in zip(msgs, offsets, strict=True)]
+    assert split_v2_packets(data[:-1]) == found[:2]  # a truncated last packet is not counted
+    assert split_v2_packets(b"\x00" + data) == []

@@ -68,7 +68,9 @@ def test_mavlink_fuzz_during_lockstep_flight(tmp_path: Path) -> None:
     sent = {"fc": {"malformed": 0, "valid": 0, "hostile": 0}, "sim": {"malformed": 0, "valid": 0}}
     kinds: dict[str, int] = {}
     with processes(tmp_path) as procs:
-        procs.start("sim", sim_argv(sim_port, "--tlog", str(tmp_path / "sim.tlog")))
+        # wall-clock stamps: the checks below find the fuzz's wall-clock window in the log
+        procs.start("sim", sim_argv(sim_port, "--tlog", str(tmp_path / "sim.tlog"),
+                                    "--tlog-wall-clock"))
         time.sleep(0.3)
         procs.start("fc", fc_argv(sim_port, f"{gcs_port}:{fc_local}", tmp_path,
                                   "--scenario", str(scen)))
@@ -232,7 +234,8 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path, bus_kind: str) -> None:
     try:
         with processes(tmp_path) as procs:
             procs.start("sim", sim_argv(sim_port, "--tlog", str(tmp_path / "sim.tlog"),
-                                        "--can", spec, "--actuators", "can"))
+                                        "--tlog-wall-clock", "--can", spec, "--actuators",
+                                        "can"))
             time.sleep(0.3)
             procs.start("fc", fc_argv(sim_port, f"{gcs_port}:0", tmp_path, "--scenario",
                                       str(scen), "--can", spec))

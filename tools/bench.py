@@ -58,6 +58,7 @@ TOOLS = ROOT / "tools"
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from protocol.mavlink import split_v2_packets  # noqa: E402
 from tools.procs import free_udp_port, spawn, stop  # noqa: E402
 
 BATCH_SIZES = (1, 10, 100, 1000, 10000)
@@ -289,9 +290,11 @@ class GroundStation(threading.Thread):
             now = time.perf_counter()
             if data:
                 self.packets += 1
-                if len(data) >= 14 and data[0] == 0xFD and data[7] == ATTITUDE_ID and \
-                        data[8] == 0 and data[9] == 0:
-                    payload = data[10:10 + data[1]] + bytes(4)
+                # the FC sends a control period's packets in one datagram: look at each
+                for msg_id, i in split_v2_packets(data):
+                    if msg_id != ATTITUDE_ID:
+                        continue
+                    payload = data[i + 10:i + 10 + data[i + 1]] + bytes(4)
                     t_sim = struct.unpack_from("<I", payload)[0] / 1000.0
                     if t_sim > 0.0:
                         if self.first is None:

@@ -55,6 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from protocol.mavlink import split_v2_packets  # noqa: E402
 from tools.procs import free_udp_port  # noqa: E402
 
 PERIOD_S = 0.002  # the demo's control period (500 Hz): one exchange = 2 ms of simulated time
@@ -192,15 +193,15 @@ class Listener(threading.Thread):
             except (TimeoutError, OSError):
                 continue
             now = time.perf_counter()
-            # MAVLink 2, message ID (3 bytes little-endian) at offset 7
-            if len(data) >= 14 and data[0] == 0xFD and data[7] == ATTITUDE_QUATERNION_ID \
-                    and data[8] == 0 and data[9] == 0:
-                payload = data[10:10 + data[1]] + bytes(4)
-                t_sim = struct.unpack_from("<I", payload)[0] / 1000.0
-                self.count += 1
-                if self.first is None:
-                    self.first = (now, t_sim)
-                self.last = (now, t_sim)
+            # the FC sends a control period's packets in one datagram: look at each
+            for msg_id, i in split_v2_packets(data):
+                if msg_id == ATTITUDE_QUATERNION_ID:
+                    payload = data[i + 10:i + 10 + data[i + 1]] + bytes(4)
+                    t_sim = struct.unpack_from("<I", payload)[0] / 1000.0
+                    self.count += 1
+                    if self.first is None:
+                        self.first = (now, t_sim)
+                    self.last = (now, t_sim)
 
     def close(self) -> None:
         self.running = False

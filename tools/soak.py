@@ -39,6 +39,7 @@ import psutil
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from protocol.mavlink import split_v2_packets  # noqa: E402
 from protocol.tlog import read_tlog  # noqa: E402
 from tools.procs import free_udp_port, spawn, stop  # noqa: E402
 
@@ -124,13 +125,12 @@ class GroundStation(threading.Thread):
                 self.sock.settimeout(0.05)
 
     def _count(self, data: bytes) -> None:
-        if len(data) < 12 or data[0] != 0xFD:
-            return
-        msg_id = data[7] | (data[8] << 8) | (data[9] << 16)
-        self.received[msg_id] = self.received.get(msg_id, 0) + 1
-        if msg_id == ATTITUDE_ID:
-            payload = data[10 : 10 + data[1]] + bytes(4)
-            self.sim_time_ms = struct.unpack_from("<I", payload)[0]
+        # the FC sends a control period's packets in one datagram: count each
+        for msg_id, i in split_v2_packets(data):
+            self.received[msg_id] = self.received.get(msg_id, 0) + 1
+            if msg_id == ATTITUDE_ID:
+                payload = data[i + 10 : i + 10 + data[i + 1]] + bytes(4)
+                self.sim_time_ms = struct.unpack_from("<I", payload)[0]
 
     def close(self) -> None:
         self.running = False
@@ -223,7 +223,8 @@ def run_soak(duration_s: float, seed: int, out: Path, warmup_s: float | None = N
     t0 = time.monotonic()
     try:
         sim = spawn(["-m", "sitl", "--link", f"udpin:127.0.0.1:{sim_port}", "--lockstep",
-                      "--stand", "--tlog", str(sim_tlog), "--seed", str(seed)], out / "sim.log")
+                      "--stand", "--tlog", str(sim_tlog), "--tlog-wall-clock", "--seed",
+                      str(seed)], out / "sim.log")
         time.sleep(0.3)
         fc = spawn(["-m", "fc", "--sim", f"udpout:127.0.0.1:{sim_port}", "--lockstep",
                      "--gcs", f"{gcs_port}:0", "--tlog", str(fc_tlog), "--params", "none",
