@@ -68,6 +68,7 @@ class MixerOutput:
 
 _new = object.__new__
 _set = object.__setattr__
+_sqrt = math.sqrt
 
 
 def _fast_output(
@@ -198,15 +199,18 @@ class Mixer:
             and lo_tol <= t3 <= hi_tol
             and lo_tol <= t4 <= hi_tol
         ):  # fast path: nothing saturates (beyond round-off, which is clipped)
-            t1, t2 = min(max(t1, lo), hi), min(max(t2, lo), hi)
-            t3, t4 = min(max(t3, lo), hi), min(max(t4, lo), hi)
+            # min(max(t, lo), hi) without the two builtin calls (the same value)
+            t1 = lo if t1 < lo else (hi if t1 > hi else t1)
+            t2 = lo if t2 < lo else (hi if t2 > hi else t2)
+            t3 = lo if t3 < lo else (hi if t3 > hi else t3)
+            t4 = lo if t4 < lo else (hi if t4 > hi else t4)
             k_f, w0, span = self._k_f, self._w_idle, self._w_span
             return _fast_output(
                 (
-                    (math.sqrt(t1 / k_f) - w0) / span,
-                    (math.sqrt(t2 / k_f) - w0) / span,
-                    (math.sqrt(t3 / k_f) - w0) / span,
-                    (math.sqrt(t4 / k_f) - w0) / span,
+                    (_sqrt(t1 / k_f) - w0) / span,
+                    (_sqrt(t2 / k_f) - w0) / span,
+                    (_sqrt(t3 / k_f) - w0) / span,
+                    (_sqrt(t4 / k_f) - w0) / span,
                 ),
                 thrust,
                 (tx, ty, tz),

@@ -122,6 +122,11 @@ from geometry.quaternion import Quat, Vec3, canonical
 __all__ = ["AttitudeOutput", "SlerpAttitudeController", "accel_capacity", "max_axis_torques"]
 
 _INF = math.inf
+# the hot path's math functions, bound once (a global read instead of a global and an
+# attribute read per call)
+_sqrt = math.sqrt
+_atan2 = math.atan2
+_log1p = math.log1p
 _ZERO3: Vec3 = (0.0, 0.0, 0.0)
 _LAG_SCALES = (1.0, 1.5, 2.0)  # rotor-lag learning: candidate multiples of the nominal lag
 
@@ -145,22 +150,56 @@ class AttitudeOutput:
     q_dot_perp: Quat
     rate_setpoint: Vec3
 
+    def __getattr__(self, name: str) -> Quat:
+        # only for a missing attribute: the law's output (_fast_output) leaves the three
+        # kinematic diagnostics to be computed on first read, from the attitude and rates
+        # it was given (the flight controller never reads them)
+        d = self.__dict__
+        if name in ("q_dot", "q_dot_par", "q_dot_perp") and "_diag" in d:
+            d.update(_kinematics(*d["_diag"]))
+            return d[name]  # type: ignore[no-any-return]
+        raise AttributeError(f"'AttitudeOutput' object has no attribute '{name}'")
+
 
 _new = object.__new__
 _set = object.__setattr__
 
 
+def _kinematics(
+    qw: float, qx: float, qy: float, qz: float, wx: float, wy: float, wz: float, bx: float,
+    by: float, bz: float,
+) -> dict[str, Quat]:
+    """The seed's split (diagnostics): ``q_dot = 0.5 q (0, w)`` and its parts along and
+    across ``q_step = q (0, v_b)``, for the unit attitude ``q``, body rates ``w`` (rad/s) and
+    the body step axis ``v_b`` (zero at zero rotation)."""
+    qd0 = 0.5 * (-qx * wx - qy * wy - qz * wz)
+    qd1 = 0.5 * (qw * wx - qz * wy + qy * wz)
+    qd2 = 0.5 * (qz * wx + qw * wy - qx * wz)
+    qd3 = 0.5 * (-qy * wx + qx * wy + qw * wz)
+    qs0 = -qx * bx - qy * by - qz * bz
+    qs1 = qw * bx + qy * bz - qz * by
+    qs2 = qw * by - qx * bz + qz * bx
+    qs3 = qw * bz + qx * by - qy * bx
+    k = qd0 * qs0 + qd1 * qs1 + qd2 * qs2 + qd3 * qs3
+    qpar = (k * qs0, k * qs1, k * qs2, k * qs3)
+    return {
+        "q_dot": (qd0, qd1, qd2, qd3), "q_dot_par": qpar,
+        "q_dot_perp": (qd0 - qpar[0], qd1 - qpar[1], qd2 - qpar[2], qd3 - qpar[3]),
+    }
+
+
 def _fast_output(
-    torque: Vec3, phi: float, axis_world: Vec3, axis_body: Vec3, q_dot: Quat, q_dot_par: Quat,
-    q_dot_perp: Quat, rate_setpoint: Vec3,
+    torque: Vec3, phi: float, axis_world: Vec3, axis_body: Vec3, rate_setpoint: Vec3,
+    diag: tuple[float, ...],
 ) -> AttitudeOutput:
     """``AttitudeOutput(...)`` built without the frozen dataclass's per-field
-    ``object.__setattr__`` calls (half the cost on the hot path); identical result."""
+    ``object.__setattr__`` calls (half the cost on the hot path), its kinematic diagnostics
+    (``q_dot``, ``q_dot_par``, ``q_dot_perp``) computed on first read from ``diag``, the
+    arguments of :func:`_kinematics`; identical values."""
     out = _new(AttitudeOutput)
     _set(out, "__dict__", {
         "torque": torque, "angle_remaining": phi, "axis_world": axis_world,
-        "axis_body": axis_body, "q_dot": q_dot, "q_dot_par": q_dot_par,
-        "q_dot_perp": q_dot_perp, "rate_setpoint": rate_setpoint,
+        "axis_body": axis_body, "rate_setpoint": rate_setpoint, "_diag": diag,
     })
     return out
 
@@ -500,7 +539,7 @@ class SlerpAttitudeController:
             ValueError: if a quaternion is zero or not finite, or ``dt`` is negative/not finite.
         """
         qw, qx, qy, qz = q
-        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        n = _sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if not 1e-12 < n < _INF:
             raise ValueError(f"attitude quaternion is zero or not finite: {q}")
         qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
@@ -547,9 +586,9 @@ class SlerpAttitudeController:
         dz = -tw * qz - tx * qy + ty * qx + tz * qw
         if dw <= 0.0:
             dw, dx, dy, dz = canonical((dw, dx, dy, dz))
-        s = math.sqrt(dx * dx + dy * dy + dz * dz)
+        s = _sqrt(dx * dx + dy * dy + dz * dz)
         if s > 1e-15 * (s + abs(dw)):
-            phi = 2.0 * math.atan2(s, dw)
+            phi = 2.0 * _atan2(s, dw)
             vx, vy, vz = dx / s, dy / s, dz / s
             # v_b = conj(q) v q  (rotate by the inverse)
             t_x = 2.0 * (-qy * vz + qz * vy)
@@ -558,17 +597,39 @@ class SlerpAttitudeController:
             bx = vx + qw * t_x + (-qy * t_z + qz * t_y)
             by = vy + qw * t_y + (-qz * t_x + qx * t_z)
             bz = vz + qw * t_z + (-qx * t_y + qy * t_x)
-            # acceleration capacity about v_b (unrolled _Capacity.about)
-            cax, cay, caz, cup, cdn = self._cap_rows
+            # acceleration capacity about v_b (_Capacity.about, unrolled over the rotors)
+            (x0, x1, x2, x3), (y0, y1, y2, y3), (z0, z1, z2, z3), up, dn = self._cap_rows
             a_full = _INF
-            for i in (0, 1, 2, 3):
-                c = cax[i] * bx + cay[i] * by + caz[i] * bz
-                if c > 1e-15:
-                    c = cup[i] / c
-                elif c < -1e-15:
-                    c = -cdn[i] / c
-                else:
-                    continue
+            c = x0 * bx + y0 * by + z0 * bz
+            if c > 1e-15:
+                a_full = up[0] / c
+            elif c < -1e-15:
+                a_full = -dn[0] / c
+            c = x1 * bx + y1 * by + z1 * bz
+            if c > 1e-15:
+                c = up[1] / c
+                if c < a_full:
+                    a_full = c
+            elif c < -1e-15:
+                c = -dn[1] / c
+                if c < a_full:
+                    a_full = c
+            c = x2 * bx + y2 * by + z2 * bz
+            if c > 1e-15:
+                c = up[2] / c
+                if c < a_full:
+                    a_full = c
+            elif c < -1e-15:
+                c = -dn[2] / c
+                if c < a_full:
+                    a_full = c
+            c = x3 * bx + y3 * by + z3 * bz
+            if c > 1e-15:
+                c = up[3] / c
+                if c < a_full:
+                    a_full = c
+            elif c < -1e-15:
+                c = -dn[3] / c
                 if c < a_full:
                     a_full = c
         else:
@@ -581,19 +642,6 @@ class SlerpAttitudeController:
                 self._learn(wx, wy, wz, gx, gy, gz, dt)
             elif self._entry_k > 0.0:
                 self._phys_lag(dt)
-
-        # kinematics and the seed's split (diagnostics): q_dot = 0.5 q (0, w)
-        qd0 = 0.5 * (-qx * wx - qy * wy - qz * wz)
-        qd1 = 0.5 * (qw * wx - qz * wy + qy * wz)
-        qd2 = 0.5 * (qz * wx + qw * wy - qx * wz)
-        qd3 = 0.5 * (-qy * wx + qx * wy + qw * wz)
-        # q_step = q (0, v_b)
-        qs0 = -qx * bx - qy * by - qz * bz
-        qs1 = qw * bx + qy * bz - qz * by
-        qs2 = qw * by - qx * bz + qz * bx
-        qs3 = qw * bz + qx * by - qy * bx
-        k = qd0 * qs0 + qd1 * qs1 + qd2 * qs2 + qd3 * qs3
-        qpar = (k * qs0, k * qs1, k * qs2, k * qs3)
 
         # along-track speed profile (braking curve) and its slope d(w_sp)/d(phi)
         w_par = px * bx + py * by + pz * bz
@@ -609,7 +657,7 @@ class SlerpAttitudeController:
                 w_sp = kang * phi_p
                 slope = kang
             else:
-                w_sp = math.sqrt(2.0 * a * (phi_p - 0.5 * phi_lin))
+                w_sp = _sqrt(2.0 * a * (phi_p - 0.5 * phi_lin))
                 slope = a / w_sp
             # rate limit: the lesser of ATT_RATE_MAX and the gyroscopic cap (ATT_GYRO_MARGIN),
             # evaluated only when the curve is above the cap's lower bound over all axes
@@ -628,7 +676,7 @@ class SlerpAttitudeController:
         sx, sy, sz = w_sp * bx + fx, w_sp * by + fy, w_sp * bz + fz
         if fx or fy or fz:
             # with a feed-forward the setpoint still obeys ATT_RATE_MAX (as a magnitude)
-            sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+            sn = _sqrt(sx * sx + sy * sy + sz * sz)
             if sn > self._rate_max:
                 k_s = self._rate_max / sn
                 sx, sy, sz = sx * k_s, sy * k_s, sz * k_s
@@ -651,7 +699,7 @@ class SlerpAttitudeController:
                 w_m = wx * bx + wy * by + wz * bz
                 a_par = kr * (
                     w_sp + fx * bx + fy * by + fz * bz - w_m
-                    - self._tau_phys * a_full * math.log1p(ke * x) / ke
+                    - self._tau_phys * a_full * _log1p(ke * x) / ke
                 )
         clamped = False
         if a_par > a_full:
@@ -682,27 +730,25 @@ class SlerpAttitudeController:
             self._ix = lx if ix > lx else (-lx if ix < -lx else ix)
             self._iy = ly if iy > ly else (-ly if iy < -ly else iy)
             self._iz = lz if iz > lz else (-lz if iz < -lz else iz)
-        ax += self._ix + aff[0]
-        ay += self._iy + aff[1]
-        az += self._iz + aff[2]
+        i_x, i_y, i_z = self._ix, self._iy, self._iz
+        ax += i_x + aff[0]
+        ay += i_y + aff[1]
+        az += i_z + aff[2]
 
         # torque = J alpha + w x (J w)
-        torque = (jx * ax + gx, jy * ay + gy, jz * az + gz)
+        tqx, tqy, tqz = jx * ax + gx, jy * ay + gy, jz * az + gz
         # the lag model sees the command without the integral, which only cancels the
         # (unmodelled) disturbance: at rest under a constant disturbance it predicts w exactly
-        self._tcx = torque[0] - jx * self._ix
-        self._tcy = torque[1] - jy * self._iy
-        self._tcz = torque[2] - jz * self._iz
-        qd = (qd0, qd1, qd2, qd3)
+        self._tcx = tqx - jx * i_x
+        self._tcy = tqy - jy * i_y
+        self._tcz = tqz - jz * i_z
         return _fast_output(
-            torque,
+            (tqx, tqy, tqz),
             phi,
             (vx, vy, vz),
             (bx, by, bz),
-            qd,
-            qpar,
-            (qd0 - qpar[0], qd1 - qpar[1], qd2 - qpar[2], qd3 - qpar[3]),
             (sx, sy, sz),
+            (qw, qx, qy, qz, wx, wy, wz, bx, by, bz),
         )
 
 
