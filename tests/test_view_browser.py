@@ -107,6 +107,7 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         deadline = time.monotonic() + 30
         while True:  # the flight is armed and past its first step
             d = _get(base + "data?since=0")
+            lockstep = d["lockstep"]
             if d["frame"]["armed"] and d["frame"]["t"] > 1.0:
                 break
             assert time.monotonic() < deadline, f"the view saw no armed flight: {d['frame']}"
@@ -130,7 +131,8 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             proc.wait(timeout=20)
     logs = sorted((tmp / "logs").glob("*.tlog"))
     return {"shots": shots, "times": times, "stdout": out, "stderr": "".join(err),
-            "code": proc.returncode, "tlog": logs[-1] if logs else None, "dir": tmp}
+            "code": proc.returncode, "tlog": logs[-1] if logs else None, "dir": tmp,
+            "lockstep": lockstep}
 
 
 def test_browser_draws_the_vehicle_and_plots_and_they_move(flight: dict[str, Any]) -> None:
@@ -193,3 +195,30 @@ def test_replay_serves_every_sample_of_the_flight(flight: dict[str, Any]) -> Non
 
     limit = d["rate_max_dps"] or default_params().rate_max_dps
     assert sp == pytest.approx(np.radians(limit), rel=0.05)
+
+
+def test_the_page_is_told_whether_the_flight_runs_in_lockstep(
+    flight: dict[str, Any], tmp_path: Path
+) -> None:
+    """The page keeps its refresh within a CPU budget in lockstep (view/page.html, pollMs):
+    the server says which, from the launcher; a real-time flight (the fixture's) is not."""
+    assert flight["lockstep"] is False
+    scen = _scenario(tmp_path / "view.toml")
+    proc = subprocess.Popen(
+        [sys.executable, str(LAUNCH), "--scenario", str(scen), "--view", "0", "--can", "none",
+         "--log-dir", str(tmp_path / "logs")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=str(ROOT),
+        start_new_session=True,
+    )
+    try:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            if "live view on " in line:
+                d = _get(line.split("live view on ")[1].split()[0] + "data?since=0")
+                break
+        else:
+            raise AssertionError("no view address printed")
+        assert d["lockstep"] is True and d["mode"] == "live"
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=30)

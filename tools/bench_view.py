@@ -31,6 +31,8 @@ import threading
 import time
 from pathlib import Path
 
+import psutil
+
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / "tools" / "sitl_launch.py"
 sys.path.insert(0, str(ROOT))
@@ -43,11 +45,78 @@ def _chromium() -> str | None:
     return shutil.which("chromium") or shutil.which("chromium-browser")
 
 
+class CpuSampler(threading.Thread):
+    """CPU seconds (user + system) of the launcher itself (its threads: the view's server and
+    the console progress; the analysis after the flight), of its children (the flight
+    controller and the simulator) and of the browser's process tree, sampled every 0.1 s
+    (the last sample of each process counts: CPU times only grow). With a ``listener``: also
+    the CPU of the steady flight, between the samples at which the listener's first and its
+    latest ATTITUDE_QUATERNION had come, with the simulated time between them
+    (:meth:`steady`)."""
+
+    def __init__(self, launcher_pid: int, listener: Listener | None = None) -> None:
+        super().__init__(daemon=True)
+        self.launcher_pid = launcher_pid
+        self.listener = listener
+        self.browser_pid: int | None = None
+        self.cpu: dict[str, dict[int, float]] = {"launcher": {}, "pair": {}, "browser": {}}
+        self._start: tuple[float, dict[str, float]] | None = None  # (sim s, CPU s per part)
+        self._end: tuple[float, dict[str, float]] | None = None
+        self.running = True
+
+    @staticmethod
+    def _cpu(p: psutil.Process) -> float:
+        t = p.cpu_times()
+        return float(t.user + t.system)
+
+    def _sample(self) -> None:
+        try:
+            launcher = psutil.Process(self.launcher_pid)
+            self.cpu["launcher"][launcher.pid] = self._cpu(launcher)
+            for c in launcher.children(recursive=True):
+                self.cpu["pair"][c.pid] = self._cpu(c)
+        except psutil.Error:
+            pass
+        if self.browser_pid is not None:
+            try:
+                b = psutil.Process(self.browser_pid)
+                for c in [b, *b.children(recursive=True)]:
+                    self.cpu["browser"][c.pid] = self._cpu(c)
+            except psutil.Error:
+                pass
+
+    def run(self) -> None:
+        while self.running:
+            self._sample()
+            last = self.listener.last if self.listener is not None else None
+            if last is not None:
+                snap = (last[1], {k: sum(v.values()) for k, v in self.cpu.items()})
+                if self._start is None:
+                    self._start = snap
+                elif self._end is None or last[1] > self._end[0]:
+                    self._end = snap
+            time.sleep(0.1)
+
+    def steady(self) -> dict[str, float]:
+        """CPU s per simulated s of each part during the steady flight (empty if too short)."""
+        if self._start is None or self._end is None or self._end[0] - self._start[0] < 1.0:
+            return {}
+        ds = self._end[0] - self._start[0]
+        return {k: (self._end[1][k] - self._start[1][k]) / ds for k in self.cpu}
+
+    def totals(self) -> dict[str, float]:
+        self.running = False
+        self.join(2.0)
+        return {k: sum(v.values()) for k, v in self.cpu.items()}
+
+
 def run_once(
     mode: str, logs: Path, scenario: Path | None, chromium: str | None
-) -> tuple[float, float]:
-    """One flight; returns the launcher's wall time, s, and the steady lockstep speed (simulated
-    s per wall s, from outside)."""
+) -> tuple[float, float, dict[str, float]]:
+    """One flight; returns the launcher's wall time, s, the steady lockstep speed (simulated
+    s per wall s, from outside) and the CPU s per simulated s of the launcher (the view's
+    server and the console progress live in it), of the flight controller and simulator, and
+    of the browser (see :class:`CpuSampler`)."""
     gcs, spare = free_udp_port(), free_udp_port()
     listener = Listener(gcs)
     listener.start()
@@ -61,6 +130,8 @@ def run_once(
         argv += ["--view", "0"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=str(ROOT))
+    sampler = CpuSampler(proc.pid, listener)
+    sampler.start()
     browser: subprocess.Popen[bytes] | None = None
     profile = tempfile.mkdtemp(prefix="bench_view_")
 
@@ -81,12 +152,14 @@ def run_once(
                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                     start_new_session=True,
                 )
+                sampler.browser_pid = browser.pid
 
     t = threading.Thread(target=watch_stderr, daemon=True)
     t.start()
     assert proc.stdout is not None
     out = proc.stdout.read()
     proc.wait(timeout=600)
+    cpu = sampler.totals()
     listener.close()
     t.join(timeout=5)
     if browser is not None:
@@ -99,7 +172,10 @@ def run_once(
     if listener.first is None or listener.last is None:
         raise SystemExit(f"bench_view: the {mode} run sent no ATTITUDE_QUATERNION to the listener")
     (w0, s0), (w1, s1) = listener.first, listener.last
-    return float(json.loads(out)["wall_time_s"]), (s1 - s0) / (w1 - w0)
+    sim_s = max(s1, 1e-3)  # the flight's simulated time (its last ATTITUDE_QUATERNION)
+    steady = {f"steady {k}": v for k, v in sampler.steady().items()}
+    return (float(json.loads(out)["wall_time_s"]), (s1 - s0) / (w1 - w0),
+            {**{k: v / sim_s for k, v in cpu.items()}, **steady})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,12 +194,14 @@ def main(argv: list[str] | None = None) -> int:
               "browser", file=sys.stderr)
     times: dict[str, list[float]] = {m: [] for m in modes}
     speeds: dict[str, list[float]] = {m: [] for m in modes}
+    cpus: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
             for mode in times:
-                wall, steady = run_once(mode, Path(tmp), args.scenario, chromium)
+                wall, steady, cpu = run_once(mode, Path(tmp), args.scenario, chromium)
                 times[mode].append(wall)
                 speeds[mode].append(steady)
+                cpus[mode].append(cpu)
                 time.sleep(0.5)
             print(f"round {r + 1}: " + ", ".join(
                 f"{m} {times[m][-1]:.2f} s (steady {speeds[m][-1]:.1f}x)" for m in times),
@@ -142,6 +220,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{m:<9} steady {statistics.median(v):5.1f}x real time  slowdown (base / this) "
               f"{sbase / statistics.median(v):5.3f}, paired {paired:5.3f}  "
               f"(runs: {', '.join(f'{x:.1f}' for x in v)})")
+    for m, v in cpus.items():
+        # CPU s per simulated s: the load least disturbs it (each part's median over the rounds)
+        parts = {k: statistics.median(c[k] for c in v) for k in ("launcher", "pair", "browser")}
+        extra = statistics.median(
+            c["launcher"] - b["launcher"] for c, b in zip(v, cpus["base"], strict=True))
+        print(f"{m:<9} CPU s per sim s, whole run: launcher (view server, progress, analysis) "
+              f"{parts['launcher']:.4f} (paired minus base {extra:+.4f}), flight controller + "
+              f"simulator {parts['pair']:.4f}, browser {parts['browser']:.4f}")
+        keys = ("steady launcher", "steady pair", "steady browser")
+        if all(k in c for c in v for k in keys):
+            st = {k: statistics.median(c[k] for c in v) for k in keys}
+            print(f"{m:<9} CPU s per sim s, steady flight: launcher {st[keys[0]]:.4f}, flight "
+                  f"controller + simulator {st[keys[1]]:.4f}, browser {st[keys[2]]:.4f} "
+                  f"(view cost: {(st[keys[0]] + st[keys[2]]) / st[keys[1]]:.1%} of the pair's)")
+    print("load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
     return 0
 
 

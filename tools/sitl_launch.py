@@ -490,7 +490,7 @@ def _run(
     quiet = not args.verbose
     view = progress = None
     try:
-        view, progress = _start_view_and_progress(args, scenario, tlog)
+        view, progress = _start_view_and_progress(args, scenario, tlog, lockstep)
     except OSError as exc:
         print(f"sitl_launch: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -631,7 +631,7 @@ def _fly(
 
 
 def _start_view_and_progress(
-    args: argparse.Namespace, scenario: Scenario | None, tlog: Path
+    args: argparse.Namespace, scenario: Scenario | None, tlog: Path, lockstep: bool = False
 ) -> tuple[Any, Any]:
     """The live view (with --view) and the console progress, both following the tlog.
 
@@ -653,6 +653,7 @@ def _start_view_and_progress(
         title = scenario.name if scenario is not None else "ground-station mode (--gcs)"
         view = ViewServer(tlog, follow=True, port=args.view, rate_max_dps=rate_max_dps,
                           title=title).start()
+        view.lockstep = lockstep  # the page keeps its refresh within a CPU budget then
         print(f"sitl_launch: live view on {view.url} (open it in a browser)", file=sys.stderr,
               flush=True)
         progress = ConsoleProgress(tlog, args.gcs, sys.stderr, view.model, view.lock)

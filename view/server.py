@@ -107,6 +107,9 @@ class ViewServer:
         self._history: deque[tuple[float, float]] = deque(maxlen=int(3.0 / POLL_S))
         self.finished = False  # replay: the whole file has been read
         self.page_polled = threading.Event()  # a page asked for data at least once
+        #: the flight runs in lockstep (told to the page, which then refreshes within a CPU
+        #: budget instead of at 10 Hz: there the browser takes CPU from the flight itself)
+        self.lockstep = False
 
     @property
     def url(self) -> str:
@@ -222,6 +225,7 @@ class ViewServer:
                 "rate_max_dps": rate_max,
                 "records": m.records,
                 "speed": self.speed() if self.follow else None,
+                "lockstep": self.lockstep,
             }
         return obj
 
