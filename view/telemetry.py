@@ -66,6 +66,8 @@ _DECIMATED = {
     mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS,
 }
 _TS = struct.Struct(">Q")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
 _INT_TYPES = {5: "<I", 6: "<i"}  # MAV_PARAM_TYPE UINT32, INT32 (smaller ones: bytewise too)
 WANTED = frozenset(_WANTED)
 """The message ids the model reads (for :meth:`RecordSplitter.feed`)."""
@@ -200,8 +202,12 @@ def _payload_time_us(pkt: bytes, msg_id: int) -> int:
     start = 10 if pkt[0] == 0xFD else 6
     end = start + pkt[1]
     if msg_id == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+        if end - start >= 8:  # the usual case: read in place (no slice, no padding)
+            return int(_U64.unpack_from(pkt, start)[0])
         raw = bytes(pkt[start : min(start + 8, end)]).ljust(8, b"\0")
         return int(struct.unpack("<Q", raw)[0])
+    if end - start >= 4:
+        return int(_U32.unpack_from(pkt, start)[0]) * 1000
     raw = bytes(pkt[start : min(start + 4, end)]).ljust(4, b"\0")
     return int(struct.unpack("<I", raw)[0]) * 1000
 
