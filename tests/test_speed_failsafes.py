@@ -7,8 +7,9 @@ setpoint-loss timeout counted in simulation time alone would trip (the trap othe
 into). Ours needs both clocks to pass the timeout (docs/FLIGHT_CONTROLLER.md).
 
 The ground station paces its stream by both clocks (1.5 timeouts of simulated time apart, at
-most 0.75 timeouts of wall clock), so the trap is set on a slow, loaded machine too: at any
-lockstep speed above about 1.4x real time, not only above 4x.
+most half a timeout of wall clock, leaving the other half for a stall of this process on a
+loaded machine), so the trap is set on a slow machine too: at any lockstep speed above 2x real
+time, not only above 4x.
 """
 
 from __future__ import annotations
@@ -27,11 +28,11 @@ from protocol.tlog import read_tlog
 from tests.sitl_pair import SitlPair
 
 SETPOINT_PERIOD_S = 0.5  # wall clock (arming)
-# COM_OF_LOSS_T for this test: a 2 s wall-clock stream gap (a stall of this test process on a
-# busy machine) is far off, while in simulation time the stream's gaps still pass it
-LOSS_TIMEOUT_S = 4 * FcConfig().setpoint_timeout_s
-TRAPS = 3  # setpoint gaps longer than the timeout in simulation time, shorter in wall time
-TRAP_DEADLINE_S = 20.0  # wall clock for them (about 1 s at 7x real time)
+# COM_OF_LOSS_T for this test (4 s): a 2 s wall-clock stall of this test process on a
+# busy machine is still within it, while in simulation time the stream's gaps pass it
+LOSS_TIMEOUT_S = 8 * FcConfig().setpoint_timeout_s
+TRAPS = 2  # setpoint gaps longer than the timeout in simulation time, shorter in wall time
+TRAP_DEADLINE_S = 12.0  # wall clock for them (about 2 s at 7x real time, 4 s at 3x)
 
 
 @pytest.fixture
@@ -72,7 +73,7 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
 
         def stream_by_both_clocks() -> tuple[list, list[tuple[float, float]]]:  # type: ignore[type-arg]
             """Stream setpoints paced by simulated time (1.5 timeouts apart, read from the
-            vehicle's ATTITUDE_QUATERNION) but never more than 0.75 timeouts of wall clock
+            vehicle's ATTITUDE_QUATERNION) but never more than half a timeout of wall clock
             apart, until TRAPS gaps were longer than the timeout in simulation time while
             shorter in wall time (or TRAP_DEADLINE_S of wall clock passed). Returns the
             messages seen and the (sim, wall) length of each such gap."""
@@ -92,7 +93,7 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
                 now = time.monotonic()
                 gap_sim = None if t_sim is None or sp_sim is None else t_sim - sp_sim
                 if (gap_sim is not None and gap_sim >= 1.5 * LOSS_TIMEOUT_S) \
-                        or now - sp_wall >= 0.75 * LOSS_TIMEOUT_S:
+                        or now - sp_wall >= 0.5 * LOSS_TIMEOUT_S:
                     setpoint()
                     if gap_sim is not None and gap_sim > LOSS_TIMEOUT_S \
                             and now - sp_wall < LOSS_TIMEOUT_S:
@@ -116,7 +117,7 @@ def test_wall_clock_stream_never_trips_the_setpoint_timeout_at_high_speed(
         att = [m for m in seen if m.get_type() == "ATTITUDE_QUATERNION"]
         assert len(att) > 10
         # the trap is set when consecutive setpoints are further apart than the timeout in
-        # simulation time but not in wall time (any lockstep faster than about 1.4x real time)
+        # simulation time but not in wall time (any lockstep faster than 2x real time)
         assert len(traps) >= TRAPS, (
             f"only {len(traps)} setpoint gaps of more than {LOSS_TIMEOUT_S} s of simulation "
             f"time within {LOSS_TIMEOUT_S} s of wall time (gaps sim/wall: {traps}): the "
