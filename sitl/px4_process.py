@@ -77,10 +77,14 @@ def px4_env(instance: int, params: Mapping[str, str] | None = None,
             model: str = "none_iris", base: Mapping[str, str] | None = None) -> dict[str, str]:
     """The environment PX4 is started with: ``base`` (default ours) less any stale
     ``PX4_PARAM_*``/``PX4_SIM_*`` variables, plus ``PX4_SIM_MODEL``, ``HEADLESS=1`` and
-    ``params`` (already ``PX4_PARAM_<NAME>`` keys, sitl/px4_params.py `px4_param_env`)."""
+    ``params`` (already ``PX4_PARAM_<NAME>`` keys, sitl/px4_params.py `px4_param_env`). A
+    ``sihsim_*`` model (PX4's own SIH simulator, no external one) also gets
+    ``PX4_SIMULATOR=sihsim``, as PX4's rcS wants for it."""
     env = {k: v for k, v in (os.environ if base is None else base).items()
            if not k.startswith(("PX4_PARAM_", "PX4_SIM", "PX4_SYS_AUTOSTART", "PX4_HOME"))}
     env["PX4_SIM_MODEL"] = model
+    if model.startswith("sihsim"):
+        env["PX4_SIMULATOR"] = "sihsim"
     env["HEADLESS"] = "1"
     for k, v in (params or {}).items():
         if not k.startswith("PX4_PARAM_"):
@@ -98,7 +102,8 @@ class Px4Sitl:
         workdir: its working directory (created; use a folder of your own, e.g. under the
             run's log folder).
         param_env: ``PX4_PARAM_*`` variables (sitl/px4_params.py `px4_param_env`).
-        model: ``PX4_SIM_MODEL`` (default none_iris: external simulator on TCP).
+        model: ``PX4_SIM_MODEL`` (default none_iris: external simulator on TCP;
+            ``sihsim_quadx``: PX4's own SIH quadrotor).
         fresh: delete saved parameters, dataman and logs from ``workdir`` before starting.
 
     Raises:

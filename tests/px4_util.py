@@ -2,8 +2,8 @@
 and tools/bench_px4.py: our simulator (``python -m sitl --px4``) and PX4 (sitl/px4_process.py)
 as real processes, and a pymavlink ground station on PX4's ground-station port.
 
-The build is found in ``$PX4_BUILD_DIR`` or, on the machines of this project, in
-``/work/px4sitl/src/build/px4_sitl_default``; without one the tests skip and say so.
+The build is the one ``$PX4_BUILD_DIR`` names (docs/PX4_SITL.md says how to make one); without
+it the tests skip and say so, as tests/test_px4_fly_e2e.py does.
 """
 
 from __future__ import annotations
@@ -26,24 +26,23 @@ from sitl.px4_process import Px4NotFound, Px4Sitl, find_px4_binary
 from sitl.vehicle import default_vehicle, load_vehicle
 
 REPO = Path(__file__).resolve().parent.parent
-LOCAL_BUILD = Path("/work/px4sitl/src/build/px4_sitl_default")
 
 
 def px4_build_dir() -> str | None:
     """The PX4 build to test against, or None (then: skip)."""
-    for cand in (os.environ.get("PX4_BUILD_DIR"), str(LOCAL_BUILD)):
-        if cand:
-            try:
-                find_px4_binary(cand)
-                return cand
-            except Px4NotFound:
-                continue
-    return None
+    cand = os.environ.get("PX4_BUILD_DIR")
+    if not cand:
+        return None
+    try:
+        find_px4_binary(cand)
+    except Px4NotFound:
+        return None
+    return cand
 
 
 def why_no_px4() -> str:
     try:
-        find_px4_binary(os.environ.get("PX4_BUILD_DIR") or str(LOCAL_BUILD))
+        find_px4_binary(os.environ.get("PX4_BUILD_DIR"))
     except Px4NotFound as exc:
         return f"no PX4 SITL build: {exc}"
     return ""

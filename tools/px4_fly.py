@@ -69,70 +69,6 @@ def ports_in_use(instance: int) -> list[str]:
     return busy
 
 
-class Px4Process:
-    """PX4 SITL on its own SIH model as a child (``PX4_SIMULATOR=sihsim``, which
-    sitl/px4_process.py's `Px4Sitl` environment leaves out: it is for our simulator):
-    ``start()`` runs it headless in ``workdir`` (its own session); its console goes to
-    ``workdir/px4.out``; ``stop()`` ends it with SIGTERM (PX4's clean shutdown), then
-    SIGKILL."""
-
-    def __init__(self, build_dir: Path, workdir: Path, instance: int, model: str,
-                 params: dict[str, float] | None = None) -> None:
-        self.build_dir = build_dir.resolve()
-        self.workdir = workdir
-        self.instance = instance
-        self.model = model
-        self.params = dict(params or {})
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.out = workdir / "px4.out"
-
-    def start(self) -> Px4Process:
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        env = {k: v for k, v in os.environ.items() if not k.startswith("PX4_")}
-        env["HEADLESS"] = "1"
-        env["PX4_SIM_MODEL"] = self.model
-        if self.model.startswith("sihsim"):
-            env["PX4_SIMULATOR"] = "sihsim"
-        for name, value in self.params.items():
-            env[f"PX4_PARAM_{name}"] = f"{value:g}" if float(value) != int(value) else str(
-                int(value))
-        argv = [str(self.build_dir / "bin" / "px4"), "-d", "-i", str(self.instance),
-                "-w", str(self.workdir.resolve()), str(self.build_dir / "etc")]
-        with open(self.out, "wb") as fh:
-            self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=fh,
-                                         stderr=subprocess.STDOUT, env=env,
-                                         cwd=str(self.workdir), start_new_session=True)
-        return self
-
-    def poll(self) -> int | None:
-        return None if self.proc is None else self.proc.poll()
-
-    def tail(self, n: int = 12) -> list[str]:
-        try:
-            return self.out.read_text(errors="replace").splitlines()[-n:]
-        except OSError:
-            return []
-
-    def stop(self, timeout: float = 8.0) -> int | None:
-        p = self.proc
-        if p is None:
-            return None
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait()
-        return p.returncode
-
-
 def thrust_converter(vehicle: Any, thr_mdl_fac: float = 0.0) -> Callable[[float], float]:
     """Scenario collective (fraction of the maximum total thrust) -> PX4's normalized thrust on
     ``vehicle``'s motor model (``omega = w_idle + (w_max - w_idle) u``, ``T ~ omega^2``) through
@@ -317,20 +253,19 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
     sim = None if sih else _Side("sitl", sim_argv(args, n, build, sim_tlog) + (
         ["--px4-gate", str(gate), "--px4-gate-at", "0.004"] if gate is not None else []),
         workdir / "sitl.out")
-    px4: Any
-    if sih:
-        px4 = Px4Process(build, workdir, n, args.px4_model)
-    else:
+    from sitl.px4_process import Px4Sitl
+
+    param_env: dict[str, str] = {}
+    if not sih:
         from sitl.px4_params import Px4ParamError, px4_param_env, px4_params
-        from sitl.px4_process import Px4Sitl
 
         try:
             param_env = px4_param_env(px4_params(veh))
         except Px4ParamError as exc:
             say(f"--px4: {exc}")
             return EXIT_USAGE
-        px4 = Px4Sitl(build, instance=n, workdir=workdir, param_env=param_env,
-                      model=args.px4_model)
+    px4 = Px4Sitl(build, instance=n, workdir=workdir, param_env=param_env,
+                  model=args.px4_model)
 
     def alive() -> str | None:
         code = px4.proc.poll() if px4.proc is not None else None
@@ -410,9 +345,9 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
 
 
 def _px4_tail(px4: Any, n: int = 6) -> list[str]:
-    path = getattr(px4, "log_path", None) or px4.out
     try:
-        return [ln for ln in Path(path).read_text(errors="replace").splitlines() if ln][-n:]
+        return [ln for ln in Path(px4.log_path).read_text(errors="replace").splitlines()
+                if ln][-n:]
     except OSError:
         return []
 
