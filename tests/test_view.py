@@ -286,7 +286,9 @@ def test_gcs_mode_shows_a_status_line_with_the_ground_station_and_stops_on_ctrl_
         assert proc.stderr is not None
         for line in proc.stderr:
             err.append(line)
-            if "ground stations: 255/190 (GCS)" in line:
+            # the flight controller's first SYS_STATUS (1 Hz) can predate its first
+            # telemetry, so "sensors unhealthy" may show for up to a second at start
+            if "ground stations: 255/190 (GCS)" in line and "link ok" in line:
                 seen.set()
 
     threading.Thread(target=read, daemon=True).start()
@@ -300,8 +302,8 @@ def test_gcs_mode_shows_a_status_line_with_the_ground_station_and_stops_on_ctrl_
                 s.sendto(hb.pack(mav), ("127.0.0.1", fc_rx))
                 time.sleep(0.5)
         assert seen.is_set(), "".join(err)
-        status = next(x for x in err if "ground stations: 255/190" in x)
-        assert "STABILIZED disarmed" in status and "link ok" in status, status
+        status = next(x for x in err if "ground stations: 255/190" in x and "link ok" in x)
+        assert "STABILIZED disarmed" in status, status
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)
