@@ -20,8 +20,6 @@ whether it is there.
 from __future__ import annotations
 
 import math
-import os
-import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -29,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fc.control import mixer as _mixer
+from fc.control.compiled import LazyKernel
 from fc.control.vector import VectorMixer, _LawConsts
 from fc.params.table import AttitudeParams
 
@@ -383,30 +382,14 @@ _max_gain_fixed = _mixer._max_gain_fixed
 _closest_s = _mixer._closest_s
 _axpy = _mixer._axpy
 
-_KERNEL: Any = None
-_lock = threading.Lock()
+_KERNEL = LazyKernel(
+    globals(), ("_cap_about", "_max_gain_free", "_max_gain_fixed", "_closest_s", "_axpy"),
+    "_law_mix_py")
 
 
 def _compiled() -> Any:
     """The kernel compiled once per process (cached on disk), or ``None`` without numba."""
-    global _KERNEL
-    if _KERNEL is not None:
-        return _KERNEL
-    with _lock:
-        if _KERNEL is None:
-            if os.environ.get("SITL_BATCH_NUMBA", "1") == "0":
-                return None
-            try:
-                import numba  # type: ignore[import-not-found, import-untyped, unused-ignore]
-            except ImportError:
-                return None
-            jit = numba.njit(nogil=True, cache=True, error_model="numpy")
-            g = globals()
-            for name in ("_cap_about", "_max_gain_free", "_max_gain_fixed", "_closest_s",
-                         "_axpy"):
-                g[name] = jit(g[name])
-            _KERNEL = jit(_law_mix_py)
-    return _KERNEL
+    return _KERNEL.get()
 
 
 def compiled_available() -> bool:

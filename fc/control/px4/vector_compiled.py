@@ -16,13 +16,12 @@ Needs numba (the extras ``fast`` / ``campaign``).
 from __future__ import annotations
 
 import math
-import os
-import threading
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from fc.control.compiled import LazyKernel
 from fc.control.px4 import vector as _v
 from fc.control.px4.allocation import _FLT_EPSILON, _WEAK_DESAT, MINIMUM_YAW_MARGIN
 from fc.control.px4.rate import _I_FACTOR_RATE
@@ -304,29 +303,13 @@ def _cycle_py(q: Any, gyro: Any, qt: Any, col: Any, inv_dt: float, dt_r: float,
             diag[6 + ax, i] = tt[ax]
 
 
-_KERNEL: Any = None
-_lock = threading.Lock()
+_KERNEL = LazyKernel(
+    globals(), ("_notch", "_clamp", "_qmul", "_canonical", "_gain", "_desat", "_thr"), "_cycle_py")
 
 
 def _compiled() -> Any:
     """The kernel compiled once per process (cached on disk), or ``None`` without numba."""
-    global _KERNEL
-    if _KERNEL is not None:
-        return _KERNEL
-    with _lock:
-        if _KERNEL is None:
-            if os.environ.get("SITL_BATCH_NUMBA", "1") == "0":
-                return None
-            try:
-                import numba  # type: ignore[import-not-found, import-untyped, unused-ignore]
-            except ImportError:
-                return None
-            jit = numba.njit(nogil=True, cache=True, error_model="numpy")
-            g = globals()
-            for name in ("_notch", "_clamp", "_qmul", "_canonical", "_gain", "_desat", "_thr"):
-                g[name] = jit(g[name])
-            _KERNEL = jit(_cycle_py)
-    return _KERNEL
+    return _KERNEL.get()
 
 
 def compiled_available() -> bool:
