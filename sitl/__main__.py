@@ -194,6 +194,54 @@ def _fail(message: str, code: int = 2) -> int:
     return code
 
 
+class StartupError(Exception):
+    """A bad flag or file found at start-up: ``message`` is the one line for stderr, ``code``
+    the exit status (2 for flags and files, 1 for a link that cannot be opened)."""
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.message = message
+        self.code = code
+
+
+def load_start_inputs(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The instance check, the vehicle and the scenario environment, shared by the UDP
+    simulator and ``--px4``: ``(vehicle, environment or None)``; raises `StartupError`."""
+    from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
+
+    if not 0 <= args.instance <= 254:
+        raise StartupError(f"--instance must be 0..254, got {args.instance}")
+    try:
+        vehicle = default_vehicle() if args.vehicle is None else load_vehicle(args.vehicle)
+    except (VehicleError, OSError) as exc:
+        raise StartupError(f"--vehicle: {exc}") from None
+    environment = None
+    if args.scenario is not None:
+        from sitl.disturbance import ScenarioError
+        from sitl.process import load_environment
+
+        try:
+            environment = load_environment(args.scenario, seed=args.seed)
+        except ScenarioError as exc:
+            raise StartupError(f"--scenario: {exc}") from None
+    return vehicle, environment
+
+
+def open_tlog(args: argparse.Namespace, lockstep: bool, sim_time_s: Any) -> Any:
+    """The ``--tlog`` writer, opened, or None: in lockstep (unless ``--tlog-wall-clock``)
+    stamped with the run's start plus the simulated time ``sim_time_s()`` (s), as the flight
+    controller's tlog (DESIGN.md); raises `StartupError`."""
+    if args.tlog is None:
+        return None
+    from protocol.tlog import SimClock, TlogWriter
+
+    clock = SimClock(sim_time_s) if lockstep and not args.tlog_wall_clock else None
+    try:
+        return TlogWriter(args.tlog, clock_us=clock).open()
+    except OSError as exc:
+        raise StartupError(f"--tlog: cannot open {args.tlog}: {exc.strerror or exc}") from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
@@ -212,21 +260,22 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return run_px4(args)
 
+    try:
+        return _run_udp(args, log)
+    except StartupError as exc:
+        return _fail(exc.message, exc.code)
+
+
+def _run_udp(args: argparse.Namespace, log: logging.Logger) -> int:
     from protocol.canbus import bus_has_relay_process
     from protocol.mavlink import LinkError, parse_endpoint
     from sitl.process import ConfigError, SimConfig, SimulatorCore, SimulatorProcess
-    from sitl.vehicle import VehicleError, default_vehicle, load_vehicle
 
-    if not 0 <= args.instance <= 254:
-        return _fail(f"--instance must be 0..254, got {args.instance}")
+    vehicle, environment = load_start_inputs(args)
     try:
         endpoint = parse_endpoint(args.link or f"udpin:127.0.0.1:{4560 + args.instance}")
     except LinkError as exc:
         return _fail(f"--link: {exc}")
-    try:
-        vehicle = default_vehicle() if args.vehicle is None else load_vehicle(args.vehicle)
-    except (VehicleError, OSError) as exc:
-        return _fail(f"--vehicle: {exc}")
     try:
         config = SimConfig(
             physics_rate_hz=args.physics_rate,
@@ -241,32 +290,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except ConfigError as exc:
         return _fail(str(exc))
-    environment = None
-    if args.scenario is not None:
-        from sitl.disturbance import ScenarioError
-        from sitl.process import load_environment
-
-        try:
-            environment = load_environment(args.scenario, seed=args.seed)
-        except ScenarioError as exc:
-            return _fail(f"--scenario: {exc}")
-    tlog = None
-    if args.tlog is not None:
-        try:
-            from protocol.tlog import TlogWriter
-        except ImportError:
-            return _fail("--tlog: protocol/tlog.py (TlogWriter) is not available")
-        # lockstep: stamps on the simulated time from the start of the run (DESIGN.md), as
-        # the flight controller's tlog; `core` is bound below, before the first record
-        clock = None
-        if args.lockstep and not args.tlog_wall_clock:
-            from protocol.tlog import SimClock
-
-            clock = SimClock(lambda: core.time_s)
-        try:
-            tlog = TlogWriter(args.tlog, clock_us=clock).open()
-        except OSError as exc:
-            return _fail(f"--tlog: cannot open {args.tlog}: {exc.strerror or exc}")
+    core: SimulatorCore  # bound below, before the first record
+    tlog = open_tlog(args, args.lockstep, lambda: core.time_s)
     try:
         core = SimulatorCore(vehicle, config, environment)
         if args.sensors:

@@ -73,6 +73,7 @@ def run_px4(args: argparse.Namespace) -> int:
     """Run the PX4 link from parsed ``python -m sitl`` arguments; the exit status."""
     import numpy as np
 
+    from sitl.__main__ import StartupError, load_start_inputs, open_tlog
     from sitl.gps import GpsError, GpsModel, load_gps_spec, load_home
     from sitl.process import ConfigError, SimConfig, SimulatorCore
     from sitl.px4_link import PX4_SIM_PORT, Px4Link, Px4LinkError
@@ -83,14 +84,12 @@ def run_px4(args: argparse.Namespace) -> int:
         px4_magnetic_field,
     )
     from sitl.sensors import SensorError, SensorModel, load_sensor_spec
-    from sitl.vehicle import VEHICLES_DIR, VehicleError, default_vehicle, load_vehicle
+    from sitl.vehicle import VEHICLES_DIR
 
-    if not 0 <= args.instance <= 254:
-        return _fail(f"--instance must be 0..254, got {args.instance}")
     try:
-        vehicle = default_vehicle() if args.vehicle is None else load_vehicle(args.vehicle)
-    except (VehicleError, OSError) as exc:
-        return _fail(f"--vehicle: {exc}")
+        vehicle, environment = load_start_inputs(args)
+    except StartupError as exc:
+        return _fail(exc.message, exc.code)
     path = VEHICLES_DIR / "iris.toml" if args.vehicle is None else args.vehicle
     if args.vehicle is not None and not os.path.exists(path):
         path = VEHICLES_DIR / f"{args.vehicle}.toml"
@@ -132,23 +131,11 @@ def run_px4(args: argparse.Namespace) -> int:
         )
     except (ConfigError, SensorError) as exc:
         return _fail(str(exc))
-    environment = None
-    if args.scenario is not None:
-        from sitl.disturbance import ScenarioError
-        from sitl.process import load_environment
-
-        try:
-            environment = load_environment(args.scenario, seed=args.seed)
-        except ScenarioError as exc:
-            return _fail(f"--scenario: {exc}")
-    tlog = None
-    if args.tlog is not None:
-        from protocol.tlog import TlogWriter
-
-        try:
-            tlog = TlogWriter(args.tlog).open()
-        except OSError as exc:
-            return _fail(f"--tlog: cannot open {args.tlog}: {exc.strerror or exc}")
+    core: SimulatorCore  # bound below, before the first record
+    try:
+            tlog = open_tlog(args, config.lockstep, lambda: core.time_s)
+    except StartupError as exc:
+        return _fail(exc.message, exc.code)
     core = SimulatorCore(vehicle, config, environment)
     try:
         core.attach_sensors(SensorModel(spec, vehicle, config.physics_rate_hz,
