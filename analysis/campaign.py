@@ -25,7 +25,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +36,7 @@ from numpy.typing import NDArray
 from analysis.steps import SETTLE_BAND_DEG
 from fc.control.vector import VectorMixer, VectorSlerp
 from fc.params.table import AttitudeParams, ParamError, hover_thrust_fraction
+from protocol.tomlfile import read_toml
 from sitl.batch import BatchState, BatchVehicles, StandStepper, step_batch
 from sitl.dynamics import initial_state
 from sitl.vehicle import Vehicle, VehicleError, load_vehicle
@@ -381,15 +381,7 @@ def load_spec(path: str | Path) -> CampaignSpec:
         SpecError: unreadable file, bad TOML, or an invalid spec (naming the file and the key).
     """
     p = Path(path)
-    try:
-        with open(p, "rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise SpecError(f"{p}: campaign spec not found") from None
-    except OSError as e:
-        raise SpecError(f"{p}: cannot read: {e}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise SpecError(f"{p}: not valid TOML: {e}") from None
+    data = read_toml(p, SpecError, "campaign spec")
     return parse_spec(data, str(p))
 
 

@@ -23,10 +23,11 @@ from __future__ import annotations
 import hashlib
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from protocol.tomlfile import parse_toml, read_file_bytes
 
 #: the vehicle files shipped with the simulator
 VEHICLES_DIR = Path(__file__).resolve().parent.parent / "sitl" / "vehicles"
@@ -97,16 +98,8 @@ def read_airframe(spec: str | Path) -> VehicleRecord:
     """
     path = resolve_vehicle_path(spec)
     src = str(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise AirframeError(f"{src}: vehicle file not found") from None
-    except OSError as exc:
-        raise AirframeError(f"{src}: cannot read vehicle file: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise AirframeError(f"{src}: not valid TOML: {exc}") from None
+    raw = read_file_bytes(path, AirframeError, "vehicle file")
+    data = parse_toml(raw, path, AirframeError)
     name = data.get("name", path.stem)
     if not isinstance(name, str) or not name or any(c.isspace() for c in name):
         raise AirframeError(f"{src}: field 'name' must be a non-empty word, got {name!r}")

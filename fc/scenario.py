@@ -29,12 +29,12 @@ time and in lockstep at any speed. Format::
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from geometry import quaternion as qm
+from protocol.tomlfile import read_toml
 
 SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -177,18 +177,8 @@ def load_scenario(path: str | Path) -> Scenario:
     Raises:
         ScenarioError: missing or unreadable file, bad TOML, or an invalid event.
     """
-    p = Path(path)
-    try:
-        text = p.read_bytes()
-    except FileNotFoundError:
-        raise ScenarioError(f"scenario file not found: {p}") from None
-    except OSError as exc:
-        raise ScenarioError(f"cannot read scenario file {p}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
-    return parse_scenario(data, str(p))
+    data = read_toml(path, ScenarioError, "scenario file")
+    return parse_scenario(data, str(Path(path)))
 
 
 class ScenarioPlayer:

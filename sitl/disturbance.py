@@ -29,7 +29,6 @@ scenario table the same names are used (SI units; angles in rad, rates in rad/s)
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -37,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from protocol.tomlfile import read_toml
 from sitl.dynamics import State
 
 Vec3 = tuple[float, float, float]
@@ -114,13 +114,7 @@ def load_scenario(path: str | Path, table: str = "disturbance") -> Scenario:
     Raises:
         ScenarioError: missing file, bad TOML or a bad field (named).
     """
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except OSError as e:
-        raise ScenarioError(f"{path}: cannot read scenario: {e}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:  # binary: not UTF-8
-        raise ScenarioError(f"{path}: not valid TOML: {e}") from None
+    data = read_toml(path, ScenarioError, "scenario")
     sub = data.get(table, data)
     if not isinstance(sub, dict):
         raise ScenarioError(f"{path}: field '{table}': must be a table")

@@ -28,13 +28,14 @@ The home position and the receiver are optional tables of the vehicle file::
 from __future__ import annotations
 
 import math
-import tomllib
 from collections import deque
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from protocol.tomlfile import read_toml
 
 Vec3 = tuple[float, float, float]
 
@@ -123,11 +124,7 @@ class GpsSpec:
 
 def _table_from(path: str | Path, name: str) -> dict[str, Any]:
     p = Path(path)
-    try:
-        with p.open("rb") as f:
-            data = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise GpsError(f"{p}: cannot read: {exc}") from None
+    data = read_toml(p, GpsError, "vehicle file")
     table = data.get(name, {})
     if not isinstance(table, dict):
         raise GpsError(f"{p}: [{name}] must be a table")

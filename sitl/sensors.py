@@ -32,13 +32,13 @@ simulator core; it returns a sample at the IMU rate and None in between.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from protocol.tomlfile import read_toml
 from sitl.vehicle import GRAVITY, Vehicle
 
 Vec3 = tuple[float, float, float]
@@ -176,11 +176,7 @@ def load_sensor_spec(path: str | Path) -> SensorSpec:
         SensorError: unreadable file, unknown field or invalid value (names file and field).
     """
     p = Path(path)
-    try:
-        with p.open("rb") as f:
-            data = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SensorError(f"{p}: cannot read: {exc}") from None
+    data = read_toml(p, SensorError, "vehicle file")
     table = data.get("sensors", {})
     return sensor_spec_from_dict(table, source=str(p))
 

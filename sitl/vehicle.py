@@ -35,11 +35,11 @@ TOML layout (``sitl/vehicles/iris.toml`` is the reference)::
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from protocol.tomlfile import read_toml
 from sitl.battery import Battery, BatteryError, battery_from_dict
 
 GRAVITY = 9.80665
@@ -162,15 +162,7 @@ def load_vehicle(path: str | Path) -> Vehicle:
     if not p.exists() and p.suffix == "" and (VEHICLES_DIR / f"{p.name}.toml").exists():
         p = VEHICLES_DIR / f"{p.name}.toml"
     src = str(p)
-    try:
-        with open(p, "rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise VehicleError(f"{src}: vehicle file not found") from None
-    except OSError as e:
-        raise VehicleError(f"{src}: cannot read vehicle file: {e}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:  # binary: not UTF-8
-        raise VehicleError(f"{src}: not valid TOML: {e}") from None
+    data = read_toml(p, VehicleError, "vehicle file")
     return vehicle_from_dict(data, source=src, default_name=p.stem)
 
 

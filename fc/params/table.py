@@ -21,11 +21,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from os import PathLike
 from typing import Any, TypeVar
+
+from protocol.tomlfile import read_toml
 
 __all__ = [
     "ATTITUDE_PARAMS",
@@ -203,15 +204,7 @@ def load_table_toml(
             (a table, a string, ...), an unknown name, or a bad value. The message names the
             file and the parameter.
     """
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ParamError(f"parameter file not found: {path}") from None
-    except OSError as e:
-        raise ParamError(f"cannot read parameter file {path}: {e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ParamError(f"parameter file {path} is not valid TOML: {e}") from None
+    data = read_toml(path, ParamError, "parameter file")
     try:
         return table_from_mapping(cls, specs, data, base)
     except ParamError as e:
