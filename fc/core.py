@@ -6,7 +6,10 @@ simulator is gone) or when a peer runs on the wall clock (a ground station), ``t
 
 Timeouts (see docs/FLIGHT_CONTROLLER.md):
 
-- telemetry loss (simulator silent): wall clock, because simulation time stops with it;
+- telemetry loss (simulator silent): wall clock, because simulation time stops with it; in
+  lockstep a longer one (``telemetry_timeout_lockstep_s``): there a stall costs no simulated
+  time (the vehicle waits with the simulator), so the timeout only has to notice a simulator
+  that is gone, not trip on a loaded machine's pause;
 - setpoint loss in OFFBOARD: trips only when *both* clocks have passed the timeout since the
   last setpoint. In real time both agree; in lockstep at any speed a wall-clock ground
   station streaming at 20 Hz never trips it, and a stream that stops is noticed within the
@@ -69,6 +72,7 @@ class FcConfig:
 
     setpoint_timeout_s: float = 0.5  # OFFBOARD setpoint loss -> STABILIZED level
     telemetry_timeout_s: float = 0.3  # wall clock: simulator silent -> motors off, disarm
+    telemetry_timeout_lockstep_s: float = 3.0  # the same in lockstep (wall clock)
     arm_max_tilt_deg: float = 30.0  # pre-arm: refuse when tilted more than this
     thrust_tilt_max_deg: float = 60.0  # cap of the hover tilt compensation
     dt_min_s: float = 0.0005  # clamp of the law's dt taken from telemetry timestamps
@@ -526,7 +530,9 @@ class FlightCore:
         if (
             not self.telemetry_lost
             and self.last_telemetry_wall is not None
-            and t_wall - self.last_telemetry_wall > self.config.telemetry_timeout_s
+            and t_wall - self.last_telemetry_wall > (
+                self.config.telemetry_timeout_lockstep_s if self.lockstep
+                else self.config.telemetry_timeout_s)
         ):
             self.telemetry_lost = True
             self._say(MAV_SEVERITY_CRITICAL, "Simulator telemetry lost: motors off")

@@ -93,6 +93,22 @@ def test_arm_in_lockstep_counts_simulated_time_not_the_wall_clock() -> None:
     assert not ok and "no attitude telemetry" in reason
 
 
+def test_lockstep_telemetry_loss_waits_out_a_stall_but_not_a_dead_simulator() -> None:
+    """Lockstep: a stall of the simulator costs no simulated time, so a pause longer than
+    COM_TEL_LOSS_T (a loaded machine) keeps the vehicle armed; silence past COM_TEL_LOSS_LS
+    (a simulator that is gone) still disarms. Real time trips on COM_TEL_LOSS_T."""
+    for lockstep in (False, True):
+        core, clk = make_core(telemetry_timeout_s=0.3, telemetry_timeout_lockstep_s=3.0)
+        core.lockstep = lockstep
+        clk.telemetry()
+        ok, reason = core.arm(clk.t_wall)
+        assert ok, reason
+        core.check_failsafes(clk.t_wall + 1.0)
+        assert core.armed is lockstep and core.telemetry_lost is not lockstep
+        core.check_failsafes(clk.t_wall + 3.1)
+        assert not core.armed and core.telemetry_lost
+
+
 def test_motors_zero_while_disarmed_and_spinning_when_armed() -> None:
     core, clk = make_core()
     step = clk.telemetry()

@@ -54,6 +54,16 @@ FC_PARAMS: tuple[ParamSpec, ...] = (
         "Simulator telemetry loss (wall clock): motors off and disarm after this long",
     ),
     ParamSpec(
+        "COM_TEL_LOSS_LS",
+        "telemetry_timeout_lockstep_s",
+        3.0,
+        0.05,
+        60.0,
+        "s",
+        "Simulator telemetry loss in lockstep (wall clock; a stall costs no simulated time "
+        "there): motors off and disarm after this long",
+    ),
+    ParamSpec(
         "COM_ARM_TILT",
         "arm_max_tilt_deg",
         30.0,
