@@ -104,14 +104,18 @@ def goal_steps(out: dict[str, Any], names: list[str]) -> dict[str, dict[str, Any
 
 
 def stepsim_chain(names: list[str]) -> dict[str, float | None]:
-    """Settling times of the Python chain in analysis/stepsim.py (220 deg/s, nominal)."""
+    """Settling times of the Python chain in analysis/stepsim.py, nominal, at the parameters
+    the launcher's runs fly (the defaults: 220 deg/s roll and pitch, MC_YAWRATE_MAX 200).
+    compare_controllers.py's tables set MC_YAWRATE_MAX to the roll limit too (220), which
+    changes the large yaw steps: yaw 90 settles in 2.08 s there against 1.39 s at 200, its
+    overshoot decaying along the 2-deg band's edge."""
     from analysis.stepsim import Case, StepJob, fly_batch, params_for_vehicle
     from sitl.vehicle import load_vehicle
-    from tools.compare_controllers import DURATION, overrides, steps
+    from tools.compare_controllers import DURATION, steps
 
     v = load_vehicle("iris")
     by = {s.name: s for s in steps()}
-    jobs = [StepJob(v, params_for_vehicle(v, overrides=overrides(220, 1)), qm.IDENTITY,
+    jobs = [StepJob(v, params_for_vehicle(v, overrides={"ATT_CONTROLLER": 1}), qm.IDENTITY,
                     by[n].goal, Case(), seed=17, bound_rate_max=math.radians(220))
             for n in names]
     return {n: r.metrics.settling_time_s for n, r in zip(names, fly_batch(jobs, DURATION),
