@@ -44,6 +44,7 @@ from protocol.mavlink import (
     MavCodec,
     UdpLink,
 )
+from protocol.mavpack import MessagePacker
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +140,8 @@ class FlightController:
             signing_key=options.signing_key,
             allow_unsigned=(lambda msg_id: msg_id in UNSIGNED_OK) if options.signing_key else None,
         )
+        # the 50 Hz streams through pre-built packers, pymavlink's bytes (protocol/mavpack.py)
+        self._gcs_encode = MessagePacker(self.codec_gcs).encode
         self.gcs = GcsProtocol(
             self.core,
             self.store,
@@ -265,7 +268,7 @@ class FlightController:
         return buf
 
     def _gcs_broadcast(self, msg: Any) -> None:
-        buf = self.codec_gcs.encode(msg)
+        buf = self._gcs_encode(msg)
         bundle = self._gcs_bundle
         if bundle is not None:
             bundle.add(buf)

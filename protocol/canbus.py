@@ -445,6 +445,7 @@ class CanLogWriter:
         self.frames_written = 0
         self._asc = False
         self._asc_channels: dict[str | int | None, str] = {}
+        self._asc_middles: dict[tuple[str | int | None, int, bool, int], str] = {}
 
     def open(self) -> CanLogWriter:
         import can
@@ -475,14 +476,19 @@ class CanLogWriter:
             if writer is None:
                 return
             if self._asc and writer.header_written:
-                ch = self._asc_channels.get(channel)
-                if ch is None:
-                    ch = self._asc_channels[channel] = self._asc_channel(channel, writer)
+                key = (channel, can_id, tx, len(data))
+                middle = self._asc_middles.get(key)
+                if middle is None:
+                    ch = self._asc_channels.get(channel)
+                    if ch is None:
+                        ch = self._asc_channels[channel] = self._asc_channel(channel, writer)
+                    # everything between the time and the data bytes, made once per key
+                    middle = self._asc_middles[key] = (
+                        f" {ch}  {f'{can_id:X}x':<15} {'Tx' if tx else 'Rx':<4} "
+                        f"d {len(data):x} ")
                 started = writer.started
                 rel = timestamp - started if timestamp >= started else timestamp
-                writer.file.write(
-                    f"{rel: 9.6f} {ch}  {f'{can_id:X}x':<15} {'Tx' if tx else 'Rx':<4} "
-                    f"d {len(data):x} {data.hex(' ').upper()}\n")
+                writer.file.write(f"{rel: 9.6f}{middle}{data.hex(' ').upper()}\n")
                 self.frames_written += 1
                 return
         import can
@@ -575,6 +581,8 @@ class DroneCanPort:
             bus, "send_extended", None)
         self._recv_frames: Callable[..., list[Any]] | None = (
             getattr(bus, "recv_frames", None) if not getattr(bus, "filters", None) else None)
+        self._recv_extended: Callable[[], tuple[int, bytes] | bool] | None = (
+            getattr(bus, "recv_extended", None) if self._recv_frames is not None else None)
 
     @classmethod
     def open(cls, spec: str, node_id: int, *, log_path: str | os.PathLike[str] | None = None,
@@ -681,6 +689,8 @@ class DroneCanPort:
         are ``time.monotonic()`` at reception. Receive errors are counted, not raised.
         ``stop_after``: on the UDP loopback bus, stop reading after a datagram holding a frame
         whose CAN ID it accepts (see ``UdpLoopbackBus.recv_frames``); ignored elsewhere."""
+        if self._recv_extended is not None and stop_after is not None:
+            return self._poll_single(timeout_s, stop_after)
         if self._recv_frames is not None:
             return self._poll_frames(timeout_s, stop_after)
         done: list[dronecan.ReceivedTransfer] = []
@@ -705,6 +715,52 @@ class DroneCanPort:
             if transfer is not None:
                 done.append(transfer)
         return done
+
+    def _poll_single(self, timeout_s: float, stop_after: Callable[[int], bool]
+                     ) -> list[dronecan.ReceivedTransfer]:
+        """:meth:`poll` with ``stop_after`` on the UDP loopback bus, fused for single-frame
+        datagrams (a RawCommand per period): each datagram that is one extended data frame goes
+        straight from the socket to the reassembler (``UdpLoopbackBus.recv_extended``: no
+        :class:`Frame`, no list of frames); anything else takes :meth:`_poll_frames`. The same
+        frames are read and fed in the same order as there, so the same transfers come out."""
+        recv = self._recv_extended
+        assert recv is not None
+        done: list[dronecan.ReceivedTransfer] = []
+        try:
+            got = recv()
+            if got is False and timeout_s > 0.0:
+                import select
+
+                if select.select([self.bus.fileno()], [], [], timeout_s)[0]:
+                    got = recv()
+        except Exception as exc:
+            self._rx_errors += 1
+            if self._rx_errors == 1 or self._rx_errors % 1000 == 0:
+                log.warning("CAN receive failed (%d so far): %s", self._rx_errors, exc)
+            return done
+        feed = self._rx.feed
+        logger = self.log
+        while True:
+            if got is False:
+                return done
+            if got is True:  # something else: the general path takes it from here
+                return done + self._poll_frames(0.0, stop_after)
+            can_id, data = got
+            if logger is not None:
+                logger.write_frame(can_id, data, time.time(), tx=False,
+                                   channel=getattr(self.bus, "channel", None))
+            transfer = feed(can_id, data, time.monotonic())
+            if transfer is not None:
+                done.append(transfer)
+            if stop_after(can_id):
+                return done
+            try:
+                got = recv()
+            except Exception as exc:
+                self._rx_errors += 1
+                if self._rx_errors == 1 or self._rx_errors % 1000 == 0:
+                    log.warning("CAN receive failed (%d so far): %s", self._rx_errors, exc)
+                return done
 
     def _poll_frames(self, timeout_s: float, stop_after: Callable[[int], bool] | None
                      ) -> list[dronecan.ReceivedTransfer]:

@@ -104,6 +104,7 @@ FULL_FANOUT_S = 1.0
 """After opening, every frame goes to every port of the range until a member is known, at most
 this long (s, wall clock); after that one frame a second does (see the module docstring)."""
 _EXT_DATA = struct.Struct("!2sBBIB")  # the header of an extended data frame (flags = 1)
+_EXT_HEAD = MAGIC + bytes((VERSION, FLAG_EXTENDED))  # its first four bytes
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,6 +412,13 @@ class UdpLoopbackBus(can.BusABC):
             parts.append(encode_extended(can_id, data))
         self._send_datagram(b"".join(parts), len(frames))
 
+    def send_prepared(self, datagram: bytes, frames: int = 1) -> None:
+        """Send a datagram already encoded (:func:`encode_extended` of each of its ``frames``
+        frames, joined), as :meth:`send_extended` sends it: for a sender that sends the same
+        CAN ID every period and builds its datagram from a fixed header (the flight
+        controller's RawCommand). Not checked. Raises ``can.CanOperationError`` as :meth:`send`."""
+        self._send_datagram(datagram, frames)
+
     # -- receiving -------------------------------------------------------------------------------
     def _message(self, frame: Frame, own: bool) -> can.Message:
         return can.Message(timestamp=time.time(), arbitration_id=frame.arbitration_id,
@@ -440,6 +448,36 @@ class UdpLoopbackBus(can.BusABC):
             if stop_after is not None and any(stop_after(f.arbitration_id) for f, _ in got):
                 return out
 
+    def recv_extended(self) -> tuple[int, bytes] | bool:
+        """The hot path of a receiver that expects single-frame datagrams (the simulator's ESC
+        nodes: one RawCommand per period): read one datagram; when it is exactly one valid
+        extended-ID data frame from a member already known (not our own echo), return ``(can_id,
+        data)``, counted as :meth:`recv_frames` counts it, without a :class:`Frame`. Anything
+        else that was read (a control datagram, a batch, a bad or foreign datagram, an echo, a new
+        member's first frame) is handled exactly as :meth:`recv_frames` handles it, its frames
+        kept for the next :meth:`recv_frames` (:attr:`pending`), and the answer is True; also
+        True, without reading, when frames are pending already. False: nothing was waiting."""
+        if self._pending:
+            return True
+        try:
+            datagram, addr = self._sock.recvfrom(_RECV_SIZE)
+        except BlockingIOError:
+            return False
+        except (InterruptedError, ConnectionRefusedError):
+            return True
+        except OSError as exc:
+            raise can.CanOperationError(f"udploop {self.channel}: receive failed: "
+                                        f"{exc}") from exc
+        port = addr[1]
+        if len(datagram) == FRAME_SIZE and datagram[:4] == _EXT_HEAD and port in self._members:
+            dlc = datagram[8]  # (a member's port is in range and never our own)
+            if dlc <= 8 and datagram[4] < 0x20 and datagram[9 + dlc:] == _ZEROS[dlc:]:
+                with self._lock:
+                    self._rx_frames += 1
+                return int.from_bytes(datagram[4:8], "big"), datagram[9:9 + dlc]
+        self._pending.extend(self._frames_of(datagram, port))
+        return True
+
     def _read_one(self) -> list[tuple[Frame, bool]] | None:
         """The frames of one datagram from the socket ([] for a control or bad one), or None
         when nothing is waiting."""
@@ -452,7 +490,11 @@ class UdpLoopbackBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"udploop {self.channel}: receive failed: "
                                         f"{exc}") from exc
-        port = addr[1]
+        return self._frames_of(datagram, addr[1])
+
+    def _frames_of(self, datagram: bytes, port: int) -> list[tuple[Frame, bool]]:
+        """The frames of a datagram read from ``port`` ([] for a control, foreign or bad one),
+        the counters and members updated."""
         if not self.base <= port < self.base + self.slots:
             with self._lock:
                 self._rx_foreign += 1

@@ -353,14 +353,15 @@ class RawCommand:
         """Raises DecodeError when the length is not that of a whole number of commands."""
         if len(payload) == 7:  # four commands, the usual case: the same values, unrolled
             acc = int.from_bytes(payload, "big")
-            cmd = []
-            for shift in (42, 28, 14, 0):
-                v = (acc >> shift) & 0x3FFF
-                # each int14 is its low 8 bits, then its top 6 bits (see RawCommand.encode)
-                v = ((v & 0x3F) << 8) | (v >> 6)
-                cmd.append(v - 0x4000 if v & 0x2000 else v)
+            # each int14 is its low 8 bits, then its top 6 bits (see RawCommand.encode)
+            a = ((acc >> 34) & 0x3F00) | ((acc >> 48) & 0xFF)
+            b = ((acc >> 20) & 0x3F00) | ((acc >> 34) & 0xFF)
+            c = ((acc >> 6) & 0x3F00) | ((acc >> 20) & 0xFF)
+            d = ((acc << 8) & 0x3F00) | ((acc >> 6) & 0xFF)
             msg = object.__new__(cls)
-            object.__setattr__(msg, "cmd", tuple(cmd))  # in range by construction
+            object.__setattr__(msg, "cmd", (  # in range by construction
+                a - 0x4000 if a & 0x2000 else a, b - 0x4000 if b & 0x2000 else b,
+                c - 0x4000 if c & 0x2000 else c, d - 0x4000 if d & 0x2000 else d))
             return msg
         r = _BitReader(payload)
         cmds = []

@@ -37,5 +37,9 @@ echo "setup: installing the project (editable)"
 # PYTHONWARNINGS: setuptools warns that a folder named like the package may shadow it; here that
 # folder is the package (the checkout), which is what an editable install is for
 PYTHONWARNINGS=ignore .venv/bin/python -m pip install --disable-pip-version-check --quiet --no-deps --no-build-isolation -e . 2> >(quiet_machine_notes)
+# byte-compile the project once: with PYTHONDONTWRITEBYTECODE set (as on some machines) Python
+# still READS __pycache__, so each start of the launcher, FC and simulator need not recompile
+# ~40 modules (a stale .pyc, after an edit, is ignored: Python checks the source's mtime)
+.venv/bin/python -m compileall -q -j 0 geometry fc sitl protocol analysis view tools >/dev/null
 touch "$stamp"
 echo "setup: .venv ready ($(du -sh .venv | cut -f1))"

@@ -343,8 +343,11 @@ class CanEscs:
             self.stats.raw_short += 1
             cmd = cmd + (0,) * (ESC_COUNT - len(cmd))
         full = dc.RAW_COMMAND_FULL_SCALE  # dc.raw_to_unit, inlined: negative (reverse) reads 0
-        self.command = tuple(  # type: ignore[assignment]
-            0.0 if c <= 0 else 1.0 if c >= full else c / full for c in cmd[:4])
+        c0, c1, c2, c3 = cmd[:4]
+        self.command = (0.0 if c0 <= 0 else 1.0 if c0 >= full else c0 / full,
+                        0.0 if c1 <= 0 else 1.0 if c1 >= full else c1 / full,
+                        0.0 if c2 <= 0 else 1.0 if c2 >= full else c2 / full,
+                        0.0 if c3 <= 0 else 1.0 if c3 >= full else c3 / full)
         self.last_tid = tr.transfer_id
 
     def poll(self) -> bool:
@@ -373,7 +376,9 @@ class CanEscs:
         t0 = time.monotonic()
         self.stats.lockstep_waits += 1
         expect = None if self._offset is None else (period_index + self._offset) & 0x1F
-        found, newest = self._take(port.poll(0.0), expect)
+        # stop after a RawCommand datagram (the fused single-frame path of the UDP loopback
+        # bus; the rest stays queued for the loop below or the next period)
+        found, newest = self._take(port.poll(0.0, stop_after=_is_raw_command), expect)
         if not found:
             deadline = time.monotonic() + timeout_s
             while True:
@@ -383,7 +388,7 @@ class CanEscs:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     break
-                hit, tr = self._take(port.poll(remaining), expect)
+                hit, tr = self._take(port.poll(remaining, stop_after=_is_raw_command), expect)
                 if tr is not None:
                     newest = tr
                 if hit:

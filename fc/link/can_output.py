@@ -222,6 +222,8 @@ class CanOutput:
         self._message_cls: Any = None
         self._bus_send: Any = None
         self._bus_send_frames: Any = None
+        self._bus_send_prepared: Any = None
+        self._raw_head = b""
         self._log_write: Any = None
         self._log_frame: Any = None
         self._next_node_status = 0.0
@@ -254,6 +256,12 @@ class CanOutput:
         self._bus_send = self.port.bus.send
         # the UDP loopback bus takes frames without can.Message objects (protocol/canloop.py)
         self._bus_send_frames = getattr(self.port.bus, "send_extended", None)
+        # ... and the RawCommand's datagram as its fixed header + the 8 data bytes
+        self._bus_send_prepared = getattr(self.port.bus, "send_prepared", None)
+        if self._bus_send_prepared is not None:
+            from protocol.canloop import encode_extended
+
+            self._raw_head = encode_extended(self._raw_can_id, bytes(8))[:-8]
         self._log_write = self.port.log.write if self.port.log is not None else None
         self._log_frame = self.port.log.write_frame if self.port.log is not None else None
         log.info("CAN: node %d on %s%s", self.node_id, self.spec,
@@ -267,6 +275,7 @@ class CanOutput:
             self.port = None
             self._bus_send = None
             self._bus_send_frames = None
+            self._bus_send_prepared = None
             self._log_write = None
             self._log_frame = None
 
@@ -296,7 +305,9 @@ class CanOutput:
         data = payload + bytes((0xC0 | tid,))
         frames = self._bus_send_frames
         try:
-            if frames is not None:
+            if self._bus_send_prepared is not None:  # = send_extended([(can_id, data)])
+                self._bus_send_prepared(self._raw_head + data, 1)
+            elif frames is not None:
                 frames([(self._raw_can_id, data)])
             else:
                 msg = self._message_cls(timestamp=time.time(), arbitration_id=self._raw_can_id,
