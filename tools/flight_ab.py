@@ -8,14 +8,15 @@ this checkout and from another one (e.g. ``git archive`` of main), then compare.
 Each checkout's ``tools/sitl_launch.py`` runs from its own folder with this interpreter
 (lockstep, the default scenario, ``--seed``). Compared:
 
-- the control traffic in the flight controller's tlog, packet by packet from the simulator's
-  first packet on (before it the flight controller says hello on the wall clock): every
-  ATTITUDE_QUATERNION, HIL_STATE_QUATERNION and HIL_ACTUATOR_CONTROLS (the lockstep pair) and
-  the ground-station streams on simulation time (ATTITUDE, ATTITUDE_TARGET,
-  ACTUATOR_CONTROL_TARGET, SERVO_OUTPUT_RAW): type, source and payload bytes (not the sequence
-  numbers, which the wall-clock HEARTBEAT/SYS_STATUS interleave; a packet equal to the
-  previous one of its type and source is a lockstep resend, a copy, and is skipped: a loaded
-  machine makes them);
+- the control traffic in the flight controller's tlog, packet by packet, as two sequences:
+  the lockstep pair (the simulator's ATTITUDE_QUATERNION and HIL_STATE_QUATERNION, the
+  HIL_ACTUATOR_CONTROLS) from the simulator's first packet on (before it the flight controller
+  says hello on the wall clock), and the ground-station streams on simulation time (ATTITUDE,
+  ATTITUDE_QUATERNION, ATTITUDE_TARGET, ACTUATOR_CONTROL_TARGET, SERVO_OUTPUT_RAW) after t = 0
+  (the t = 0 tick races the simulator's first answer): type, source and payload bytes (not
+  the sequence numbers, which the wall-clock HEARTBEAT/SYS_STATUS interleave; in the pair, a
+  packet equal to the previous one of its type and source is a lockstep resend, a copy, and is
+  skipped: a loaded machine makes them);
 - the launcher's step table (every line of its report but the wall time and the log paths).
 
 Prints what differs; exit 0 when both are identical, 1 when not, 2 when a run failed.
@@ -61,7 +62,15 @@ def _traffic(tlog: Path) -> list[tuple[str, int, int, bytes]]:
     while (msg := conn.recv_match(blocking=False)) is not None:
         kind = msg.get_type()
         started = started or msg.get_srcComponent() == SIM_COMPONENT
-        if started and kind in KEEP:
+        if kind not in KEEP:
+            continue
+        if kind not in PAIR or msg.get_srcComponent() != SIM_COMPONENT and kind != PAIR[2]:
+            # a stream: its t = 0 tick races the simulator's first answer (ATTITUDE needs one)
+            if getattr(msg, "time_boot_ms", None) or getattr(msg, "time_usec", 0):
+                out.append((kind, msg.get_srcSystem(), msg.get_srcComponent(),
+                            bytes(msg.get_payload())))
+            continue
+        if started:
             key = (kind, msg.get_srcSystem(), msg.get_srcComponent())
             payload = bytes(msg.get_payload())
             if last.get(key) == payload:
@@ -70,6 +79,17 @@ def _traffic(tlog: Path) -> list[tuple[str, int, int, bytes]]:
             out.append((*key, payload))
     conn.close()
     return out
+
+
+PAIR = ("ATTITUDE_QUATERNION", "HIL_STATE_QUATERNION", "HIL_ACTUATOR_CONTROLS")
+
+
+def _split(packets: list[tuple[str, int, int, bytes]]) -> list[tuple[str, int, int, bytes]]:
+    """The lockstep pair's packets in order, then the ground-station streams' in order."""
+    def in_pair(p: tuple[str, int, int, bytes]) -> bool:
+        return p[0] in PAIR and (p[0] != "ATTITUDE_QUATERNION" or p[2] == SIM_COMPONENT)
+
+    return [p for p in packets if in_pair(p)] + [p for p in packets if not in_pair(p)]
 
 
 def _report(stdout: str) -> list[str]:
@@ -95,7 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         except (RuntimeError, subprocess.TimeoutExpired) as exc:
             print(f"flight_ab: {exc}", file=sys.stderr)
             return 2
-        ta, tb = _traffic(log_a), _traffic(log_b)
+        # two sequences each: the lockstep pair, and the flight controller's streams (at the
+        # start, whether the first stream tick is logged before or after the simulator's first
+        # packet is a race of the two processes; within each sequence the order is the flight's)
+        ta, tb = _split(_traffic(log_a)), _split(_traffic(log_b))
     ra, rb = _report(out_a), _report(out_b)
     same_traffic, same_report = ta == tb, ra == rb
     print(f"seed {args.seed}, --can {args.can}: tlog control packets {len(ta)} before, "
