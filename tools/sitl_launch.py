@@ -14,6 +14,7 @@ settle (or the analysis failed); 2 bad arguments or files; 3 a child process die
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -86,6 +87,12 @@ class Child:
 
     def poll(self) -> int | None:
         return None if self.proc is None else self.proc.poll()
+
+    def terminate(self) -> None:
+        """Ask the child to exit (SIGTERM to its group) without waiting; :meth:`stop` waits."""
+        if self.proc is not None and self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGTERM)
 
     def stop(self, timeout: float = 5.0) -> int | None:
         if self.proc is None:
@@ -561,12 +568,15 @@ def _fly(
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     code = EXIT_OK
+    flown = False
     started = time.monotonic()
     try:
         sim.start()
         # no head start for the simulator: the flight controller says hello at 10 Hz until the
         # simulator answers, so it links within 0.1 s of the simulator binding its port
         fc.start()
+        if scenario is not None:
+            _preload_analysis()
         link_deadline = time.monotonic() + 20.0
         while not sim.seen_marker.wait(0.05):
             dead = [c for c in (sim, fc) if c.poll() is not None]
@@ -627,19 +637,40 @@ def _fly(
                 break
             if args.gcs and args.duration and time.monotonic() - started > args.duration:
                 break
+        flown = code == EXIT_OK and scenario is not None
     finally:
         fc.stop()
+        # after a flight the simulator exits while the report is made (from the FC's tlog)
+        sim.terminate()
+        if not flown:
+            sim.stop()
+    try:
+        if code == EXIT_OK:
+            progress.finish()
+        else:
+            progress.end_line()
+        if interrupted.is_set():
+            print("sitl_launch: stopped", file=sys.stderr)
+        wall = time.monotonic() - started
+        if code != EXIT_OK or scenario is None:
+            return code
+        return report(tlog, scenario.name, wall, args.json, args.vehicle, args.param,
+                      args.params)
+    finally:
         sim.stop()
-    if code == EXIT_OK:
-        progress.finish()
-    else:
-        progress.end_line()
-    if interrupted.is_set():
-        print("sitl_launch: stopped", file=sys.stderr)
-    wall = time.monotonic() - started
-    if code != EXIT_OK or scenario is None:
-        return code
-    return report(tlog, scenario.name, wall, args.json, args.vehicle, args.param, args.params)
+
+
+def _preload_analysis() -> None:
+    """Import the analysis that :func:`report` runs after the flight, in a thread while the
+    two processes fly (it waits on them most of the time), so the report need not import it
+    then. Any import error is left for :func:`report` to meet and explain."""
+    def work() -> None:
+        with contextlib.suppress(Exception):
+            import analysis.flight_record
+            import analysis.flightlog
+            import analysis.report  # noqa: F401
+
+    threading.Thread(target=work, name="preload-analysis", daemon=True).start()
 
 
 def _start_view_and_progress(
