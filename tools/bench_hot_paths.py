@@ -7,8 +7,10 @@
 
 Per round and checkout (each a fresh process, run from the checkout's folder):
 
-- ``sim CAN rx``: the simulator's ESC nodes (``sitl.can_escs.CanEscs.wait_command``) taking one
-  RawCommand per period from a sender on the same ``udploop`` bus, us per period (median);
+- ``sim CAN rx``: the simulator's ESC nodes taking one RawCommand per period from a sender on
+  the same ``udploop`` bus, us per period (median): ``poll`` (``CanEscs.poll``: the default
+  demo, ``--actuators mavlink``) and ``lockstep wait`` (``CanEscs.wait_command``: ``--actuators
+  can`` or ``auto`` in lockstep);
 - ``fc CAN tx``: the flight controller's ``CanOutput.send_motors`` with its ``.asc`` log, us per
   period (median; the bus's receiver reads between periods, as the simulator does);
 - ``start fc`` / ``start sitl`` / ``start launcher``: user + system CPU of ``python -m fc
@@ -52,7 +54,7 @@ for k in range(n):
     payload = dc.RawCommand(tuple(rng.randrange(0, 8192) for _ in range(4))).encode()
     tx.send_extended([(can_id, payload + bytes((0xC0 | (k & 31),)))])
     t0 = time.perf_counter()
-    got = escs.wait_command(k)
+    got = escs.poll() if sys.argv[2] == "poll" else escs.wait_command(k)
     times.append(time.perf_counter() - t0)
     h.update(repr((got, escs.command, escs.last_tid)).encode())
 h.update(repr((escs.stats.raw_commands, escs.ports[0].counters.rx)).encode())
@@ -88,8 +90,8 @@ rx.shutdown()
 '''
 
 
-def _run_code(checkout: Path, code: str, n: int) -> tuple[float, str]:
-    out = subprocess.run([sys.executable, "-c", code, str(n)], cwd=str(checkout),
+def _run_code(checkout: Path, code: str, n: int, mode: str = "") -> tuple[float, str]:
+    out = subprocess.run([sys.executable, "-c", code, str(n), mode], cwd=str(checkout),
                          capture_output=True, text=True, timeout=600)
     if out.returncode != 0:
         raise RuntimeError(f"{checkout}: {out.stderr[-1500:]}")
@@ -105,6 +107,8 @@ def _start_cpu(checkout: Path, argv: list[str]) -> float:
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
+RUNS = (("sim CAN rx, poll", _RX, "poll"), ("sim CAN rx, lockstep wait", _RX, "wait"),
+        ("fc CAN tx", _TX, ""))
 STARTS = {"start fc": ["-m", "fc", "--help"], "start sitl": ["-m", "sitl", "--help"],
           "start launcher": ["tools/sitl_launch.py", "--help"]}
 
@@ -123,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for r in range(args.rounds):
             for side, path in sides.items():
-                for name, code in (("sim CAN rx", _RX), ("fc CAN tx", _TX)):
-                    us, digest = _run_code(path, code, args.periods)
+                for name, code, mode in RUNS:
+                    us, digest = _run_code(path, code, args.periods, mode)
                     results.setdefault((name, side), []).append(us)
                     digests.setdefault((name, side), set()).add(digest)
                 for name, start in STARTS.items():
@@ -138,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{os.getloadavg()[0]:.2f} after\n")
     print("| figure | before | this | this / before | output identical |")
     print("| --- | ---: | ---: | ---: | --- |")
-    for name in ("sim CAN rx", "fc CAN tx", *STARTS):
+    for name in (*(r[0] for r in RUNS), *STARTS):
         b = statistics.median(results[(name, "before")])
         t = statistics.median(results[(name, "this")])
         unit = "us per period" if "CAN" in name else "s CPU"
