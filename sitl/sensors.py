@@ -235,6 +235,12 @@ def isa_altitude(pressure_pa: float) -> float:
     return ISA_T0 / ISA_LAPSE * (1.0 - (pressure_pa / ISA_P0) ** (1.0 / ISA_EXP))
 
 
+#: 1.5 * 2**52: ``(x + _ROUND) - _ROUND`` is ``x`` rounded to the nearest integer, ties to
+#: even, for ``|x| < 2**51`` (IEEE double addition rounds to nearest even): the same value as
+#: ``float(round(x))``, without the call (the quantizers' ``|x|`` is at most about 2**15)
+_ROUND = 6755399441055744.0
+
+
 def _rot_inv(q: Quat, v: Vec3) -> Vec3:
     """``R(q)^T v``: a world (NED) vector in body axes."""
     w, x, y, z = q
@@ -313,6 +319,10 @@ class SensorModel:
         self._g_lsb = spec.gyro_lsb_dps * d2r
         self._a_lsb = spec.accel_lsb_mg * 1e-3 * g
         self._mag_world = spec.mag_world
+        self._inv_phys_dt = 1.0 / self._phys_dt
+        self._temperature = spec.temperature_c
+        # the per-sample constants in one tuple (one unpack in `sample`)
+        self._k = (self._gm, self._am, self._g_range, self._a_range, self._g_lsb, self._a_lsb)
         self._noise: list[list[float]] = []
         self._i = self.BLOCK
         self._count = 0  # physics steps seen
@@ -323,14 +333,45 @@ class SensorModel:
         self._baro: tuple[float, float] = (isa_pressure(home_alt_m), home_alt_m)
         self.last: SensorSample | None = None
 
-    def _normals(self) -> list[float]:
-        """Fifteen standard normals for one sample (gyro, accel, two random walks, mag, baro)."""
-        if self._i >= self.BLOCK:
-            self._noise = self.rng.standard_normal((self.BLOCK, 17)).tolist()
-            self._i = 0
-        row = self._noise[self._i]
-        self._i += 1
-        return row
+    def _draw_block(self) -> list[list[float]]:
+        """The next `BLOCK` samples' additive terms, one row each: the gyro and accel biases in
+        effect at the sample (``gb0..2, ab0..2``), their white noise (``sg n0..2, sa n3..5``),
+        the magnetometer's (``s_m n12..14``) and the barometer's two normals (``n15, n16``).
+
+        The same numbers as drawing 17 normals per sample and walking the biases one sample
+        at a time: numpy's elementwise products are the same IEEE products, and
+        ``add.accumulate`` adds in sequence (``b_k = b_(k-1) + s_w n_(k-1)``), so every value
+        is bit-identical; it only moves that arithmetic out of the per-sample path."""
+        n = self.rng.standard_normal((self.BLOCK, 17))
+        B = self.BLOCK
+        out = np.empty((B, 17))
+        walk = np.empty((B + 1, 6))
+        walk[0, :3] = self._gb
+        walk[0, 3:] = self._ab
+        walk[1:, :3] = self._sgw * n[:, 6:9]
+        walk[1:, 3:] = self._saw * n[:, 9:12]
+        np.add.accumulate(walk, axis=0, out=walk)
+        out[:, 0:3] = walk[:B, :3]
+        out[:, 3:6] = walk[:B, 3:]
+        out[:, 6:9] = self._sg * n[:, 0:3]
+        out[:, 9:12] = self._sa * n[:, 3:6]
+        out[:, 12:15] = self.spec.mag_noise_gauss * n[:, 12:15]
+        out[:, 15:17] = n[:, 15:17]
+        self._gb = [float(c) for c in walk[B, :3]]  # the biases after the block
+        self._ab = [float(c) for c in walk[B, 3:]]
+        rows: list[list[float]] = out.tolist()
+        return rows
+
+    @property
+    def biases_now(self) -> tuple[Vec3, Vec3]:
+        """The gyro (rad/s) and accel (m/s^2) biases the next sample gets (turn-on plus the
+        random walk so far)."""
+        if self._i >= self.BLOCK:  # no block drawn yet, or the last one used up
+            g, a = self._gb, self._ab
+        else:
+            r = self._noise[self._i]
+            g, a = r[0:3], r[3:6]
+        return (g[0], g[1], g[2]), (a[0], a[1], a[2])
 
     def reset_velocity(self, velocity: Vec3) -> None:
         """Start the acceleration estimate from this velocity (m/s NED)."""
@@ -349,74 +390,75 @@ class SensorModel:
         self._count = k + 1
         if k % self._every:
             return None
+        # f = R^T (a - g): _rot_inv inlined, the same expressions
+        qw, qx, qy, qz = q
         if vp is None:
-            a = (0.0, 0.0, 0.0)
+            vx = vy = 0.0
+            vz = -GRAVITY
         else:
-            inv = 1.0 / self._phys_dt
-            a = ((velocity[0] - vp[0]) * inv, (velocity[1] - vp[1]) * inv,
-                 (velocity[2] - vp[2]) * inv)
-        f = _rot_inv(q, (a[0], a[1], a[2] - GRAVITY))
-        w = w_body
-        spec = self.spec
-        i = self._i  # self._normals(), inlined (this runs at the IMU rate)
+            inv = self._inv_phys_dt
+            vx = (velocity[0] - vp[0]) * inv
+            vy = (velocity[1] - vp[1]) * inv
+            vz = (velocity[2] - vp[2]) * inv - GRAVITY
+        f0 = ((1 - 2 * (qy * qy + qz * qz)) * vx + 2 * (qx * qy + qw * qz) * vy
+              + 2 * (qx * qz - qw * qy) * vz)
+        f1 = (2 * (qx * qy - qw * qz) * vx + (1 - 2 * (qx * qx + qz * qz)) * vy
+              + 2 * (qy * qz + qw * qx) * vz)
+        f2 = (2 * (qx * qz + qw * qy) * vx + 2 * (qy * qz - qw * qx) * vy
+              + (1 - 2 * (qx * qx + qy * qy)) * vz)
+        i = self._i
         if i >= self.BLOCK:
-            self._noise = self.rng.standard_normal((self.BLOCK, 17)).tolist()
+            self._noise = self._draw_block()
             i = 0
         n = self._noise[i]
         self._i = i + 1
         if self._vibrating:
-            f, w = self._vibrate(f, w, rotor_speed)
-        gb, ab = self._gb, self._ab
-        gm, am = self._gm, self._am
-        sg, sa = self._sg, self._sa
-        w0, w1, w2 = w
-        f0, f1, f2 = f
-        gr, glsb, ar, alsb = self._g_range, self._g_lsb, self._a_range, self._a_lsb
-        # scale and misalignment, bias, noise; then saturation at +-range and the LSB
-        g0 = gm[0][0] * w0 + gm[0][1] * w1 + gm[0][2] * w2 + gb[0] + sg * n[0]
-        g1 = gm[1][0] * w0 + gm[1][1] * w1 + gm[1][2] * w2 + gb[1] + sg * n[1]
-        g2 = gm[2][0] * w0 + gm[2][1] * w1 + gm[2][2] * w2 + gb[2] + sg * n[2]
-        a0 = am[0][0] * f0 + am[0][1] * f1 + am[0][2] * f2 + ab[0] + sa * n[3]
-        a1 = am[1][0] * f0 + am[1][1] * f1 + am[1][2] * f2 + ab[1] + sa * n[4]
-        a2 = am[2][0] * f0 + am[2][1] * f1 + am[2][2] * f2 + ab[2] + sa * n[5]
+            (f0, f1, f2), (w0, w1, w2) = self._vibrate((f0, f1, f2), w_body, rotor_speed)
+        else:
+            w0, w1, w2 = w_body
+        ((m00, m01, m02), (m10, m11, m12), (m20, m21, m22)), \
+            ((c00, c01, c02), (c10, c11, c12), (c20, c21, c22)), gr, ar, glsb, alsb = self._k
+        # scale and misalignment, bias, noise (bias and noise from the block, _draw_block)
+        g0 = m00 * w0 + m01 * w1 + m02 * w2 + n[0] + n[6]
+        g1 = m10 * w0 + m11 * w1 + m12 * w2 + n[1] + n[7]
+        g2 = m20 * w0 + m21 * w1 + m22 * w2 + n[2] + n[8]
+        a0 = c00 * f0 + c01 * f1 + c02 * f2 + n[3] + n[9]
+        a1 = c10 * f0 + c11 * f1 + c12 * f2 + n[4] + n[10]
+        a2 = c20 * f0 + c21 * f1 + c22 * f2 + n[5] + n[11]
+        # saturation at +-range, then the LSB
         g0 = gr if g0 > gr else -gr if g0 < -gr else g0
         g1 = gr if g1 > gr else -gr if g1 < -gr else g1
         g2 = gr if g2 > gr else -gr if g2 < -gr else g2
         a0 = ar if a0 > ar else -ar if a0 < -ar else a0
         a1 = ar if a1 > ar else -ar if a1 < -ar else a1
         a2 = ar if a2 > ar else -ar if a2 < -ar else a2
-        if glsb > 0.0:
-            g0, g1, g2 = round(g0 / glsb) * glsb, round(g1 / glsb) * glsb, round(g2 / glsb) * glsb
+        if glsb > 0.0:  # round half to even, as round(); see _ROUND
+            g0 = ((g0 / glsb + _ROUND) - _ROUND) * glsb
+            g1 = ((g1 / glsb + _ROUND) - _ROUND) * glsb
+            g2 = ((g2 / glsb + _ROUND) - _ROUND) * glsb
         if alsb > 0.0:
-            a0, a1, a2 = round(a0 / alsb) * alsb, round(a1 / alsb) * alsb, round(a2 / alsb) * alsb
-        gyro = (g0, g1, g2)
-        accel = (a0, a1, a2)
-        sgw, saw = self._sgw, self._saw
-        gb[0] += sgw * n[6]
-        gb[1] += sgw * n[7]
-        gb[2] += sgw * n[8]
-        ab[0] += saw * n[9]
-        ab[1] += saw * n[10]
-        ab[2] += saw * n[11]
+            a0 = ((a0 / alsb + _ROUND) - _ROUND) * alsb
+            a1 = ((a1 / alsb + _ROUND) - _ROUND) * alsb
+            a2 = ((a2 / alsb + _ROUND) - _ROUND) * alsb
         fields_updated = FIELDS_ACCEL | FIELDS_GYRO
         m = self._n
         self._n = m + 1
         if m % self._mag_every == 0:
             mb = _rot_inv(q, self._mag_world)
-            hi = spec.mag_hard_iron_gauss
-            s = spec.mag_noise_gauss
-            self._mag = (mb[0] + hi[0] + s * n[12], mb[1] + hi[1] + s * n[13],
-                         mb[2] + hi[2] + s * n[14])
+            hi = self.spec.mag_hard_iron_gauss
+            self._mag = (mb[0] + hi[0] + n[12], mb[1] + hi[1] + n[13], mb[2] + hi[2] + n[14])
             fields_updated |= FIELDS_MAG
         if m % self._baro_every == 0:
+            spec = self.spec
             dt_b = self._baro_every * self._dt
             self._baro_drift += spec.baro_drift_pa_rts * math.sqrt(dt_b) * n[15]
             alt = self.home_alt_m - position[2]
             p = isa_pressure(alt) + self._baro_drift + spec.baro_noise_pa * n[16]
             self._baro = (p, isa_altitude(p))
             fields_updated |= FIELDS_BARO
-        s_ = _new_sample(SensorSample, (time_us, accel, gyro, self._mag, self._baro[0],
-                                        self._baro[1], spec.temperature_c, fields_updated))
+        baro = self._baro
+        s_ = _new_sample(SensorSample, (time_us, (a0, a1, a2), (g0, g1, g2), self._mag, baro[0],
+                                        baro[1], self._temperature, fields_updated))
         self.last = s_
         return s_
 

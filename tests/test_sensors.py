@@ -138,7 +138,7 @@ def test_bias_random_walk_grows_as_stated() -> None:
         m = model(spec, seed=seed)
         for k in range(2000):  # 2 s
             m.sample(k * 1000, qm.IDENTITY, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (0.0,) * 4)
-        runs.append(m._gb[0])
+        runs.append(m.biases_now[0][0])
     # after T seconds the walk has standard deviation K sqrt(T)
     assert float(np.std(runs)) == pytest.approx(math.radians(0.01) * math.sqrt(2.0), rel=0.35)
 

@@ -17,13 +17,15 @@ from typing import Any
 from fc.control.px4.chain import Px4Chain
 from fc.estimation.params import EstimatorParams
 from fc.estimation.sensor_input import SensorInput
-from protocol.mavlink import FastUnpacker, mavlink
+from protocol.mavlink import FastUnpacker, crc16, mavlink
 
 SIM_COMPONENT_ID = 51
 #: what a bundle may hold (all ids < 256): samples, the tick, the ground truth (logged only)
 _IDS = (mavlink.MAVLINK_MSG_ID_HIL_SENSOR, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
         mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION)
 _TRUTH_ID = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+_HIL_ID = mavlink.MAVLINK_MSG_ID_HIL_SENSOR
+_ZEROS = bytes(256)
 
 
 class SensorPath:
@@ -45,6 +47,11 @@ class SensorPath:
         self.input = SensorInput(params)
         self.core = core
         self._hil = FastUnpacker(codec, mavlink.MAVLink_hil_sensor_message)
+        self._codec = codec
+        hil = mavlink.MAVLink_hil_sensor_message
+        self._hil_size: int = hil.unpacker.size
+        self._hil_extra = bytes([hil.crc_extra])
+        self._hil_unpack = hil.unpacker.unpack
         self._tick = FastUnpacker(codec, mavlink.MAVLink_system_time_message)
         self.answer: tuple[int, tuple[float, float, float, float], tuple[float, float, float]] \
             = (0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
@@ -65,7 +72,7 @@ class SensorPath:
         first = 12 + data[1] + (13 if data[2] & 1 else 0)
         if first == n:
             return self._packet(data, log)
-        parts = []
+        ends = []
         i = 0
         while i < n:
             # a MAVLink 2 packet of one of the bundle's ids (all < 256), else the generic
@@ -73,22 +80,45 @@ class SensorPath:
             if (n - i < 12 or data[i] != 253 or data[i + 7] not in _IDS or data[i + 8]
                     or data[i + 9]):
                 return None
-            j = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
-            parts.append(data[i:j])
-            i = j
+            i += 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+            ends.append(i)
         if i != n:
             return None
+        # the packets in order; HIL_SENSOR unpacked here (FastUnpacker's checks inlined: an
+        # unsigned packet of its own length, CRC, the codec not signing), the rest by _packet
         ticked = False
-        for p in parts:
-            if p[7] == _TRUTH_ID:
+        i = 0
+        hil_size = self._hil_size
+        hil_extra = self._hil_extra
+        hil_unpack = self._hil_unpack
+        codec = self._codec
+        for j in ends:
+            p = data[i:j]
+            mid = p[7]
+            if mid == _TRUTH_ID:
                 log(p)  # ground truth: for the log only, the estimator never sees it
-                continue
-            r = self._packet(p, log)
-            if r is None:
-                log(p)  # a bad packet inside a bundle: logged, not used
-                self.bad_packets += 1
-            elif r:
-                ticked = True
+            elif (mid == _HIL_ID and not p[2] and (plen := p[1]) <= hil_size
+                  and j - i == 12 + plen and codec.mav.signing.secret_key is None
+                  and crc16(p[1:10 + plen] + hil_extra) == p[10 + plen] | (p[11 + plen] << 8)):
+                codec.stats.packets_ok += 1
+                log(p)
+                if p[6] == SIM_COMPONENT_ID:
+                    f = hil_unpack(p[10:10 + plen] + _ZEROS[:hil_size - plen])
+                    if f[15] != 0:
+                        self.foreign_ids += 1
+                    else:
+                        self.input.on_hil_sensor(f[0], (f[1], f[2], f[3]), (f[4], f[5], f[6]),
+                                                 (f[7], f[8], f[9]), f[14])
+                        if self.input.stats.events:
+                            self._events()
+            else:
+                r = self._packet(p, log)
+                if r is None:
+                    log(p)  # a bad packet inside a bundle: logged, not used
+                    self.bad_packets += 1
+                elif r:
+                    ticked = True
+            i = j
         return ticked
 
     def _packet(self, data: bytes, log: Callable[[bytes], None]) -> bool | None:
