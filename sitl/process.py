@@ -768,6 +768,7 @@ class SimulatorProcess:
             bundle, others = self.sensor_encoder.encode(self.core, self.encoder, heartbeat)
             self._send_bundle(bundle)
             self._send(others)
+            self.sensor_encoder.after_send(self.core, self.encoder)  # while the FC works
             return
         self._send(self.encoder.encode(self.core.telemetry(), heartbeat))
 

@@ -514,9 +514,16 @@ def _vehicle_file(path: str | Path) -> Path:
 
 
 class SensorEncoder:
-    """Packs the sensor path's telemetry: one HIL_SENSOR per IMU sample of the period, then
-    SYSTEM_TIME (``time_boot_ms`` = t_k: the period's clock tick, which the flight controller
-    answers with HIL_ACTUATOR_CONTROLS), then the ground truth and the HEARTBEAT when due.
+    """Packs the sensor path's telemetry: the previous period's ground truth (when due), one
+    HIL_SENSOR per IMU sample of the period, then SYSTEM_TIME (``time_boot_ms`` = t_k: the
+    period's clock tick, which the flight controller answers with HIL_ACTUATOR_CONTROLS); the
+    HEARTBEAT when due.
+
+    The ground truth (HIL_STATE_QUATERNION, for the flight controller's log only: it never steers
+    on it) is packed by `after_send`, after the period's datagram has gone out, while the flight
+    controller works on it, and rides at the head of the next period's datagram: its packing is
+    off the lockstep's critical path. It carries its own ``time_usec``; the last period's truth of
+    a run is not sent.
 
     Args:
         codec: the simulator's codec.
@@ -529,6 +536,8 @@ class SensorEncoder:
         self._hs = FastPacker(codec, mavlink.MAVLink_hil_sensor_message).pack
         self._st = FastPacker(codec, mavlink.MAVLink_system_time_message).pack
         self.epoch_us = epoch_us
+        self._late: bytes | None = None  # the last period's truth, packed after its send
+        self._late_us = -1  # its time, us
 
     def hil_sensor(self, s: SensorSample, sensor_id: int = 0) -> bytes:
         """HIL_SENSOR in PX4's units: m/s^2, rad/s, gauss, hPa, m, deg C."""
@@ -547,16 +556,29 @@ class SensorEncoder:
 
     def encode(self, core: Any, encoder: Any,
                heartbeat: bool = True) -> tuple[list[bytes], list[bytes]]:
-        """The period's packets as (bundle, others): the bundle (HIL_SENSOR for each sample of
-        ``core.sensor_samples``, HIL_STATE_QUATERNION when due, then the SYSTEM_TIME tick) goes
-        out as one datagram, the others (the HEARTBEAT when due) one per datagram. ``encoder`` is
-        the simulator's TelemetryEncoder, ``core`` its SimulatorCore."""
+        """The period's packets as (bundle, others): the bundle (the truth `after_send` packed
+        last, if not sent yet; HIL_SENSOR for each sample of ``core.sensor_samples``; then the
+        SYSTEM_TIME tick) goes out as one datagram, the others (the HEARTBEAT when due) one per
+        datagram. ``encoder`` is the simulator's TelemetryEncoder, ``core`` its SimulatorCore."""
         tel = core.telemetry()
-        bundle = [self.hil_sensor(s) for s in core.sensor_samples]
-        if tel.truth is not None:  # before the tick: the FC logs it, never steers on it
-            bundle.append(encoder.truth(tel.truth, tel.time_us))
+        hil = self.hil_sensor
+        late = self._late
+        if late is not None:  # before the samples: the FC logs it, never steers on it
+            self._late = None
+            bundle = [late]
+            bundle += [hil(s) for s in core.sensor_samples]
+        else:
+            bundle = [hil(s) for s in core.sensor_samples]
         bundle.append(self.tick(tel.time_us))
         others = []
         if heartbeat and tel.heartbeat:
             others.append(encoder.heartbeat())
         return bundle, others
+
+    def after_send(self, core: Any, encoder: Any) -> None:
+        """After the period's datagram has gone out: pack its ground truth (when due, once per
+        period, a resend included) for the head of the next datagram."""
+        tel = core.telemetry()
+        if tel.truth is not None and tel.time_us != self._late_us:
+            self._late = encoder.truth(tel.truth, tel.time_us)
+            self._late_us = tel.time_us

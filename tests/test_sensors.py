@@ -197,16 +197,16 @@ def test_same_seed_same_stream_other_seed_another() -> None:
 
 
 def test_hil_sensor_on_the_wire_in_px4_units() -> None:
-    core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, stand=True))
+    core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, stand=True, truth_divider=1))
     core.attach_sensors(model(SensorSpec()))
     fly(core, 5)
     codec = MavCodec(1, 51)
-    bundle, others = SensorEncoder(codec).encode(core, TelemetryEncoder(codec))
+    senc, tenc = SensorEncoder(codec), TelemetryEncoder(codec)
+    bundle, others = senc.encode(core, tenc)
     rx = MavCodec(1, 1)
     msgs = rx.decode(b"".join(bundle))
     types = [m.get_type() for m in msgs]
-    assert types in (["HIL_SENSOR", "HIL_SENSOR", "SYSTEM_TIME"],
-                     ["HIL_SENSOR", "HIL_SENSOR", "HIL_STATE_QUATERNION", "SYSTEM_TIME"])
+    assert types == ["HIL_SENSOR", "HIL_SENSOR", "SYSTEM_TIME"]
     assert [m.get_type() for m in rx.decode(b"".join(others))] == []  # no heartbeat due
     for m, s in zip(msgs[:2], core.sensor_samples, strict=True):
         assert m.time_usec == s.time_us
@@ -219,6 +219,22 @@ def test_hil_sensor_on_the_wire_in_px4_units() -> None:
     assert msgs[-1].time_boot_ms == core.time_us // 1000
     assert msgs[1].time_usec == core.time_us  # the last sample is the tick's instant
     assert mavlink.MAVLINK_MSG_ID_HIL_SENSOR == msgs[0].get_msgId()
+    # the period's truth is packed after the send and heads the next period's datagram
+    t_k = core.time_us
+    senc.after_send(core, tenc)
+    senc.after_send(core, tenc)  # a resend's: packed once
+    assert rx.decode(b"".join(senc.encode(core, tenc)[0]))[0].time_usec == t_k  # a resend
+    senc.after_send(core, tenc)
+    fly(core, 1)
+    nxt = [m.get_type() for m in rx.decode(b"".join(senc.encode(core, tenc)[0]))]
+    assert nxt == ["HIL_SENSOR", "HIL_SENSOR", "SYSTEM_TIME"]  # sent with the resend already
+    senc.after_send(core, tenc)
+    t_k1 = core.time_us
+    fly(core, 1)
+    nxt_msgs = rx.decode(b"".join(senc.encode(core, tenc)[0]))
+    assert [m.get_type() for m in nxt_msgs] == ["HIL_STATE_QUATERNION", "HIL_SENSOR",
+                                                "HIL_SENSOR", "SYSTEM_TIME"]
+    assert nxt_msgs[0].time_usec == t_k1 and nxt_msgs[-1].time_boot_ms == core.time_us // 1000
 
 
 def test_sensors_table_in_the_vehicle_file(tmp_path: Path) -> None:

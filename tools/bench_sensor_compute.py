@@ -4,15 +4,18 @@ in one process and in CPU time (no sockets, no scheduling): what each side compu
 
     .venv/bin/python tools/bench_sensor_compute.py [--periods 3000] [--rounds 5]
 
-Simulator side: the period's physics (on the stand) and, on the estimator path, the IMU
-samples (sitl/sensors.py) and the bundle (HIL_SENSOR per sample, HIL_STATE_QUATERNION every
-period, SYSTEM_TIME), on the truth path ATTITUDE_QUATERNION. Flight-controller side: decoding
-that (fc/estimation/fc_link.py SensorPath with the estimator and the control filters, or the
-ATTITUDE_QUATERNION fast path) and the control step (FlightCore.on_attitude: the SLERP law and
-the mixer), armed, holding level. The real lockstep speed also pays the system calls and the
-wake-ups of two processes (tools/bench_sensor_path.py); on a loaded machine those dominate and
-vary by a factor of four from run to run, which this benchmark leaves out. Paired rounds
-(both paths back to back); the ratio is the median of the rounds' ratios.
+Simulator side: the period's physics (on the stand) and, on the estimator path, the IMU samples
+(sitl/sensors.py) and the bundle (HIL_SENSOR per sample, HIL_STATE_QUATERNION every period,
+SYSTEM_TIME), on the truth path ATTITUDE_QUATERNION. The estimator path packs its ground truth
+after the period's datagram is sent (SensorEncoder.after_send, while the flight controller
+works): that part is counted in the simulator's CPU and reported apart, as it is off the
+lockstep's critical path when the two processes have a core each. Flight-controller side:
+decoding that (fc/estimation/fc_link.py SensorPath with the estimator and the control filters,
+or the ATTITUDE_QUATERNION fast path) and the control step (FlightCore.on_attitude: the SLERP
+law and the mixer), armed, holding level. The real lockstep speed also pays the system calls
+and the wake-ups of two processes (tools/bench_sensor_path.py); on a loaded machine those
+dominate and vary by a factor of four from run to run, which this benchmark leaves out. Paired
+rounds (both paths back to back); the ratio is the median of the rounds' ratios.
 """
 
 from __future__ import annotations
@@ -40,8 +43,9 @@ def _no_log(packet: bytes) -> None:
     """The tlog's place (no log here)."""
 
 
-def _one(estimator: bool, periods: int) -> tuple[float, float]:
-    """(simulator us, flight controller us) of CPU per period."""
+def _one(estimator: bool, periods: int) -> tuple[float, float, float]:
+    """(simulator us, flight controller us, simulator us after the send) of CPU per period;
+    the first includes the third."""
     veh = default_vehicle()
     core = SimulatorCore(veh, SimConfig(lockstep=True, stand=True,
                                         truth_divider=1 if estimator else 10))
@@ -57,7 +61,7 @@ def _one(estimator: bool, periods: int) -> tuple[float, float]:
     fcore.set_target(qm.IDENTITY, 0.52, t_sim=0.0, t_wall=0.0)
     fcore.arm(0.0, force=True)
     tt = time.thread_time
-    t_sim = t_fc = 0.0
+    t_sim = t_fc = t_after = 0.0
     motors = (0.5, 0.5, 0.5, 0.5)
     for k in range(periods):
         t0 = tt()
@@ -80,9 +84,12 @@ def _one(estimator: bool, periods: int) -> tuple[float, float]:
             q, w = (f[1], f[2], f[3], f[4]), (f[5], f[6], f[7])
         motors = fcore.on_attitude(t, q, w, t).motors
         t2 = tt()
+        if estimator:  # the simulator's work after the send (its truth, for the next bundle)
+            senc.after_send(core, enc)
+            t_after += tt() - t2
         t_sim += t1 - t0
         t_fc += t2 - t1
-    return t_sim / periods * 1e6, t_fc / periods * 1e6
+    return (t_sim + t_after) / periods * 1e6, t_fc / periods * 1e6, t_after / periods * 1e6
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,13 +99,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     rows = []
     for _ in range(args.rounds):
-        ts, tf = _one(False, args.periods)
-        es, ef = _one(True, args.periods)
-        rows.append((ts, tf, es, ef, (es + ef) / (ts + tf)))
-    med = [statistics.median(r[i] for r in rows) for i in range(5)]
+        ts, tf, _ = _one(False, args.periods)
+        es, ef, ea = _one(True, args.periods)
+        rows.append((ts, tf, es, ef, (es + ef) / (ts + tf), ea, (es - ea + ef) / (ts + tf)))
+    med = [statistics.median(r[i] for r in rows) for i in range(7)]
     print(f"compute per period (CPU, median of {args.rounds}): truth path sim {med[0]:.0f} us + "
-          f"fc {med[1]:.0f} us; estimator path sim {med[2]:.0f} us + fc {med[3]:.0f} us; "
-          f"estimator / truth {med[4]:.2f}x; load average {os.getloadavg()[0]:.1f}")
+          f"fc {med[1]:.0f} us; estimator path sim {med[2]:.0f} us (of which {med[5]:.0f} us "
+          f"after the send) + fc {med[3]:.0f} us; estimator / truth {med[4]:.2f}x in all, "
+          f"{med[6]:.2f}x on the critical path; load average {os.getloadavg()[0]:.1f}")
     return 0
 
 
