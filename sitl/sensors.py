@@ -324,6 +324,7 @@ class SensorModel:
         # the per-sample constants in one tuple (one unpack in `sample`)
         self._k = (self._gm, self._am, self._g_range, self._a_range, self._g_lsb, self._a_lsb)
         self._noise: list[list[float]] = []
+        self._next: list[list[float]] | None = None  # the next block, drawn by `prefetch`
         self._i = self.BLOCK
         self._count = 0  # physics steps seen
         self._n = 0  # IMU samples made
@@ -366,12 +367,21 @@ class SensorModel:
     def biases_now(self) -> tuple[Vec3, Vec3]:
         """The gyro (rad/s) and accel (m/s^2) biases the next sample gets (turn-on plus the
         random walk so far)."""
-        if self._i >= self.BLOCK:  # no block drawn yet, or the last one used up
-            g, a = self._gb, self._ab
-        else:
+        if self._i < self.BLOCK:
             r = self._noise[self._i]
-            g, a = r[0:3], r[3:6]
-        return (g[0], g[1], g[2]), (a[0], a[1], a[2])
+        elif self._next is not None:  # the block used up, the next one drawn
+            r = self._next[0]
+        else:  # no block drawn yet, or the last one used up
+            r = [*self._gb, *self._ab]
+        return (r[0], r[1], r[2]), (r[3], r[4], r[5])
+
+    def prefetch(self, within: int = 64) -> None:
+        """Draw the next block of noise now if the current one ends within ``within`` samples
+        (the simulator calls this after a period's datagram has gone out, while the flight
+        controller works: a block costs milliseconds, which would otherwise land inside one
+        period). The same numbers in the same order as drawing it when needed."""
+        if self._next is None and self.BLOCK - self._i <= within:
+            self._next = self._draw_block()
 
     def reset_velocity(self, velocity: Vec3) -> None:
         """Start the acceleration estimate from this velocity (m/s NED)."""
@@ -408,7 +418,8 @@ class SensorModel:
               + (1 - 2 * (qx * qx + qy * qy)) * vz)
         i = self._i
         if i >= self.BLOCK:
-            self._noise = self._draw_block()
+            nxt, self._next = self._next, None
+            self._noise = nxt if nxt is not None else self._draw_block()
             i = 0
         n = self._noise[i]
         self._i = i + 1
@@ -577,8 +588,13 @@ class SensorEncoder:
 
     def after_send(self, core: Any, encoder: Any) -> None:
         """After the period's datagram has gone out: pack its ground truth (when due, once per
-        period, a resend included) for the head of the next datagram."""
+        period, a resend included) for the head of the next datagram, and draw the sensor
+        model's next block of noise when the current one is nearly used
+        (`SensorModel.prefetch`)."""
         tel = core.telemetry()
         if tel.truth is not None and tel.time_us != self._late_us:
             self._late = encoder.truth(tel.truth, tel.time_us)
             self._late_us = tel.time_us
+        sensors = getattr(core, "sensors", None)
+        if sensors is not None:  # the next block of noise, before it is needed
+            sensors.prefetch()

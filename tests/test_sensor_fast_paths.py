@@ -219,3 +219,20 @@ def test_bundle_decodes_as_its_packets_one_by_one() -> None:
     # the bundle ticks once per period; packets alone: the tick's datagram says True
     assert together[8] == [True] * len(bundles)
     assert together[9] == sum(1 for k in range(len(bundles)) if k % 17 == 5)  # bad CRCs
+
+
+def test_prefetch_draws_the_same_numbers() -> None:
+    spec = replace(SensorSpec(), gyro_lsb_dps=0.0, accel_lsb_mg=0.0)
+    plain = SensorModel(spec, VEHICLE, 1000, np.random.default_rng(11))
+    early = SensorModel(spec, VEHICLE, 1000, np.random.default_rng(11))
+    prefetched = 0
+    for k in range(2 * SensorModel.BLOCK + 500):
+        q, w, v, p, rotors = _trajectory(k)
+        if k % 2 == 0:  # the simulator prefetches after every period's send (two samples)
+            had = early._next is not None
+            early.prefetch(within=10)
+            prefetched += early._next is not None and not had
+        assert early.biases_now == plain.biases_now, k
+        assert early.sample(k * 1000, q, w, v, p, rotors) == plain.sample(
+            k * 1000, q, w, v, p, rotors), k
+    assert prefetched == 3  # every block (the first one too) came from prefetch
