@@ -454,6 +454,12 @@ class SimulatorCore:
             tel = self._tel = self._make_telemetry()
         return tel
 
+    def heartbeat_due(self) -> bool:
+        """Whether the current period's telemetry carries the 1 Hz HEARTBEAT (its
+        ``Telemetry.heartbeat``), without computing the telemetry."""
+        k = self.period_index
+        return k == 0 or self.time_us // 1_000_000 != self.time_us_at(k - 1) // 1_000_000
+
     def _make_telemetry(self) -> Telemetry:
         k = self.period_index
         s = self.state

@@ -571,7 +571,6 @@ class SensorEncoder:
         last, if not sent yet; HIL_SENSOR for each sample of ``core.sensor_samples``; then the
         SYSTEM_TIME tick) goes out as one datagram, the others (the HEARTBEAT when due) one per
         datagram. ``encoder`` is the simulator's TelemetryEncoder, ``core`` its SimulatorCore."""
-        tel = core.telemetry()
         hil = self.hil_sensor
         late = self._late
         if late is not None:  # before the samples: the FC logs it, never steers on it
@@ -580,9 +579,10 @@ class SensorEncoder:
             bundle += [hil(s) for s in core.sensor_samples]
         else:
             bundle = [hil(s) for s in core.sensor_samples]
-        bundle.append(self.tick(tel.time_us))
+        # the telemetry itself (its truth) is computed in after_send, off the critical path
+        bundle.append(self.tick(core.time_us))
         others = []
-        if heartbeat and tel.heartbeat:
+        if heartbeat and core.heartbeat_due():
             others.append(encoder.heartbeat())
         return bundle, others
 

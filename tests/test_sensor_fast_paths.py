@@ -236,3 +236,15 @@ def test_prefetch_draws_the_same_numbers() -> None:
         assert early.sample(k * 1000, q, w, v, p, rotors) == plain.sample(
             k * 1000, q, w, v, p, rotors), k
     assert prefetched == 3  # every block (the first one too) came from prefetch
+
+
+def test_heartbeat_due_is_the_telemetrys_flag() -> None:
+    for rate in (500, 200, 250):
+        core = SimulatorCore(VEHICLE, SimConfig(lockstep=True, stand=True, rate_hz=rate))
+        due = []
+        for _ in range(3 * rate + 7):
+            assert core.heartbeat_due() == core.telemetry().heartbeat
+            due.append(core.heartbeat_due())
+            core.on_actuator(core.time_us, (0.0,) * 4, 0)
+            core.advance_period()
+        assert sum(due) == 4  # t = 0, 1, 2, 3 s
