@@ -175,12 +175,20 @@ def _damage(bundles: list[list[bytes]]) -> list[list[bytes]]:
     other_id = SensorEncoder(MavCodec(1, 51))
     foreign = SensorEncoder(MavCodec(1, 77))
     from sitl.sensors import SensorSample
+    def corrupt(b: list[bytes], msg_id: int) -> None:
+        i = next(i for i, p in enumerate(b) if p[7] == msg_id)
+        p = bytearray(b[i])
+        p[-1] ^= 0x5A
+        b[i] = bytes(p)
+
     for k, b in enumerate(bundles):
         b = list(b)
         if k % 17 == 5:
-            p = bytearray(b[0])
-            p[-1] ^= 0x5A
-            b[0] = bytes(p)
+            corrupt(b, 107)  # a HIL_SENSOR's CRC
+        if k % 29 == 11:
+            corrupt(b, 2)  # the tick's (SYSTEM_TIME): that period does not tick
+        if k % 31 == 13:
+            b.append(foreign.tick(b"".join(b)[-1]))  # a tick from another component
         if k % 23 == 7:
             s = SensorSample(k, (0.0, 0.0, -9.8), (0.0,) * 3, (0.2, 0.0, 0.4), 95000.0, 500.0,
                              25.0, FIELDS_ACCEL | FIELDS_GYRO)
@@ -217,8 +225,10 @@ def test_bundle_decodes_as_its_packets_one_by_one() -> None:
     assert together[2] > 0  # foreign sensor ids were seen
     assert len(together[1]) == sum(len(b) for b in bundles)  # every packet logged once
     # the bundle ticks once per period; packets alone: the tick's datagram says True
-    assert together[8] == [True] * len(bundles)
-    assert together[9] == sum(1 for k in range(len(bundles)) if k % 17 == 5)  # bad CRCs
+    lost = [k % 29 == 11 for k in range(len(bundles))]
+    assert together[8] == [not x for x in lost]  # one tick per period, but the bad ones
+    assert together[9] == sum((k % 17 == 5) + (k % 29 == 11) + (k % 31 == 13)
+                              for k in range(len(bundles)))  # the bad packets, each counted
 
 
 def test_prefetch_draws_the_same_numbers() -> None:

@@ -25,6 +25,7 @@ _IDS = (mavlink.MAVLINK_MSG_ID_HIL_SENSOR, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
         mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION)
 _TRUTH_ID = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 _HIL_ID = mavlink.MAVLINK_MSG_ID_HIL_SENSOR
+_TICK_ID = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
 _ZEROS = bytes(256)
 
 
@@ -52,6 +53,10 @@ class SensorPath:
         self._hil_size: int = hil.unpacker.size
         self._hil_extra = bytes([hil.crc_extra])
         self._hil_unpack = hil.unpacker.unpack
+        tick = mavlink.MAVLink_system_time_message
+        self._tick_size: int = tick.unpacker.size
+        self._tick_extra = bytes([tick.crc_extra])
+        self._tick_unpack = tick.unpacker.unpack
         self._tick = FastUnpacker(codec, mavlink.MAVLink_system_time_message)
         self.answer: tuple[int, tuple[float, float, float, float], tuple[float, float, float]] \
             = (0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
@@ -91,6 +96,7 @@ class SensorPath:
         hil_size = self._hil_size
         hil_extra = self._hil_extra
         hil_unpack = self._hil_unpack
+        tick_size, tick_extra, tick_unpack = self._tick_size, self._tick_extra, self._tick_unpack
         codec = self._codec
         for j in ends:
             p = data[i:j]
@@ -111,6 +117,14 @@ class SensorPath:
                                                  (f[7], f[8], f[9]), f[14])
                         if self.input.stats.events:
                             self._events()
+            elif (mid == _TICK_ID and not p[2] and p[6] == SIM_COMPONENT_ID
+                  and (plen := p[1]) <= tick_size and j - i == 12 + plen
+                  and codec.mav.signing.secret_key is None
+                  and crc16(p[1:10 + plen] + tick_extra) == p[10 + plen] | (p[11 + plen] << 8)):
+                codec.stats.packets_ok += 1
+                log(p)
+                self._on_tick(int(tick_unpack(p[10:10 + plen] + _ZEROS[:tick_size - plen])[1]))
+                ticked = True
             else:
                 r = self._packet(p, log)
                 if r is None:
@@ -138,10 +152,15 @@ class SensorPath:
         if got is None or got[1] != SIM_COMPONENT_ID:
             return None
         log(data)
+        self._on_tick(int(got[2][1]))
+        return True
+
+    def _on_tick(self, t_ms: int) -> None:
+        """The period's tick (SYSTEM_TIME ``time_boot_ms``): the estimate to steer on into
+        `answer`, the sensor failsafe applied to the core."""
         store = self.store
         if store is not None and store.estimator is not self.input.params:
             self.input.set_params(store.estimator)  # a PARAM_SET (the tables are frozen)
-        t_ms = int(got[2][1])
         est = self.input.tick(t_ms * 1000)
         core = self.core
         fault = self.input.fault
@@ -162,7 +181,6 @@ class SensorPath:
                 self._rate_lag = lag
                 core.set_rate_lag(lag)
         self._events()
-        return True
 
     def _events(self) -> None:
         if self.input.stats.events:
