@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from fc.core import FlightCore
 from fc.estimation.fc_link import SensorPath
 from fc.params.table import default_params
-from protocol.mavlink import MavCodec
+from protocol.mavlink import MavCodec, crc16, mavlink
 from sitl.process import SimConfig, SimulatorCore, TelemetryEncoder
 from sitl.sensors import (
     _ROUND,
@@ -189,6 +189,10 @@ def _damage(bundles: list[list[bytes]]) -> list[list[bytes]]:
             corrupt(b, 2)  # the tick's (SYSTEM_TIME): that period does not tick
         if k % 31 == 13:
             b.append(foreign.tick(b"".join(b)[-1]))  # a tick from another component
+        if k % 37 == 19:  # a HIL_SENSOR with an empty payload (MAVLink 2 keeps one byte)
+            body = bytes((253, 0, 0, 0, 0, 1, 51, 107, 0, 0))
+            crc = crc16(body[1:] + bytes([mavlink.MAVLink_hil_sensor_message.crc_extra]))
+            b.insert(1, body + bytes((crc & 0xFF, crc >> 8)))
         if k % 23 == 7:
             s = SensorSample(k, (0.0, 0.0, -9.8), (0.0,) * 3, (0.2, 0.0, 0.4), 95000.0, 500.0,
                              25.0, FIELDS_ACCEL | FIELDS_GYRO)
@@ -227,7 +231,7 @@ def test_bundle_decodes_as_its_packets_one_by_one() -> None:
     # the bundle ticks once per period; packets alone: the tick's datagram says True
     lost = [k % 29 == 11 for k in range(len(bundles))]
     assert together[8] == [not x for x in lost]  # one tick per period, but the bad ones
-    assert together[9] == sum((k % 17 == 5) + (k % 29 == 11) + (k % 31 == 13)
+    assert together[9] == sum((k % 17 == 5) + (k % 29 == 11) + (k % 31 == 13) + (k % 37 == 19)
                               for k in range(len(bundles)))  # the bad packets, each counted
 
 

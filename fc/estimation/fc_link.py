@@ -3,8 +3,9 @@
 On ``--attitude-source estimator`` the simulator sends, per control period, one HIL_SENSOR per
 IMU sample and then SYSTEM_TIME (``time_boot_ms`` = the period's time): the tick the flight
 controller answers with HIL_ACTUATOR_CONTROLS, as it answers ATTITUDE_QUATERNION on the truth
-path (docs/PROTOCOL.md). `SensorPath.on_datagram` decodes both (one packet per datagram, the
-fast path) and feeds fc/estimation/sensor_input.py; at a tick it leaves the attitude and rates
+path (docs/PROTOCOL.md). `SensorPath.on_datagram` decodes both (a period's bundle in one pass,
+HIL_SENSOR and the tick unpacked inline with FastUnpacker's checks; a packet alone through
+FastUnpacker) and feeds fc/estimation/sensor_input.py; at a tick it leaves the attitude and rates
 to steer on in `answer`, and applies the sensor failsafe to the core: while the estimate is
 invalid the vehicle is disarmed (motors off, as for a dead link) and arming is refused.
 """
@@ -103,7 +104,7 @@ class SensorPath:
             mid = p[7]
             if mid == _TRUTH_ID:
                 log(p)  # ground truth: for the log only, the estimator never sees it
-            elif (mid == _HIL_ID and not p[2] and (plen := p[1]) <= hil_size
+            elif (mid == _HIL_ID and not p[2] and 0 < (plen := p[1]) <= hil_size
                   and j - i == 12 + plen and codec.mav.signing.secret_key is None
                   and crc16(p[1:10 + plen] + hil_extra) == p[10 + plen] | (p[11 + plen] << 8)):
                 codec.stats.packets_ok += 1
@@ -118,7 +119,7 @@ class SensorPath:
                         if self.input.stats.events:
                             self._events()
             elif (mid == _TICK_ID and not p[2] and p[6] == SIM_COMPONENT_ID
-                  and (plen := p[1]) <= tick_size and j - i == 12 + plen
+                  and 0 < (plen := p[1]) <= tick_size and j - i == 12 + plen
                   and codec.mav.signing.secret_key is None
                   and crc16(p[1:10 + plen] + tick_extra) == p[10 + plen] | (p[11 + plen] << 8)):
                 codec.stats.packets_ok += 1
