@@ -136,6 +136,76 @@ def test_console_prints_one_line_per_step_with_its_target(flight: dict[str, Any]
         assert "within 2 deg after" in line
 
 
+def _follow(data: bytes, cuts: list[int], fast: bool) -> tuple[TelemetryModel, list[str], int]:
+    """Feed ``data`` in the pieces ``cuts`` gives, as the follower reads a growing tlog, with
+    the console's step lines read after each piece: ``fast`` through
+    ``RecordSplitter.feed_model`` (the follower's path), else the reference (every record of a
+    wanted id split out and given to ``TelemetryModel.feed``)."""
+    from view.console import StepAnnouncer
+    from view.telemetry import WANTED
+
+    model = TelemetryModel()
+    steps = StepAnnouncer(model)
+    sp = RecordSplitter()
+    bounds = sorted({0, len(data), *[c % (len(data) + 1) for c in cuts]})
+    lines: list[str] = []
+    fed = 0
+    for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        t_wall = 100.0 + k  # when the piece was read (the ground stations' ages)
+        if fast:
+            fed += sp.feed_model(data[a:b], model, t_wall)
+        else:
+            records = sp.feed(data[a:b], WANTED)
+            fed += len(records)
+            for stamp, pkt in records:
+                model.feed(stamp, pkt, t_wall)
+        lines += steps.poll()
+    lines += steps.finish()
+    return model, lines, fed
+
+
+def _page_data(model: TelemetryModel) -> dict[str, Any]:
+    """What the page gets from ``/data?since=0`` with ``model`` behind it (bar the two
+    wall-clock fields)."""
+    from view.server import ViewServer
+
+    server = ViewServer("unused.tlog")
+    server.model = model
+    snap = server.snapshot(0)
+    snap.pop("speed")
+    return {**snap, "gcs_seen": model.gcs_seen, "skipped_undecodable": model.undecodable}
+
+
+@settings(max_examples=8, deadline=None)
+@given(cuts=st.lists(st.integers(min_value=0, max_value=2_000_000), max_size=12),
+       damage=st.lists(st.tuples(st.integers(min_value=0, max_value=2_000_000),
+                                 st.integers(min_value=0, max_value=255)), max_size=4))
+def test_follower_skips_records_in_place_and_shows_the_same_flight(
+    flight: dict[str, Any], cuts: list[int], damage: list[tuple[int, int]]
+) -> None:
+    """The follower's fast path (500 Hz records judged in the buffer, neither copied nor
+    decoded when the model would drop them) gives the same samples, state, counters, console
+    lines and page data as feeding every record, however the real flight's tlog arrives and
+    with bytes of it damaged (CRC failures, a lost record boundary)."""
+    data = bytearray(flight["tlog"].read_bytes())
+    for pos, value in damage:
+        data[pos % len(data)] = value
+    ref, ref_lines, ref_fed = _follow(bytes(data), cuts, fast=False)
+    got, got_lines, got_fed = _follow(bytes(data), cuts, fast=True)
+    assert got_lines == ref_lines
+    assert got_fed == ref_fed == ref.records
+    assert _page_data(got) == _page_data(ref)
+    assert ref.seq > 100 and len(ref_lines) >= len(STEPS) - len(damage)  # a real flight
+
+
+def test_console_lines_of_the_flight_are_the_reference_followers(flight: dict[str, Any]) -> None:
+    """The step lines the launcher printed live (its follower reading the growing tlog) are
+    what feeding every record of the finished tlog gives."""
+    printed = [x for x in flight["run"].stderr.splitlines() if x.startswith("step ")]
+    _, ref_lines, _ = _follow(flight["tlog"].read_bytes(), [], fast=False)
+    assert printed == ref_lines
+
+
 def test_tlog_stamps_carry_the_simulated_time(flight: dict[str, Any]) -> None:
     from analysis.flightlog import load_flight
     from protocol.tlog import read_tlog

@@ -10,7 +10,7 @@ import threading
 import time
 from pathlib import Path
 
-from view.telemetry import WANTED, RecordSplitter, TelemetryModel
+from view.telemetry import RecordSplitter, TelemetryModel
 
 
 class TlogFollower:
@@ -40,10 +40,6 @@ class TlogFollower:
         if not data:
             return 0
         self.offset += len(data)
-        records = self._splitter.feed(data, WANTED)
         now = time.monotonic()
         with self.lock:
-            feed = self.model.feed
-            for stamp, pkt in records:
-                feed(stamp, pkt, now)
-        return len(records)
+            return self._splitter.feed_model(data, self.model, now)

@@ -69,6 +69,9 @@ _TS = struct.Struct(">Q")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _INT_TYPES = {5: "<I", 6: "<i"}  # MAV_PARAM_TYPE UINT32, INT32 (smaller ones: bytewise too)
+_AQ = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+_HIL = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+_SERVO = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
 WANTED = frozenset(_WANTED)
 """The message ids the model reads (for :meth:`RecordSplitter.feed`)."""
 
@@ -129,6 +132,86 @@ class RecordSplitter:
             i += 8 + size
         del buf[:i]
         return out
+
+    def feed_model(self, data: bytes, model: TelemetryModel, t_wall: float = 0.0) -> int:
+        """Feed the complete records of ``data`` (and of what was held back) to ``model``:
+        the same state, samples and counters as ``model.feed`` on every record that
+        ``feed(data, WANTED)`` returns, but a record that ``model.feed`` would drop unread (a
+        500 Hz ATTITUDE_QUATERNION or HIL_ACTUATOR_CONTROLS between two samples, the flight
+        controller's own attitude once the simulator's is there, SERVO_OUTPUT_RAW once
+        HIL_ACTUATOR_CONTROLS is there) is judged in place in the buffer, from its header and
+        its payload's first field, and is neither copied nor passed on. Returns the records of
+        wanted message ids (``len(feed(data, WANTED))``)."""
+        buf = self._buf
+        buf += data
+        i, n = 0, len(buf)
+        fed = dropped = 0
+        wanted = _WANTED
+        unpack_ts = _TS.unpack_from
+        u32 = _U32.unpack_from
+        u64 = _U64.unpack_from
+        feed = model.feed
+        last_us = model._last_decoded_us
+        vehicle = model.vehicle_system
+        sim_comp = SIM_COMPONENT_ID
+        aq, hil, servo = _AQ, _HIL, _SERVO
+        hil_gap_us = model.sample_period_s * 1e6 * 0.9  # as model.feed computes it
+        # the model's decimation state, read again after each record it is given
+        nxt, sim_attitude, hil_motors = (
+            model._next_sample_t, model._sim_attitude, model._hil_motors)
+        while n - i >= 8 + 10:
+            magic = buf[i + 8]
+            if magic == 0xFD:
+                size = buf[i + 9] + 12 + (13 if buf[i + 10] & 1 else 0)
+                msg_id = buf[i + 15] | (buf[i + 16] << 8) | (buf[i + 17] << 16)
+                start = i + 18  # the payload
+                src = i + 13  # system id, then component id
+            elif magic == 0xFE:
+                size = buf[i + 9] + 8
+                msg_id = buf[i + 13]
+                start = i + 14
+                src = i + 11
+            else:
+                i += 1
+                self.skipped += 1
+                continue
+            if n - i < 8 + size:
+                break
+            j = i
+            i += 8 + size
+            if msg_id not in wanted:
+                continue
+            fed += 1
+            # what model.feed would drop without reading it (nothing but its record count
+            # changes then): decided here without a copy or a call
+            if msg_id == aq and size >= 10:
+                if buf[src + 1] != sim_comp:
+                    if sim_attitude:
+                        dropped += 1
+                        continue
+                elif buf[j + 9] >= 4:
+                    t = int(u32(buf, start)[0]) * 1000 * 1e-6
+                    if nxt - 1.0 <= t < nxt:
+                        dropped += 1
+                        continue
+            elif msg_id == hil and size >= 10:
+                if buf[src] != vehicle:
+                    dropped += 1
+                    continue
+                if buf[j + 9] >= 8:
+                    last = last_us.get((hil, buf[src + 1]))
+                    if last is not None and 0 <= int(u64(buf, start)[0]) - last < hil_gap_us:
+                        dropped += 1
+                        continue
+            elif msg_id == servo and hil_motors and size >= 10:
+                dropped += 1
+                continue
+            feed(unpack_ts(buf, j)[0], bytes(buf[j + 8 : j + 8 + size]), t_wall)
+            nxt, sim_attitude, hil_motors = (
+                model._next_sample_t, model._sim_attitude, model._hil_motors)
+        model.records += dropped
+        del buf[:i]
+        return fed
 
 
 class _Fields:
