@@ -136,16 +136,19 @@ def test_console_prints_one_line_per_step_with_its_target(flight: dict[str, Any]
         assert "within 2 deg after" in line
 
 
-def _follow(data: bytes, cuts: list[int], fast: bool) -> tuple[TelemetryModel, list[str], int]:
+def _follow(data: bytes, cuts: list[int], fast: bool, console: bool = False
+            ) -> tuple[TelemetryModel, list[str], int]:
     """Feed ``data`` in the pieces ``cuts`` gives, as the follower reads a growing tlog, with
-    the console's step lines read after each piece: ``fast`` through
-    ``RecordSplitter.feed_model`` (the follower's path), else the reference (every record of a
-    wanted id split out and given to ``TelemetryModel.feed``)."""
-    from view.console import StepAnnouncer
-    from view.telemetry import WANTED
+    the console's step lines and ``--gcs`` status line read after each piece: ``fast``
+    through ``RecordSplitter.feed_model`` (the follower's path), else the reference (every
+    record of a wanted id split out and given to ``TelemetryModel.feed``); ``console``: the
+    console's own model (``TelemetryModel(console=True)``, what the launcher follows with
+    when no page is open)."""
+    from view.console import StatusLine, StepAnnouncer
 
-    model = TelemetryModel()
+    model = TelemetryModel(console=console)
     steps = StepAnnouncer(model)
+    status = StatusLine(model, tty=True)
     sp = RecordSplitter()
     bounds = sorted({0, len(data), *[c % (len(data) + 1) for c in cuts]})
     lines: list[str] = []
@@ -155,11 +158,12 @@ def _follow(data: bytes, cuts: list[int], fast: bool) -> tuple[TelemetryModel, l
         if fast:
             fed += sp.feed_model(data[a:b], model, t_wall)
         else:
-            records = sp.feed(data[a:b], WANTED)
+            records = sp.feed(data[a:b], model.wanted)
             fed += len(records)
             for stamp, pkt in records:
                 model.feed(stamp, pkt, t_wall)
         lines += steps.poll()
+        lines.append(status.text(t_wall))
     lines += steps.finish()
     return model, lines, fed
 
@@ -196,6 +200,13 @@ def test_follower_skips_records_in_place_and_shows_the_same_flight(
     assert got_fed == ref_fed == ref.records
     assert _page_data(got) == _page_data(ref)
     assert ref.seq > 100 and len(ref_lines) >= len(STEPS) - len(damage)  # a real flight
+    # the console's own model (no page open) reads less and shows the same
+    lean, lean_lines, _ = _follow(bytes(data), cuts, fast=True, console=True)
+    assert lean_lines == ref_lines
+    assert lean.decoded < ref.decoded / 1.5
+    shown = ("t", "qw", "qx", "qy", "qz", "tw", "tx", "ty", "tz", "err_deg", "armed")
+    assert [[r[IX[c]] for c in shown] for r in lean.samples] == [
+        [r[IX[c]] for c in shown] for r in ref.samples]
 
 
 def test_console_lines_of_the_flight_are_the_reference_followers(flight: dict[str, Any]) -> None:
@@ -203,7 +214,7 @@ def test_console_lines_of_the_flight_are_the_reference_followers(flight: dict[st
     what feeding every record of the finished tlog gives."""
     printed = [x for x in flight["run"].stderr.splitlines() if x.startswith("step ")]
     _, ref_lines, _ = _follow(flight["tlog"].read_bytes(), [], fast=False)
-    assert printed == ref_lines
+    assert printed == [x for x in ref_lines if x.startswith("step ")]
 
 
 def test_tlog_stamps_carry_the_simulated_time(flight: dict[str, Any]) -> None:

@@ -14,6 +14,13 @@ over the wall time between them, as tools/bench_demo.py measures it), with the r
 10 %.
 
     python tools/bench_view.py [--rounds 3] [--modes base,progress,view] [--scenario FILE]
+
+``--replay TLOG`` measures the follower alone, without a flight: the CPU time per simulated
+second of reading ``TLOG`` in the pieces a live follower gets (``--piece-s`` of simulated time
+each) into the telemetry model with the console's step lines, through the follower's path
+(``RecordSplitter.feed_model``: ``follower`` with the page's model, ``console`` with the
+console's own) and through the reference (every record split out and fed), alternated
+``--rounds`` times; all must give the same step lines (the first two the same samples).
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import psutil
 
@@ -178,13 +186,76 @@ def run_once(
             {**{k: v / sim_s for k, v in cpu.items()}, **steady})
 
 
+def _follow_tlog(data: bytes, piece: int, fast: bool, console: bool = False
+                 ) -> tuple[Any, list[str]]:
+    """The console follower on ``data`` read ``piece`` bytes at a time (see the module doc);
+    ``console``: the console's own model (the launcher's without a page)."""
+    from view.console import StepAnnouncer
+    from view.telemetry import RecordSplitter, TelemetryModel
+
+    model = TelemetryModel(console=console)
+    steps = StepAnnouncer(model)
+    sp = RecordSplitter()
+    lines: list[str] = []
+    for a in range(0, len(data), piece):
+        if fast:
+            sp.feed_model(data[a : a + piece], model, 0.0)
+        else:
+            for stamp, pkt in sp.feed(data[a : a + piece], model.wanted):
+                model.feed(stamp, pkt, 0.0)
+        lines += steps.poll()
+    lines += steps.finish()
+    return model, lines
+
+
+def replay_bench(tlog: Path, rounds: int, piece_s: float) -> int:
+    """``--replay``: the follower's CPU per simulated second, fast path against reference."""
+    try:
+        data = tlog.read_bytes()
+    except OSError as exc:
+        raise SystemExit(f"bench_view: cannot read {tlog}: {exc.strerror or exc}") from None
+    model, ref_lines = _follow_tlog(data, len(data) or 1, fast=False)
+    sim_s = model.frame.t
+    if not model.samples or sim_s <= 0:
+        raise SystemExit(f"bench_view: {tlog} holds no attitude samples (is it our tlog?)")
+    piece = max(1, int(len(data) / sim_s * piece_s))
+    cpu: dict[str, list[float]] = {"reference": [], "follower": [], "console": []}
+    out: dict[str, tuple[Any, list[str]]] = {}
+    for _ in range(max(1, rounds)):
+        for name in cpu:
+            t0 = time.process_time()
+            out[name] = _follow_tlog(data, piece, fast=name != "reference",
+                                     console=name == "console")
+            cpu[name].append((time.process_time() - t0) / sim_s)
+    same = (list(out["reference"][0].samples) == list(out["follower"][0].samples)
+            and out["reference"][1] == out["follower"][1] == out["console"][1])
+    print(f"{tlog}: {sim_s:.1f} s simulated, {len(data) / 1e6:.2f} MB, pieces of {piece} bytes "
+          f"({piece_s:g} s simulated); samples and step lines identical: {same}")
+    for name, v in cpu.items():
+        print(f"{name:<9} CPU per simulated s: median {statistics.median(v) * 1e3:.2f} ms, "
+              f"min {min(v) * 1e3:.2f} ms ({len(v)} rounds)")
+    for name in ("follower", "console"):
+        ratio = statistics.median(
+            f / r for f, r in zip(cpu[name], cpu["reference"], strict=True))
+        print(f"{name} / reference, median of paired ratios: {ratio:.3f}")
+    print("load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    return 0 if same else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
     p.add_argument("--scenario", type=Path, default=None, help="scenario (default: the demo)")
     p.add_argument("--modes", default="base,progress,view",
                    help="comma-separated, base first (default %(default)s)")
+    p.add_argument("--replay", type=Path, default=None, metavar="TLOG",
+                   help="measure the follower alone on this tlog (no flight)")
+    p.add_argument("--piece-s", type=float, default=2.25,
+                   help="--replay: simulated seconds per read (default 2.25: a 0.25 s "
+                        "console period at 9x real time)")
     args = p.parse_args(argv)
+    if args.replay is not None:
+        return replay_bench(args.replay, args.rounds, args.piece_s)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     if not modes or modes[0] != "base" or not set(modes) <= {"base", "progress", "view"}:
         p.error("--modes: base first, then any of progress, view")

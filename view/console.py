@@ -158,7 +158,7 @@ class ConsoleProgress:
         self.lock = lock or threading.Lock()
         self.follower: TlogFollower | None = None
         if model is None:
-            model = TelemetryModel()
+            model = TelemetryModel(console=True)  # decodes only what it shows
             self.follower = TlogFollower(tlog, model, self.lock)
         self.model = model
         self.status = StatusLine(model, self.tty) if gcs else None

@@ -69,7 +69,14 @@ _TS = struct.Struct(">Q")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _INT_TYPES = {5: "<I", 6: "<i"}  # MAV_PARAM_TYPE UINT32, INT32 (smaller ones: bytewise too)
+_CONSOLE_WANTED = _WANTED - {
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+    mavlink.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+    mavlink.MAVLINK_MSG_ID_PARAM_VALUE,
+    mavlink.MAVLINK_MSG_ID_STATUSTEXT,
+}
 _AQ = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+_AT = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
 _HIL = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 _SERVO = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
 WANTED = frozenset(_WANTED)
@@ -140,13 +147,17 @@ class RecordSplitter:
         500 Hz ATTITUDE_QUATERNION or HIL_ACTUATOR_CONTROLS between two samples, the flight
         controller's own attitude once the simulator's is there, SERVO_OUTPUT_RAW once
         HIL_ACTUATOR_CONTROLS is there) is judged in place in the buffer, from its header and
-        its payload's first field, and is neither copied nor passed on. Returns the records of
-        wanted message ids (``len(feed(data, WANTED))``)."""
+        its payload's first field, and is neither copied nor passed on; so is, for a
+        ``console`` model, an ATTITUDE_TARGET with the same target as the last one read and
+        a HIL_ACTUATOR_CONTROLS with the same mode byte.
+        Returns the records of the message ids the model reads
+        (``len(feed(data, model.wanted))``)."""
         buf = self._buf
         buf += data
         i, n = 0, len(buf)
         fed = dropped = 0
-        wanted = _WANTED
+        wanted = model.wanted
+        console = model.console
         unpack_ts = _TS.unpack_from
         u32 = _U32.unpack_from
         u64 = _U64.unpack_from
@@ -154,7 +165,7 @@ class RecordSplitter:
         last_us = model._last_decoded_us
         vehicle = model.vehicle_system
         sim_comp = SIM_COMPONENT_ID
-        aq, hil, servo = _AQ, _HIL, _SERVO
+        aq, hil, servo, at = _AQ, _HIL, _SERVO, _AT
         hil_gap_us = model.sample_period_s * 1e6 * 0.9  # as model.feed computes it
         # the model's decimation state, read again after each record it is given
         nxt, sim_attitude, hil_motors = (
@@ -198,12 +209,23 @@ class RecordSplitter:
                 if buf[src] != vehicle:
                     dropped += 1
                     continue
-                if buf[j + 9] >= 8:
-                    last = last_us.get((hil, buf[src + 1]))
-                    if last is not None and 0 <= int(u64(buf, start)[0]) - last < hil_gap_us:
+                plen = buf[j + 9]
+                if plen >= 8:
+                    key = (hil, buf[src + 1])
+                    last = last_us.get(key)
+                    t_us = int(u64(buf, start)[0])
+                    if last is not None and 0 <= t_us - last < hil_gap_us:
+                        dropped += 1
+                        continue
+                    if console and (buf[start + 80] if plen > 80 else 0) == model._hil_mode:
+                        last_us[key] = t_us  # as model.feed does before it looks at the mode
                         dropped += 1
                         continue
             elif msg_id == servo and hil_motors and size >= 10:
+                dropped += 1
+                continue
+            elif (msg_id == at and console and buf[j + 9] >= 20
+                  and buf[start + 4 : start + 20] == model._target_raw):
                 dropped += 1
                 continue
             feed(unpack_ts(buf, j)[0], bytes(buf[j + 8 : j + 8 + size]), t_wall)
@@ -323,12 +345,19 @@ class TelemetryModel:
     ``vehicle_system``: the flight controller's system id (its HEARTBEATs give mode and armed
     state; every other sender's HEARTBEAT is a ground station). ``max_samples``: the rolling
     buffer (None: keep every sample, for a replay). ``sample_period_s``: one sample per this
-    much of the vehicle's clock (a replay of a long log takes a longer one).
+    much of the vehicle's clock (a replay of a long log takes a longer one). ``console``:
+    keep only what the console progress shows (mode, armed state, link, ground stations, the
+    attitude, the target and the error): ACTUATOR_CONTROL_TARGET, SERVO_OUTPUT_RAW,
+    PARAM_VALUE and STATUSTEXT are not read, ATTITUDE_TARGET only when its target changes and
+    HIL_ACTUATOR_CONTROLS (at the same decimation) only when its mode byte (the armed bit)
+    does, so the rate setpoint, thrust, torque and motor columns, the parameters and the
+    statustexts are not kept up to date.
     """
 
     vehicle_system: int = 1
     max_samples: int | None = 3000
     sample_period_s: float = SAMPLE_PERIOD_S
+    console: bool = False
     frame: Frame = field(default_factory=Frame)
     records: int = 0
     decoded: int = 0
@@ -346,6 +375,9 @@ class TelemetryModel:
         self._next_sample_t = -math.inf
         self._sim_attitude = False
         self._hil_motors = False
+        self.wanted = frozenset(_CONSOLE_WANTED if self.console else _WANTED)
+        self._target_raw = b""  # console: the target's bytes in the last ATTITUDE_TARGET read
+        self._hil_mode = -1  # console: the mode byte of the last HIL_ACTUATOR_CONTROLS read
 
     # -- input ---------------------------------------------------------------------------------
     def feed(self, stamp_us: int, pkt: bytes, t_wall: float = 0.0) -> None:
@@ -355,8 +387,15 @@ class TelemetryModel:
         if len(pkt) < 10:
             return
         msg_id, sysid, compid = _msg_id(pkt)
-        if msg_id not in _WANTED:
+        if msg_id not in self.wanted:
             return
+        target_raw = b""
+        hil_mode = -1
+        if msg_id == _AT and self.console and pkt[1] >= 20:
+            target_start = (10 if pkt[0] == 0xFD else 6) + 4  # q: after time_boot_ms
+            target_raw = bytes(pkt[target_start : target_start + 16])
+            if target_raw == self._target_raw:
+                return  # the same target: nothing the console shows changes
         if msg_id in _DECIMATED:
             key = (msg_id, compid)
             if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
@@ -377,6 +416,13 @@ class TelemetryModel:
             ):
                 return
             self._last_decoded_us[key] = t_us
+            if self.console and msg_id == _HIL:
+                # the console shows the armed bit of its mode byte (the payload's last field,
+                # 0 when MAVLink 2 trims it), not the motor commands
+                at = (10 if pkt[0] == 0xFD else 6) + 80
+                hil_mode = pkt[at] if pkt[1] > 80 else 0
+                if hil_mode == self._hil_mode:
+                    return
         if msg_id == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW and self._hil_motors:
             return
         fast = _FAST.get(msg_id)
@@ -394,6 +440,10 @@ class TelemetryModel:
             self.undecodable += 1
             return
         self.decoded += 1
+        if target_raw:
+            self._target_raw = target_raw
+        if hil_mode >= 0:
+            self._hil_mode = hil_mode
         self._on_message(msg_id, msg, sysid, compid, t_wall)
 
     def _on_message(self, mid: int, msg: Any, sysid: int, compid: int, t_wall: float) -> None:
