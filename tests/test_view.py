@@ -209,6 +209,29 @@ def test_follower_skips_records_in_place_and_shows_the_same_flight(
         [r[IX[c]] for c in shown] for r in ref.samples]
 
 
+@settings(max_examples=20, deadline=None)
+@given(bad=st.lists(st.tuples(st.integers(min_value=0, max_value=10_000),
+                              st.sampled_from([math.nan, math.inf, -math.inf])), max_size=3))
+def test_page_answer_is_the_finite_json_with_or_without_non_finite_values(
+    flight: dict[str, Any], bad: list[tuple[int, float]]
+) -> None:
+    """``/data``'s text (``answer_json``) is what ``_finite`` then ``json.dumps`` give: the
+    same text when every value is finite, null for a NaN or an infinity."""
+    from view.server import _finite, answer_json
+
+    model, _, _ = _follow(flight["tlog"].read_bytes(), [], fast=True)
+    snap = _page_data(model)
+    snap.pop("gcs_seen")  # tuple keys: not part of the answer
+    rows = snap["samples"]
+    for pos, value in bad:
+        rows[pos % len(rows)][pos % len(COLUMNS)] = value
+    text = answer_json(snap)
+    assert text == json.dumps(_finite(snap), allow_nan=False)
+    back = json.loads(text)
+    assert sum(v is None for row in back["samples"] for v in row) == len(
+        {(p % len(rows), p % len(COLUMNS)) for p, _ in bad})
+
+
 def test_console_lines_of_the_flight_are_the_reference_followers(flight: dict[str, Any]) -> None:
     """The step lines the launcher printed live (its follower reading the growing tlog) are
     what feeding every record of the finished tlog gives."""

@@ -241,6 +241,16 @@ def _finite(v: Any) -> Any:
     return v
 
 
+def answer_json(obj: Any) -> str:
+    """``obj`` as JSON with every non-finite float as null: the text ``_finite`` then
+    ``json.dumps`` give, without walking every number in Python when there is none (the
+    usual case: one walk cost more than the encoding of a lockstep answer's samples)."""
+    try:
+        return json.dumps(obj, allow_nan=False)
+    except ValueError:  # a NaN or an infinity somewhere
+        return json.dumps(_finite(obj), allow_nan=False)
+
+
 class _Handler(BaseHTTPRequestHandler):
     view: ViewServer
     protocol_version = "HTTP/1.1"
@@ -270,7 +280,7 @@ class _Handler(BaseHTTPRequestHandler):
                 except ValueError:
                     self._send(b'{"error": "since must be an integer"}', "application/json", 400)
                     return
-                body = json.dumps(_finite(self.view.snapshot(since)), allow_nan=False)
+                body = answer_json(self.view.snapshot(since))
                 self._send(body.encode(), "application/json")
             elif url.path == "/favicon.ico":
                 self._send(b"", "image/x-icon", 204)
