@@ -202,6 +202,8 @@ def test_follower_skips_records_in_place_and_shows_the_same_flight(
     assert ref.seq > 100 and len(ref_lines) >= len(STEPS) - len(damage)  # a real flight
     # the console's own model (no page open) reads less and shows the same
     lean, lean_lines, _ = _follow(bytes(data), cuts, fast=True, console=True)
+    lean_ref, _, _ = _follow(bytes(data), cuts, fast=False, console=True)
+    assert _page_data(lean) == _page_data(lean_ref)  # its fast path is its feed, too
     assert lean_lines == ref_lines
     assert lean.decoded < ref.decoded / 1.5
     shown = ("t", "qw", "qx", "qy", "qz", "tw", "tx", "ty", "tz", "err_deg", "armed")

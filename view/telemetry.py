@@ -143,7 +143,7 @@ class RecordSplitter:
     def feed_model(self, data: bytes, model: TelemetryModel, t_wall: float = 0.0) -> int:
         """Feed the complete records of ``data`` (and of what was held back) to ``model``:
         the same state, samples and counters as ``model.feed`` on every record that
-        ``feed(data, WANTED)`` returns, but a record that ``model.feed`` would drop unread (a
+        ``feed(data, model.wanted)`` returns, but a record that ``model.feed`` would drop unread (a
         500 Hz ATTITUDE_QUATERNION or HIL_ACTUATOR_CONTROLS between two samples, the flight
         controller's own attitude once the simulator's is there, SERVO_OUTPUT_RAW once
         HIL_ACTUATOR_CONTROLS is there) is judged in place in the buffer, from its header and
