@@ -136,6 +136,112 @@ def test_console_prints_one_line_per_step_with_its_target(flight: dict[str, Any]
         assert "within 2 deg after" in line
 
 
+def _follow(data: bytes, cuts: list[int], fast: bool, console: bool = False
+            ) -> tuple[TelemetryModel, list[str], int]:
+    """Feed ``data`` in the pieces ``cuts`` gives, as the follower reads a growing tlog, with
+    the console's step lines and ``--gcs`` status line read after each piece: ``fast``
+    through ``RecordSplitter.feed_model`` (the follower's path), else the reference (every
+    record of a wanted id split out and given to ``TelemetryModel.feed``); ``console``: the
+    console's own model (``TelemetryModel(console=True)``, what the launcher follows with
+    when no page is open)."""
+    from view.console import StatusLine, StepAnnouncer
+
+    model = TelemetryModel(console=console)
+    steps = StepAnnouncer(model)
+    status = StatusLine(model, tty=True)
+    sp = RecordSplitter()
+    bounds = sorted({0, len(data), *[c % (len(data) + 1) for c in cuts]})
+    lines: list[str] = []
+    fed = 0
+    for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        t_wall = 100.0 + k  # when the piece was read (the ground stations' ages)
+        if fast:
+            fed += sp.feed_model(data[a:b], model, t_wall)
+        else:
+            records = sp.feed(data[a:b], model.wanted)
+            fed += len(records)
+            for stamp, pkt in records:
+                model.feed(stamp, pkt, t_wall)
+        lines += steps.poll()
+        lines.append(status.text(t_wall))
+    lines += steps.finish()
+    return model, lines, fed
+
+
+def _page_data(model: TelemetryModel) -> dict[str, Any]:
+    """What the page gets from ``/data?since=0`` with ``model`` behind it (bar the two
+    wall-clock fields)."""
+    from view.server import ViewServer
+
+    server = ViewServer("unused.tlog")
+    server.model = model
+    snap = server.snapshot(0)
+    snap.pop("speed")
+    return {**snap, "gcs_seen": model.gcs_seen, "skipped_undecodable": model.undecodable}
+
+
+@settings(max_examples=8, deadline=None)
+@given(cuts=st.lists(st.integers(min_value=0, max_value=2_000_000), max_size=12),
+       damage=st.lists(st.tuples(st.integers(min_value=0, max_value=2_000_000),
+                                 st.integers(min_value=0, max_value=255)), max_size=4))
+def test_follower_skips_records_in_place_and_shows_the_same_flight(
+    flight: dict[str, Any], cuts: list[int], damage: list[tuple[int, int]]
+) -> None:
+    """The follower's fast path (500 Hz records judged in the buffer, neither copied nor
+    decoded when the model would drop them) gives the same samples, state, counters, console
+    lines and page data as feeding every record, however the real flight's tlog arrives and
+    with bytes of it damaged (CRC failures, a lost record boundary)."""
+    data = bytearray(flight["tlog"].read_bytes())
+    for pos, value in damage:
+        data[pos % len(data)] = value
+    ref, ref_lines, ref_fed = _follow(bytes(data), cuts, fast=False)
+    got, got_lines, got_fed = _follow(bytes(data), cuts, fast=True)
+    assert got_lines == ref_lines
+    assert got_fed == ref_fed == ref.records
+    assert _page_data(got) == _page_data(ref)
+    assert ref.seq > 100 and len(ref_lines) >= len(STEPS) - len(damage)  # a real flight
+    # the console's own model (no page open) reads less and shows the same
+    lean, lean_lines, _ = _follow(bytes(data), cuts, fast=True, console=True)
+    lean_ref, _, _ = _follow(bytes(data), cuts, fast=False, console=True)
+    assert _page_data(lean) == _page_data(lean_ref)  # its fast path is its feed, too
+    assert lean_lines == ref_lines
+    assert lean.decoded < ref.decoded / 1.5
+    shown = ("t", "qw", "qx", "qy", "qz", "tw", "tx", "ty", "tz", "err_deg", "armed")
+    assert [[r[IX[c]] for c in shown] for r in lean.samples] == [
+        [r[IX[c]] for c in shown] for r in ref.samples]
+
+
+@settings(max_examples=20, deadline=None)
+@given(bad=st.lists(st.tuples(st.integers(min_value=0, max_value=10_000),
+                              st.sampled_from([math.nan, math.inf, -math.inf])), max_size=3))
+def test_page_answer_is_the_finite_json_with_or_without_non_finite_values(
+    flight: dict[str, Any], bad: list[tuple[int, float]]
+) -> None:
+    """``/data``'s text (``answer_json``) is what ``_finite`` then ``json.dumps`` give: the
+    same text when every value is finite, null for a NaN or an infinity."""
+    from view.server import _finite, answer_json
+
+    model, _, _ = _follow(flight["tlog"].read_bytes(), [], fast=True)
+    snap = _page_data(model)
+    snap.pop("gcs_seen")  # tuple keys: not part of the answer
+    rows = snap["samples"]
+    for pos, value in bad:
+        rows[pos % len(rows)][pos % len(COLUMNS)] = value
+    text = answer_json(snap)
+    assert text == json.dumps(_finite(snap), allow_nan=False)
+    back = json.loads(text)
+    assert sum(v is None for row in back["samples"] for v in row) == len(
+        {(p % len(rows), p % len(COLUMNS)) for p, _ in bad})
+
+
+def test_console_lines_of_the_flight_are_the_reference_followers(flight: dict[str, Any]) -> None:
+    """The step lines the launcher printed live (its follower reading the growing tlog) are
+    what feeding every record of the finished tlog gives."""
+    printed = [x for x in flight["run"].stderr.splitlines() if x.startswith("step ")]
+    _, ref_lines, _ = _follow(flight["tlog"].read_bytes(), [], fast=False)
+    assert printed == [x for x in ref_lines if x.startswith("step ")]
+
+
 def test_tlog_stamps_carry_the_simulated_time(flight: dict[str, Any]) -> None:
     from analysis.flightlog import load_flight
     from protocol.tlog import read_tlog
