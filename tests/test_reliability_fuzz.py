@@ -1,8 +1,8 @@
 """Fuzz: hostile MAVLink datagrams at both processes during a lockstep flight (real processes).
 
 The simulator (lockstep, test stand) and the flight controller fly a held 20 degree roll. While
-they fly, 100,000 seeded datagrams go to the FC's ground-station port and 100,000 to the
-simulator's port (tests/fuzz_frames.py: bit flips, truncation, wrong length and CRC, unknown
+they fly, ``N_FRAMES`` (25,000) seeded datagrams go to the FC's ground-station port and as many
+to the simulator's port (tests/fuzz_frames.py: bit flips, truncation, wrong length and CRC, unknown
 IDs, MAVLink 1 garbage, bytes between frames, valid frames with random payloads, valid frames
 with hostile values addressed to the FC). Asserted: neither process crashes or stalls, the true
 attitude (the simulator's HIL_STATE_QUATERNION) stays within 2 degrees of the target
@@ -44,8 +44,36 @@ from tests.reliability_util import (  # noqa: E402
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-N_FRAMES = 100_000
+#: datagrams to each process (MAVLink) and frames onto the bus (CAN): 25,000 gives every kind of
+#: tests/fuzz_frames.py and of can_frames() some thousands of times in the suite; the figures in
+#: docs/RELIABILITY.md are from RELIABILITY_FUZZ_FRAMES=100000
+N_FRAMES = int(os.environ.get("RELIABILITY_FUZZ_FRAMES", "25000"))
 TARGET_ROLL_DEG = 20.0
+UINT16_MAX = 65535  # SYS_STATUS errors_comm and errors_count1 are uint16 (MAVLink common.xml)
+
+
+@pytest.mark.parametrize("count", [0, 1, UINT16_MAX - 1, UINT16_MAX, UINT16_MAX + 1, 70_000,
+                                   10**9])
+def test_sys_status_error_counts_saturate_instead_of_wrapping(count: int) -> None:
+    """A count past 65,535 shows as 65,535 (not wrapped, not an encoding error), as a ground
+    station reads it off the wire. (The suite's fuzz sends too few frames to get there; a
+    100,000-datagram run does, docs/RELIABILITY.md.)"""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from fc.core import FlightCore
+    from fc.link.gcs import GcsProtocol
+    from fc.params.store import ParamStore
+
+    store = ParamStore(None)
+    core = FlightCore(store.attitude, store.config)
+    gcs = GcsProtocol(core, store, 1, bad_packet_count=lambda: count)
+    gcs.counters.refused_setpoints = count
+    msg = gcs.make_message(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 0.0)
+    assert msg is not None
+    codec = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    back = mavlink.MAVLink(None).decode(bytearray(msg.pack(codec)))
+    assert back.errors_comm == min(count, UINT16_MAX)
+    assert back.errors_count1 == min(count, UINT16_MAX)
 
 
 def _recv(gcs, kind: str, timeout: float, cond=None):  # type: ignore[no-untyped-def]
@@ -241,7 +269,8 @@ def test_can_fuzz_during_lockstep_flight(tmp_path: Path, bus_kind: str) -> None:
                                       str(scen), "--can", spec))
             gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255,
                                              source_component=190, dialect="common")
-            time.sleep(3.0)  # linked, armed, settled on the target
+            # linked, armed, settled on the target (sim time 2 s: the checks below start there)
+            assert _recv(gcs, "ATTITUDE", 30.0, lambda m: m.time_boot_ms >= 2000), procs.logs()
             assert procs.procs["fc"].poll() is None, procs.logs()
             before = _recv(gcs, "SYS_STATUS", 5.0)
             assert before is not None and before.errors_comm == 0, procs.logs()

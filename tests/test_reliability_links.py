@@ -61,9 +61,17 @@ def _proxy_argv(listen: int, target: int, stats: Path, seed: int, *faults: str) 
             "--stats", str(stats), *faults]
 
 
-# 2 s per step (through a jittery link the FC derates the law: settling is slower)
+# 1 s per step: through a jittery link the FC derates the law, and the slowest step of the six
+# links takes about 0.55 s (docs/RELIABILITY.md), so each step must settle within 1 s
 LOSSY_EVENTS = ["t = 0.2\narm = true", "t = 0.5\neuler_deg = [30, 0, 0]",
-                "t = 2.5\neuler_deg = [0, -30, 0]", "t = 4.5\neuler_deg = [0, 0, 0]"]
+                "t = 1.5\neuler_deg = [0, -30, 0]", "t = 2.5\neuler_deg = [0, 0, 0]"]
+LOSSY_STEP_S = 1.0
+#: a run is judged only when no process of the pair stopped for this long (the FC sent no
+#: command for STALL_S of wall clock: far more than the proxy's worst delay, 20 ms of jitter plus
+#: 5 ms of reordering, and the simulator's own re-anchoring threshold); a run with such a stall
+#: of the machine is flown again, at most LOSSY_ATTEMPTS times in all
+STALL_S = 0.1
+LOSSY_ATTEMPTS = 3
 CLEAN = "clean (proxy, no faults)"
 LOSSY = {
     CLEAN: [],
@@ -83,27 +91,49 @@ LOSSY_AND_JITTER = {
 Runs = dict[str, tuple[list[float | None], dict[str, object]]]
 
 
+def _largest_command_gap_s(tlog: Path) -> float:
+    """The longest wall-clock silence, s, between the FC's consecutive HIL_ACTUATOR_CONTROLS
+    (its own tlog): the FC answers every telemetry sample, so a stall of either process (or of
+    the whole machine) shows here."""
+    acts = read_tlog(tlog, {"HIL_ACTUATOR_CONTROLS"})["HIL_ACTUATOR_CONTROLS"]
+    ours = (acts["sysid"] == 1) & (acts["compid"] == 1)
+    t = np.sort(acts["timestamp_us"][ours]) * 1e-6
+    return float(np.diff(t).max()) if len(t) > 1 else math.inf
+
+
+def _fly_lossy_once(run: Path, faults: list[str], seed: int) -> tuple[list[float | None], float]:
+    run.mkdir()
+    scen = write_scenario(run / "demo.toml", LOSSY_EVENTS, settle_s=LOSSY_STEP_S)
+    sim_port, proxy_port, gcs_port = free_ports(3)
+    with processes(run) as procs:
+        procs.start("sim", sim_argv(sim_port, lockstep=False))
+        procs.start("proxy", _proxy_argv(proxy_port, sim_port, run / "proxy.json",
+                                         seed, *faults))
+        time.sleep(0.3)
+        fc = procs.start("fc", fc_argv(proxy_port, f"{gcs_port}:0", run, "--scenario",
+                                       str(scen), lockstep=False))
+        fc.wait(60)
+        assert fc.returncode == 0, procs.logs()
+        procs.stop("proxy")
+        procs.stop("sim")
+    settle = _settling(run / "fc.tlog")
+    assert len(settle) == 3, settle
+    return settle, _largest_command_gap_s(run / "fc.tlog")
+
+
 def _fly_lossy(tmp_path: Path, configs: dict[str, list[str]], seed: int) -> Runs:
-    out = {}
+    """Each link flown in real time; a run in which a step did not settle is flown again only
+    when the machine stalled the pair for ``STALL_S`` or more (same seed: same link faults)."""
+    out: Runs = {}
     for i, (name, faults) in enumerate(configs.items()):
-        run = tmp_path / f"run{i}"
-        run.mkdir()
-        scen = write_scenario(run / "demo.toml", LOSSY_EVENTS, settle_s=2.0)
-        sim_port, proxy_port, gcs_port = free_ports(3)
-        with processes(run) as procs:
-            procs.start("sim", sim_argv(sim_port, lockstep=False))
-            procs.start("proxy", _proxy_argv(proxy_port, sim_port, run / "proxy.json",
-                                             seed + i, *faults))
-            time.sleep(0.3)
-            fc = procs.start("fc", fc_argv(proxy_port, f"{gcs_port}:0", run, "--scenario",
-                                           str(scen), lockstep=False))
-            fc.wait(60)
-            assert fc.returncode == 0, procs.logs()
-            procs.stop("proxy")
-            procs.stop("sim")
-        settle = _settling(run / "fc.tlog")
-        assert len(settle) == 3, (name, settle)
-        out[name] = (settle, json.loads((run / "proxy.json").read_text()))
+        tries: list[dict[str, object]] = []
+        for attempt in range(LOSSY_ATTEMPTS):
+            settle, gap = _fly_lossy_once(tmp_path / f"run{i}.{attempt}", faults, seed + i)
+            tries.append({"settling_s": settle, "largest_command_gap_s": round(gap, 3)})
+            if all(s is not None for s in settle) or gap < STALL_S:
+                break
+        stats = json.loads((tmp_path / f"run{i}.{attempt}" / "proxy.json").read_text())
+        out[name] = (settle, {**stats, "attempts": tries})
     return out
 
 
@@ -114,7 +144,7 @@ def _ratios(a: list[float | None], b: list[float | None]) -> list[float | None]:
 
 @pytest.fixture(scope="module")
 def lossy_runs(tmp_path_factory: pytest.TempPathFactory) -> Runs:
-    """Every link of both tests below, flown once (about 7 s each)."""
+    """Every link of both tests below, flown once (about 5 s each; again after a stall)."""
     return _fly_lossy(tmp_path_factory.mktemp("lossy"), {**LOSSY, **LOSSY_AND_JITTER}, 100)
 
 
@@ -127,8 +157,10 @@ def _check_and_record(runs: Runs, names: list[str], record_as: str) -> None:
                          "proxy": stats}
     record(record_as, results)
     for name in names:
-        settle = runs[name][0]
-        assert all(s is not None for s in settle), f"{name}: a step did not settle {settle}"
+        settle, stats = runs[name]
+        assert all(s is not None for s in settle), (
+            f"{name}: a step did not settle within {LOSSY_STEP_S} s: {settle}; runs (a run is "
+            f"flown again only after a stall of {STALL_S} s or more): {stats['attempts']}")
 
 
 @pytest.mark.slow
@@ -258,13 +290,19 @@ def test_simulator_killed_mid_flight_and_restarted(tmp_path: Path) -> None:
 def test_fc_killed_mid_flight_rotors_spin_down(tmp_path: Path, path: str) -> None:
     """Free flight at 50 m, hovering level; SIGKILL the FC. In the simulator's own log, the
     specific force (HIL_STATE_QUATERNION zacc, mG) stays at hover for the ESC timeout (the
-    last command is held), then falls to free fall: the rotors have stopped."""
+    last command is held), then falls to free fall: the rotors have stopped.
+
+    Paced on simulated time, not on the wall clock: the FC is killed once its telemetry (stamped
+    with the simulator's time) shows it armed at ``KILL_AT_S``, and the simulator then runs to
+    its ``--duration`` and exits by itself, however slowly a loaded machine gets there."""
     sim_port, gcs_port = free_ports(2)
     scen = write_scenario(tmp_path / "hover.toml", ["t = 0.2\narm = true",
                                                     "t = 0.3\neuler_deg = [0, 0, 0]"],
                           duration_s=3600.0)
     hub = None
-    sim_extra = ["--altitude", "50", "--tlog", str(tmp_path / "sim.tlog"), "--truth-divider", "1"]
+    kill_at_s, sim_duration_s = 2.0, 4.0  # simulated s: 1.8 s of hover, then up to 2 s
+    sim_extra = ["--altitude", "50", "--tlog", str(tmp_path / "sim.tlog"), "--truth-divider", "1",
+                 "--duration", str(sim_duration_s)]
     fc_extra = ["--scenario", str(scen)]
     if path == "can":
         from protocol.canbus import start_hub
@@ -280,11 +318,19 @@ def test_fc_killed_mid_flight_rotors_spin_down(tmp_path: Path, path: str) -> Non
             # hover thrust, no tilt compensation needed when level
             procs.start("fc", fc_argv(sim_port, f"{gcs_port}:0", tmp_path, *fc_extra,
                                       lockstep=False))
-            time.sleep(3.0)
+            gcs = Gcs(gcs_port)
+            try:
+                hb = gcs.recv("HEARTBEAT", 30.0, lambda m: m.get_srcComponent() == 1
+                              and m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                assert hb is not None, "the FC did not arm\n" + procs.logs()
+                at = gcs.recv("ATTITUDE", 30.0, lambda m: m.time_boot_ms >= kill_at_s * 1000)
+                assert at is not None, procs.logs()
+            finally:
+                gcs.close()
             assert procs.procs["fc"].poll() is None, procs.logs()
             os.killpg(procs.procs["fc"].pid, signal.SIGKILL)
             procs.procs["fc"].wait(5)
-            time.sleep(1.5)
+            procs.procs["sim"].wait(60)  # --duration: it stops by itself
             assert procs.stop("sim") == 0, procs.logs()
             sim_log = procs.log("sim")
     finally:
@@ -304,8 +350,10 @@ def test_fc_killed_mid_flight_rotors_spin_down(tmp_path: Path, path: str) -> Non
     stopped = np.flatnonzero(after & (np.abs(zacc) < 0.05 * abs(hover)))
     assert len(stopped), f"rotors never stopped\n{sim_log[-2000:]}"
     t_stop = float(t[stopped[0]]) - t_last
-    late = zacc[t > t_last + esc_timeout + 0.5]
-    # (what remains is air drag on the falling body, growing with speed; no thrust)
+    assert t.max() > t_last + esc_timeout + 1.5, "the log ends too soon after the kill"
+    late = zacc[(t > t_last + esc_timeout + 0.5) & (t < t_last + esc_timeout + 1.5)]
+    # (what remains is air drag on the falling body, growing with speed: about 0.1 g after the
+    # first second of free fall; no thrust)
     assert len(late) and np.all(np.abs(late) < 0.3 * abs(hover)), "rotors spun up again"
     record(f"kill_fc_{path}", {"esc_timeout_s": esc_timeout, "hover_zacc_mG": float(hover),
                                "thrust_below_5pct_after_last_command_s": round(t_stop, 3)})
