@@ -174,11 +174,9 @@ def test_parameter_file_survives_sigkill_during_a_param_set_storm(tmp_path: Path
         values, problems = read_parm(parm)
         assert problems == [], f"round {round_}: {problems}"
         assert len(values) == n_params, f"round {round_}: {len(values)} of {n_params} parameters"
-        res = subprocess.run([sys.executable, "-c", "import sys; from pathlib import Path; "
-                              "from fc.params.store import ParamStore; "
-                              "sys.exit(len(ParamStore(Path(sys.argv[1])).load()))", str(parm)],
-                             cwd=str(ROOT), timeout=30)
-        assert res.returncode == 0, f"round {round_}: the file does not load cleanly"
+        # the FC's own loader, in this process (a process start-up per round cost ~1 s)
+        refused = ParamStore(parm).load()
+        assert refused == [], f"round {round_}: the file does not load cleanly: {refused}"
         assert spec.min <= values["COM_OF_LOSS_T"] <= spec.max
         if before is not None:
             # everything but the stormed parameter is exactly as before

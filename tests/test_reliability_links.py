@@ -18,6 +18,7 @@ import math
 import os
 import signal
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -66,11 +67,13 @@ def _proxy_argv(listen: int, target: int, stats: Path, seed: int, *faults: str) 
 LOSSY_EVENTS = ["t = 0.2\narm = true", "t = 0.5\neuler_deg = [30, 0, 0]",
                 "t = 1.5\neuler_deg = [0, -30, 0]", "t = 2.5\neuler_deg = [0, 0, 0]"]
 LOSSY_STEP_S = 1.0
-#: a run is judged only when no process of the pair stopped for this long (the FC sent no
-#: command for STALL_S of wall clock: far more than the proxy's worst delay, 20 ms of jitter plus
-#: 5 ms of reordering, and the simulator's own re-anchoring threshold); a run with such a stall
-#: of the machine is flown again, at most LOSSY_ATTEMPTS times in all
-STALL_S = 0.1
+#: a run is judged only when no process of the pair stopped for this long: the FC sent no
+#: command for STALL_S of wall clock, well above the proxy's worst delay (20 ms of jitter plus
+#: 5 ms of reordering; the largest gaps seen on a quiet machine were 13-23 ms, 50 ms once at
+#: load 6). A held command for 70 ms (load 15) tipped a settled vehicle 7.5 degrees. A run with
+#: such a stall of the machine in which a step did not settle is flown again with the same
+#: seed, at most LOSSY_ATTEMPTS times in all: a defect of the loop fails every time.
+STALL_S = 0.04
 LOSSY_ATTEMPTS = 3
 CLEAN = "clean (proxy, no faults)"
 LOSSY = {
@@ -121,20 +124,31 @@ def _fly_lossy_once(run: Path, faults: list[str], seed: int) -> tuple[list[float
     return settle, _largest_command_gap_s(run / "fc.tlog")
 
 
+#: links flown at the same time: one (two pairs at once on a loaded 2-core machine made steps
+#: miss the band with no stall to show for it)
+LOSSY_CONCURRENT = 1
+
+
 def _fly_lossy(tmp_path: Path, configs: dict[str, list[str]], seed: int) -> Runs:
-    """Each link flown in real time; a run in which a step did not settle is flown again only
-    when the machine stalled the pair for ``STALL_S`` or more (same seed: same link faults)."""
-    out: Runs = {}
-    for i, (name, faults) in enumerate(configs.items()):
+    """Each link flown in real time, one after the other; a run in which a step did not
+    settle is flown again only when the machine stalled the pair for ``STALL_S`` or more (same
+    seed: same link faults)."""
+
+    def fly(i: int, faults: list[str]) -> tuple[list[float | None], dict[str, object]]:
         tries: list[dict[str, object]] = []
         for attempt in range(LOSSY_ATTEMPTS):
-            settle, gap = _fly_lossy_once(tmp_path / f"run{i}.{attempt}", faults, seed + i)
+            run = tmp_path / f"run{i}.{attempt}"
+            settle, gap = _fly_lossy_once(run, faults, seed + i)
             tries.append({"settling_s": settle, "largest_command_gap_s": round(gap, 3)})
             if all(s is not None for s in settle) or gap < STALL_S:
                 break
-        stats = json.loads((tmp_path / f"run{i}.{attempt}" / "proxy.json").read_text())
-        out[name] = (settle, {**stats, "attempts": tries})
-    return out
+        stats = json.loads((run / "proxy.json").read_text())
+        return settle, {**stats, "attempts": tries}
+
+    with ThreadPoolExecutor(LOSSY_CONCURRENT) as pool:
+        futures = {name: pool.submit(fly, i, faults)
+                   for i, (name, faults) in enumerate(configs.items())}
+        return {name: f.result() for name, f in futures.items()}
 
 
 def _ratios(a: list[float | None], b: list[float | None]) -> list[float | None]:

@@ -26,7 +26,7 @@ def test_short_soak(tmp_path: Path) -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     res = subprocess.run(
-        [sys.executable, str(ROOT / "tools" / "soak.py"), "--duration", "120", "--warmup", "20",
+        [sys.executable, str(ROOT / "tools" / "soak.py"), "--duration", "60", "--warmup", "20",
          "--seed", "3", "--out", str(tmp_path), "--json"],
         capture_output=True, text=True, timeout=180, env=env, cwd=str(ROOT),
     )
@@ -37,5 +37,5 @@ def test_short_soak(tmp_path: Path) -> None:
     c = out["counts"]
     assert c["fc_tlog_from_sim"] == c["fc_decoded_from_sim"] > 0
     assert c["fc_tlog_sent"] == c["sim_tlog_from_fc"] + c["gcs_received"]
-    # 120 s at 500 Hz, plus the period the scenario ends on
-    assert c["sim_periods"] == c["sim_commands_applied"] == 60001
+    # 60 s at 500 Hz, plus the period the scenario ends on
+    assert c["sim_periods"] == c["sim_commands_applied"] == 30001

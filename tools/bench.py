@@ -65,6 +65,7 @@ BATCH_SIZES = (1, 10, 100, 1000, 10000)
 CONTROL_RATE_HZ = 500.0
 RTF_TARGET = 20.0
 SLERP_PAIRS = 1_000_000
+SLERP_QUICK_PAIRS = 100_000  # --quick (the suite's smoke run)
 SLERP_TOL = 1e-12
 ATTITUDE_ID = 30
 
@@ -464,7 +465,9 @@ def bench_tlog(quick: bool) -> Figure:
     """``tools/bench_tlog.py`` in a subprocess: read_tlog msg/s against recv_match msg/s."""
     what, unit, base = "tlog read (read_tlog, all types)", "msg/s", "pymavlink recv_match"
     try:
-        out = _run_tool(["tools/bench_tlog.py", *(["--quick"] if quick else [])], 400)
+        # quick (the suite's smoke run): 20,000 messages, one round
+        quick_args = ["--quick", "--messages", "20000", "--rounds", "1"]
+        out = _run_tool(["tools/bench_tlog.py", *(quick_args if quick else [])], 400)
         pm = re.search(r"^pymavlink recv_match: ([\d,]+) messages.*= ([\d,]+) msg/s", out, re.M)
         rt = re.search(r"^read_tlog: ([\d,]+) messages.*= ([\d,]+) msg/s", out, re.M)
         same = re.search(r"^values identical to pymavlink.*: (\w+)", out, re.M)
@@ -588,7 +591,7 @@ def run_suite(quick: bool, only: set[str] | None = None,
         ("physics", lambda: bench_physics(quick)),
         ("lockstep", lambda: bench_lockstep(quick)),
         ("tlog", lambda: [bench_tlog(quick)]),
-        ("slerp", lambda: [bench_slerp(quick)]),
+        ("slerp", lambda: [bench_slerp(quick, SLERP_QUICK_PAIRS if quick else SLERP_PAIRS)]),
     ]
     figs: list[Figure] = []
     for name, fn in parts:
