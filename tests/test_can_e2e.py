@@ -59,7 +59,7 @@ def launch(tmp_path: Path, *args: str) -> Run:
     return Run(proc.returncode, proc.stdout, proc.stderr, tlogs[0])
 
 
-def assert_can_log_matches_tlog(tlog: Path) -> int:
+def assert_can_log_matches_tlog(tlog: Path, min_steps: int = 10_000) -> int:
     """The RawCommands the FC sent (its .asc) are its HIL_ACTUATOR_CONTROLS motor values,
     scaled to 0..8191 (zero while disarmed), one per control step, in order."""
     data = read_tlog(tlog, {"HIL_ACTUATOR_CONTROLS"})
@@ -83,7 +83,7 @@ def assert_can_log_matches_tlog(tlog: Path) -> int:
             assert t.source_node_id == FC_NODE
             sent.append(t.message)
     assert r.counters.rejected_frames == 0 and r.counters.rejected_transfers == 0
-    assert len(sent) == len(expected) > 10_000
+    assert len(sent) == len(expected) > min_steps
     got = np.array([m.cmd for m in sent], dtype=np.int64)
     want = np.array([m.cmd for m in expected], dtype=np.int64)
     # The tlog holds float32 (the wire type) of the float64 commands the FC scaled: the two
@@ -97,9 +97,33 @@ def assert_can_log_matches_tlog(tlog: Path) -> int:
     return len(sent)
 
 
+#: the hub run flies the demo's first three steps (8 s of sim time; the relay makes it the
+#: slowest run), the default bus the whole demo (23 s)
+HUB_DEMO = """name = "demo, first steps"
+settle_s = 2.5
+thrust = 0.52
+[[event]]
+t = 0.2
+arm = true
+[[event]]
+t = 0.5
+euler_deg = [30, 0, 0]
+[[event]]
+t = 3.0
+euler_deg = [0, 0, 0]
+[[event]]
+t = 5.5
+euler_deg = [0, 0, 90]
+"""
+
+
 @pytest.mark.parametrize("bus", ["auto", "hub"])
 def test_demo_flies_on_can_actuators(tmp_path: Path, bus: str) -> None:
-    run = launch(tmp_path, "--can", bus, "--actuators", "can")
+    extra: list[str] = []
+    if bus == "hub":
+        (tmp_path / "hub_demo.toml").write_text(HUB_DEMO)
+        extra = ["--scenario", str(tmp_path / "hub_demo.toml")]
+    run = launch(tmp_path, "--can", bus, "--actuators", "can", *extra)
     assert run.code == 0, run.stdout + run.stderr[-3000:]
     assert "every step settled" in run.stdout
     # CAN from the start, and never lost: one switch, before the first step (t = 0.5 s; the
@@ -107,7 +131,7 @@ def test_demo_flies_on_can_actuators(tmp_path: Path, bus: str) -> None:
     assert [s[:2] for s in run.switches] == [("none", "can")] and run.switches[0][2] < 0.5
     summary = run.sim_summary()
     assert "actuators can: source can, switches 1" in summary
-    assert_can_log_matches_tlog(run.tlog)
+    assert_can_log_matches_tlog(run.tlog, 10_000 if bus == "auto" else 3_500)
     # the ESC nodes were seen by the flight controller, which reported them to the GCS
     for node in (21, 22, 23, 24):
         assert f"CAN node {node} online" in run.stderr
