@@ -247,11 +247,62 @@ def _retry(t: Task, attempts: dict[int, int], todo: list[Task], retried: list[in
     todo.insert(0, t)
 
 
-def _dask(raw: Any, kernel: str, workers: int, address: str | None,
-          kill: Any) -> tuple[Submit, Callable[[], None], list[int]]:
+DASK_LOCAL_CONFIG: dict[str, Any] = {
+    # The worker's statistical profiler samples the task thread's stack every 10 ms (about
+    # 13 ms of CPU per second of task, measured: docs/CAMPAIGNS.md); nobody reads it here.
+    "distributed.worker.profile.enabled": False,
+    # The event-loop responsiveness probe (every 20 ms; about 10 ms of CPU a second) and the
+    # memory (100 ms) and system (500 ms) monitors, at a pace a campaign's chunk of seconds
+    # needs: a worker still restarts past its memory limit, within a second.
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+    # The worker process's environment as the local engine's: Dask sets
+    # MALLOC_TRIM_THRESHOLD_=65536, which also freezes glibc's mmap threshold at 128 KiB, so
+    # each state array of a 1,250-vehicle chunk is mmap'd, faulted in and unmapped again.
+    # The BLAS/OpenMP pins (1 thread) stay; numba's is pinned too (no kernel is parallel).
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.nanny.pre-spawn-environ.NUMBA_NUM_THREADS": 1,
+    # Workers forked from one forkserver that has imported distributed and the campaign's
+    # modules (FORKSERVER_PRELOAD), instead of a fresh interpreter each importing them
+    # (spawn): the cluster is up in about a third of the time, and a worker restarted after a
+    # kill starts as fast. The forkserver is single-threaded (a fork of this driver, which
+    # runs the scheduler's threads, would not be safe) and stays for later clusters.
+    "distributed.worker.multiprocessing-method": "forkserver",
+}
+"""Dask settings for the LocalCluster the dask engine starts (workers of one thread that fly
+chunks of seconds). A cluster at ``--address`` keeps its own configuration."""
+
+FORKSERVER_PRELOAD = ("distributed", "analysis.campaign")
+"""Modules the forkserver imports once for every LocalCluster worker it forks."""
+
+
+def _own_cpu() -> float:
+    """This process's CPU seconds (user + system), as a Dask worker reports them."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _forkserver_preload() -> None:
+    """Under ``DASK_LOCAL_CONFIG``: let distributed pick its multiprocessing context (which
+    sets its own forkserver preload once), then preload the campaign's modules too. Only
+    effective before the forkserver has started (its first worker)."""
+    import dask
+    from distributed.utils import get_mp_context
+
+    ctx = get_mp_context()
+    if dask.config.get("distributed.worker.multiprocessing-method") == "forkserver":
+        ctx.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+
+
+def _dask(raw: Any, kernel: str, workers: int, address: str | None, kill: Any,
+          stats: dict[str, Any]) -> tuple[Submit, Callable[[], None], list[int]]:
     try:
         import logging
 
+        import dask
         from distributed import Client, LocalCluster, as_completed
     except ImportError:
         raise EngineError("--engine dask needs Dask: pip install -e '.[campaign-dask]'") from None
@@ -260,8 +311,11 @@ def _dask(raw: Any, kernel: str, workers: int, address: str | None,
         if address:
             client = Client(address, timeout=10)
         else:
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.CRITICAL)
+            with dask.config.set(DASK_LOCAL_CONFIG):  # the nannies hand it to their workers
+                _forkserver_preload()
+                cluster = LocalCluster(n_workers=workers, threads_per_worker=1,
+                                       processes=True, dashboard_address=None,
+                                       silence_logs=logging.CRITICAL)
             client = Client(cluster)
     except (OSError, TimeoutError) as e:
         raise EngineError(f"dask: cannot reach a scheduler at {address or 'a LocalCluster'}: {e}"
@@ -284,6 +338,11 @@ def _dask(raw: Any, kernel: str, workers: int, address: str | None,
             f.release()
 
     def close() -> None:
+        if cluster is not None:  # its workers' CPU (forkserver children: not in our rusage)
+            try:
+                stats["workers_cpu_s"] = float(sum(client.run(_own_cpu).values()))
+            except Exception:  # a worker gone at the end: no figure, nothing lost
+                pass
         client.close()
         if cluster is not None:
             cluster.close()
@@ -384,11 +443,12 @@ def run_campaign(
         kill = (kill_once[0], edges[k][0]) if 0 <= k < len(edges) else None
     flown = 0
     retried: list[int] = [0]
+    stats: dict[str, Any] = {}
     if todo:
         if engine == "local":
             run, close, retried = _local(spec.raw, kernel, n_workers, kill)
         elif engine == "dask":
-            run, close, retried = _dask(spec.raw, kernel, n_workers, address, kill)
+            run, close, retried = _dask(spec.raw, kernel, n_workers, address, kill, stats)
         else:
             run, close, retried = _ray(spec.raw, kernel, n_workers, address, kill)
         done = skipped
@@ -402,9 +462,13 @@ def run_campaign(
                 if progress is not None:
                     progress(Progress(done, len(edges), runs_done, spec.runs, skipped,
                                       time.perf_counter() - t0, flown))
+            wall = time.perf_counter() - t0  # the last chunk is on disk
         finally:
+            t_close = time.perf_counter()
             close()
-    wall = time.perf_counter() - t0
+            close_s = time.perf_counter() - t_close
+    else:
+        wall, close_s = time.perf_counter() - t0, 0.0
     results = out / "results.parquet"
     _atomic_write(results, lambda tmp: _gather(out, len(edges), tmp))
     _, pq = _pa()
@@ -413,8 +477,9 @@ def run_campaign(
     run_info = {
         "engine": engine, "workers": n_workers, "address": address, "kernel": kernel,
         "chunk_runs": size, "chunks": len(edges), "chunks_skipped": skipped,
-        "chunks_retried": retried[0], "wall_s": wall, "runs_flown": flown,
+        "chunks_retried": retried[0], "wall_s": wall, "close_s": close_s, "runs_flown": flown,
         "vehicle_control_steps_per_s": steps / wall if wall > 0 and flown else None,
+        **stats,
     }
     from analysis.campaign_report import summarize, write_report
 

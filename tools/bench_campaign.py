@@ -6,6 +6,7 @@ control step, 1 ms physics step) of the campaign engine, with ratios measured in
     .venv/bin/python tools/bench_campaign.py --quick    # 2,000 runs of 1 s
     .venv/bin/python tools/bench_campaign.py --json FILE
     .venv/bin/python tools/bench_campaign.py --controller px4 --no-dask   # PX4's chain
+    .venv/bin/python tools/bench_campaign.py --dask-ab 5   # Dask against local, alternated
 
 Measures, on scenarios/campaigns/iris.toml with ``runs`` and ``duration_s`` replaced:
 
@@ -121,21 +122,70 @@ def scalar_baseline(n: int = 200, steps: int = 100) -> float:
 
 def campaign_rate(spec: object, engine: str, workers: int, chunk_runs: int) -> dict[str, float]:
     """Wall-clock rate, and the rate per CPU-second of the workers (their user + system time,
-    which the load of other processes on a shared machine inflates far less than the wall)."""
+    which the load of other processes on a shared machine inflates far less than the wall).
+    The wall ends with the last chunk on disk; ``close_s`` is the engine's teardown after it
+    (``wall_close_s`` the two together), ``driver_cpu_s`` this process's CPU meanwhile (the
+    LocalCluster's scheduler and nannies run in it)."""
     import resource
 
-    def cpu() -> float:
-        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    def cpu(who: int) -> float:
+        r = resource.getrusage(who)
         return r.ru_utime + r.ru_stime
 
-    c0 = cpu()
+    c0, d0 = cpu(resource.RUSAGE_CHILDREN), cpu(resource.RUSAGE_SELF)
     with tempfile.TemporaryDirectory(prefix="bench_campaign_") as d:
         res = run_campaign(spec, d, engine=engine, workers=workers,  # type: ignore[arg-type]
                            chunk_runs=chunk_runs, report=False)
     rate = float(res.extra["vehicle_control_steps_per_s"])
-    c = cpu() - c0
+    c, dc = cpu(resource.RUSAGE_CHILDREN) - c0, cpu(resource.RUSAGE_SELF) - d0
+    # a LocalCluster's workers report their own CPU (forked by a forkserver, they are not
+    # this process's children); the same measure for both Dask variants
+    c = float(res.extra.get("workers_cpu_s", c))
+    close = float(res.extra.get("close_s", 0.0))
     return {"wall_s": res.wall_s, "rate": rate, "worker_cpu_s": c,
-            "rate_per_cpu_s": rate * res.wall_s / c if c > 0 else float("nan")}
+            "rate_per_cpu_s": rate * res.wall_s / c if c > 0 else float("nan"),
+            "close_s": close, "wall_close_s": res.wall_s + close, "driver_cpu_s": dc}
+
+
+def dask_ab(spec: object, chunk: int, rounds: int) -> dict[str, object]:
+    """``rounds`` alternated triples in this process: the local engine (2 workers), Dask with
+    the engine's settings, Dask on a LocalCluster with distributed's default settings (the
+    engine before ``DASK_LOCAL_CONFIG``); medians of each figure. The first round's engine
+    Dask starts the forkserver (cold, as a one-campaign CLI run); later rounds reuse it."""
+    import analysis.campaign_engine as ce
+
+    mine = dict(ce.DASK_LOCAL_CONFIG)
+    # the engine's Dask before distributed's defaults: their nannies leave
+    # MALLOC_TRIM_THRESHOLD_ in this process's environment, which the forkserver (started by
+    # the first round's engine Dask) would otherwise inherit
+    rows: dict[str, list[dict[str, float]]] = {"local": [], "dask": [], "dask_defaults": []}
+    for i in range(rounds):
+        for name in rows:
+            ce.DASK_LOCAL_CONFIG = {} if name == "dask_defaults" else mine
+            la = os.getloadavg()[0]
+            r = campaign_rate(spec, "dask" if name != "local" else "local", 2, chunk)
+            ce.DASK_LOCAL_CONFIG = mine
+            r["load"] = la
+            rows[name].append(r)
+            print(f"  round {i + 1} {name:13s} load {la:4.1f}: {r['rate'] / 1e6:6.3f} M/s, wall "
+                  f"{r['wall_s']:5.1f} s + close {r['close_s']:4.1f} s, workers "
+                  f"{r['worker_cpu_s']:5.1f} CPU-s, driver {r['driver_cpu_s']:4.1f} CPU-s",
+                  flush=True)
+    med = {n: {k: float(np.median([r[k] for r in v])) for k in v[0]} for n, v in rows.items()}
+    ratio = {n: float(np.median([d["rate"] / lo["rate"] for d, lo in zip(rows[n], rows["local"],
+                                                                          strict=True)]))
+             for n in ("dask_defaults", "dask")}
+    ratio_close = {n: float(np.median([lo["wall_close_s"] / d["wall_close_s"]
+                                       for d, lo in zip(rows[n], rows["local"], strict=True)]))
+                   for n in ("dask_defaults", "dask")}
+    for n, m in med.items():
+        print(f"  median {n:13s}: {m['rate'] / 1e6:6.3f} M/s, wall {m['wall_s']:5.1f} s + close "
+              f"{m['close_s']:4.1f} s, workers {m['worker_cpu_s']:5.1f} CPU-s, driver "
+              f"{m['driver_cpu_s']:4.1f} CPU-s")
+    for n in ("dask_defaults", "dask"):
+        print(f"  {n} / local (median of the rounds' ratios): {ratio[n]:.3f} to the last chunk, "
+              f"{ratio_close[n]:.3f} with the teardown (target >= 0.85)")
+    return {"rows": rows, "median": med, "ratio": ratio, "ratio_with_close": ratio_close}
 
 
 def _line(name: str, r: dict[str, float]) -> str:
@@ -149,6 +199,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, help="runs (default 10,000; --quick 2,000)")
     ap.add_argument("--duration", type=float, help="seconds per run (default 3; --quick 1)")
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask measurement")
+    ap.add_argument("--ray", action="store_true",
+                    help="also a local Ray of 2 CPUs (its ratio to local; wall only: Ray's "
+                         "workers are not this process's children)")
+    ap.add_argument("--dask-ab", type=int, metavar="ROUNDS",
+                    help="only the A/B of Dask against local: ROUNDS alternated rounds of the "
+                         "local engine, Dask with distributed's defaults, Dask with the "
+                         "engine's settings (2 workers each); medians")
     ap.add_argument("--json", help="also write the figures to this file")
     ap.add_argument("--controller", choices=("slerp", "px4"), default="slerp",
                     help="the law (px4: scenarios/campaigns/iris_px4.toml, PX4's chain)")
@@ -171,6 +228,13 @@ def main(argv: list[str] | None = None) -> int:
           + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     out: dict[str, object] = {"runs": runs, "duration_s": duration, "kernel": kernel,
                               "chunk_runs": chunk, "controller": spec.controller}
+    if a.dask_ab:
+        out["dask_ab"] = dask_ab(spec, chunk, a.dask_ab)
+        print("  load average (1, 5, 15 min) at the end: "
+              + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
+        if a.json:
+            Path(a.json).write_text(json.dumps(out, indent=1))
+        return 0
     if a.controller == "px4":
         base = scalar_baseline_px4()
         print(f"  scalar PX4 chain objects, batch physics: {base / 1e6:8.3f} M/s")
@@ -197,8 +261,20 @@ def main(argv: list[str] | None = None) -> int:
         else:
             out["dask_2"] = dk
             out["dask_over_local"] = dk["rate"] / two["rate"]
-            print(_line("dask LocalCluster, 2 workers", dk))
+            print(_line("dask LocalCluster, 2 workers", dk) + f" + {dk['close_s']:.1f} s "
+                  "teardown")
             print(f"  dask / local = {out['dask_over_local']:.2f} (target >= 0.85)")
+    if a.ray:
+        try:
+            ry = campaign_rate(spec, "ray", 2, chunk)
+        except Exception as e:  # no ray installed, or it could not start
+            print(f"  ray: skipped ({e})")
+        else:
+            out["ray_2"] = ry
+            out["ray_over_local"] = ry["rate"] / two["rate"]
+            print(f"  ray (local, 2 CPUs): {ry['rate'] / 1e6:8.3f} M/s  ({ry['wall_s']:.1f} s "
+                  f"wall, start-up included; + {ry['close_s']:.1f} s shutdown)")
+            print(f"  ray / local = {out['ray_over_local']:.2f}")
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
     return 0
