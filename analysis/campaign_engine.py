@@ -258,9 +258,9 @@ DASK_LOCAL_CONFIG: dict[str, Any] = {
     "distributed.worker.memory.monitor-interval": "1s",
     "distributed.admin.system-monitor.interval": "2s",
     # The worker process's environment as the local engine's: Dask sets
-    # MALLOC_TRIM_THRESHOLD_=65536, which also freezes glibc's mmap threshold at 128 KiB, so
-    # each state array of a 1,250-vehicle chunk is mmap'd, faulted in and unmapped again.
-    # The BLAS/OpenMP pins (1 thread) stay; numba's is pinned too (no kernel is parallel).
+    # MALLOC_TRIM_THRESHOLD_=65536 (which also freezes glibc's dynamic mmap threshold at
+    # 128 KiB; no difference measured here, unset for parity). The BLAS/OpenMP pins
+    # (1 thread) stay; numba's is pinned too (no kernel is parallel).
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
     "distributed.nanny.pre-spawn-environ.NUMBA_NUM_THREADS": 1,
     # Workers forked from one forkserver that has imported distributed and the campaign's

@@ -7,6 +7,7 @@ control step, 1 ms physics step) of the campaign engine, with ratios measured in
     .venv/bin/python tools/bench_campaign.py --json FILE
     .venv/bin/python tools/bench_campaign.py --controller px4 --no-dask   # PX4's chain
     .venv/bin/python tools/bench_campaign.py --dask-ab 5   # Dask against local, alternated
+    .venv/bin/python tools/bench_campaign.py --per-run 2000   # CPU per run, SLERP and PX4
 
 Measures, on scenarios/campaigns/iris.toml with ``runs`` and ``duration_s`` replaced:
 
@@ -193,12 +194,63 @@ def _line(name: str, r: dict[str, float]) -> str:
             f"{r['worker_cpu_s']:.1f} CPU-s, {r['rate_per_cpu_s'] / 1e6:.3f} M per CPU-s)")
 
 
+def per_run(runs: int, reps: int) -> dict[str, object]:
+    """CPU per run of each controller on the campaign's chunk (``fly_chunk``, what a worker
+    runs; the example specs, 3 s runs): ``reps`` alternated chunks of ``runs`` runs in this
+    process after a warm-up (``time.process_time``), medians; and the peak RSS of a fresh
+    process flying one such chunk of each."""
+    import subprocess
+
+    from analysis.campaign import fly_chunk
+
+    def load(name: str) -> object:
+        with open(ROOT / "scenarios" / "campaigns" / name, "rb") as f:
+            data = tomllib.load(f)
+        data["campaign"]["runs"] = runs
+        data["campaign"]["duration_s"] = 3.0
+        return parse_spec(data)
+
+    specs = {"slerp": load("iris.toml"), "px4": load("iris_px4.toml")}
+    for sp in specs.values():
+        fly_chunk(sp, 0, 20)  # type: ignore[arg-type]  (kernels loaded)
+    cost: dict[str, list[float]] = {k: [] for k in specs}
+    for r in range(reps):
+        for k, sp in specs.items():
+            la = os.getloadavg()[0]
+            c0 = time.process_time()
+            fly_chunk(sp, 0, runs)  # type: ignore[arg-type]
+            c = (time.process_time() - c0) / runs
+            cost[k].append(c)
+            print(f"  rep {r + 1} {k:5s} load {la:4.1f}: {1e3 * c:.3f} ms CPU per run", flush=True)
+    med = {k: float(np.median(v)) for k, v in cost.items()}
+    ratios = [p / q for p, q in zip(cost["px4"], cost["slerp"], strict=True)]
+    out: dict[str, object] = {**med, "px4_over_slerp": float(np.median(ratios))}
+    print(f"  median CPU per run: SLERP {1e3 * med['slerp']:.3f} ms, PX4 {1e3 * med['px4']:.3f} "
+          "ms; PX4 / SLERP per pair " + ", ".join(f"{x:.2f}" for x in ratios))
+    code = ("import resource, sys, tomllib; sys.path.insert(0, sys.argv[1]); "
+            "from analysis.campaign import parse_spec, fly_chunk; "
+            "d = tomllib.load(open(sys.argv[2], 'rb')); d['campaign']['runs'] = int(sys.argv[3]); "
+            "d['campaign']['duration_s'] = 3.0; s = parse_spec(d); fly_chunk(s, 0, s.runs); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+    for k, name in (("slerp", "iris.toml"), ("px4", "iris_px4.toml")):
+        r = subprocess.run([sys.executable, "-c", code, str(ROOT),
+                            str(ROOT / "scenarios" / "campaigns" / name), str(runs)],
+                           capture_output=True, text=True, check=True)
+        out[f"{k}_peak_rss_mb"] = float(r.stdout.split()[-1])
+        print(f"  peak RSS of a fresh process flying one {runs}-run chunk, {k}: "
+              f"{out[f'{k}_peak_rss_mb']:.0f} MB")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="2,000 runs of 1 s")
     ap.add_argument("--runs", type=int, help="runs (default 10,000; --quick 2,000)")
     ap.add_argument("--duration", type=float, help="seconds per run (default 3; --quick 1)")
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask measurement")
+    ap.add_argument("--per-run", type=int, metavar="RUNS",
+                    help="only the CPU per run of each controller (chunks of RUNS runs of 3 s, "
+                         "3 alternated) and a chunk's peak RSS")
     ap.add_argument("--ray", action="store_true",
                     help="also a local Ray of 2 CPUs (its ratio to local; wall only: Ray's "
                          "workers are not this process's children)")
@@ -228,6 +280,11 @@ def main(argv: list[str] | None = None) -> int:
           + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     out: dict[str, object] = {"runs": runs, "duration_s": duration, "kernel": kernel,
                               "chunk_runs": chunk, "controller": spec.controller}
+    if a.per_run:
+        out["per_run"] = per_run(a.per_run, 3)
+        if a.json:
+            Path(a.json).write_text(json.dumps(out, indent=1))
+        return 0
     if a.dask_ab:
         out["dask_ab"] = dask_ab(spec, chunk, a.dask_ab)
         print("  load average (1, 5, 15 min) at the end: "
