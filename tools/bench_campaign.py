@@ -6,6 +6,8 @@ control step, 1 ms physics step) of the campaign engine, with ratios measured in
     .venv/bin/python tools/bench_campaign.py --quick    # 2,000 runs of 1 s
     .venv/bin/python tools/bench_campaign.py --json FILE
     .venv/bin/python tools/bench_campaign.py --controller px4 --no-dask   # PX4's chain
+    .venv/bin/python tools/bench_campaign.py --dask-ab 5   # Dask against local, alternated
+    .venv/bin/python tools/bench_campaign.py --per-run 2000   # CPU per run, SLERP and PX4
 
 Measures, on scenarios/campaigns/iris.toml with ``runs`` and ``duration_s`` replaced:
 
@@ -121,26 +123,123 @@ def scalar_baseline(n: int = 200, steps: int = 100) -> float:
 
 def campaign_rate(spec: object, engine: str, workers: int, chunk_runs: int) -> dict[str, float]:
     """Wall-clock rate, and the rate per CPU-second of the workers (their user + system time,
-    which the load of other processes on a shared machine inflates far less than the wall)."""
+    which the load of other processes on a shared machine inflates far less than the wall).
+    The wall ends with the last chunk on disk; ``close_s`` is the engine's teardown after it
+    (``wall_close_s`` the two together), ``driver_cpu_s`` this process's CPU meanwhile (the
+    LocalCluster's scheduler and nannies run in it)."""
     import resource
 
-    def cpu() -> float:
-        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    def cpu(who: int) -> float:
+        r = resource.getrusage(who)
         return r.ru_utime + r.ru_stime
 
-    c0 = cpu()
+    c0, d0 = cpu(resource.RUSAGE_CHILDREN), cpu(resource.RUSAGE_SELF)
     with tempfile.TemporaryDirectory(prefix="bench_campaign_") as d:
         res = run_campaign(spec, d, engine=engine, workers=workers,  # type: ignore[arg-type]
                            chunk_runs=chunk_runs, report=False)
     rate = float(res.extra["vehicle_control_steps_per_s"])
-    c = cpu() - c0
+    c, dc = cpu(resource.RUSAGE_CHILDREN) - c0, cpu(resource.RUSAGE_SELF) - d0
+    # a LocalCluster's workers report their own CPU (forked by a forkserver, they are not
+    # this process's children); the same measure for both Dask variants
+    c = float(res.extra.get("workers_cpu_s", c))
+    close = float(res.extra.get("close_s", 0.0))
     return {"wall_s": res.wall_s, "rate": rate, "worker_cpu_s": c,
-            "rate_per_cpu_s": rate * res.wall_s / c if c > 0 else float("nan")}
+            "rate_per_cpu_s": rate * res.wall_s / c if c > 0 else float("nan"),
+            "close_s": close, "wall_close_s": res.wall_s + close, "driver_cpu_s": dc}
+
+
+def dask_ab(spec: object, chunk: int, rounds: int) -> dict[str, object]:
+    """``rounds`` alternated triples in this process: the local engine (2 workers), Dask with
+    the engine's settings, Dask on a LocalCluster with distributed's default settings (the
+    engine before ``DASK_LOCAL_CONFIG``); medians of each figure. The first round's engine
+    Dask starts the forkserver (cold, as a one-campaign CLI run); later rounds reuse it."""
+    import analysis.campaign_engine as ce
+
+    mine = dict(ce.DASK_LOCAL_CONFIG)
+    # the engine's Dask before distributed's defaults: their nannies leave
+    # MALLOC_TRIM_THRESHOLD_ in this process's environment, which the forkserver (started by
+    # the first round's engine Dask) would otherwise inherit
+    rows: dict[str, list[dict[str, float]]] = {"local": [], "dask": [], "dask_defaults": []}
+    for i in range(rounds):
+        for name in rows:
+            ce.DASK_LOCAL_CONFIG = {} if name == "dask_defaults" else mine
+            la = os.getloadavg()[0]
+            r = campaign_rate(spec, "dask" if name != "local" else "local", 2, chunk)
+            ce.DASK_LOCAL_CONFIG = mine
+            r["load"] = la
+            rows[name].append(r)
+            print(f"  round {i + 1} {name:13s} load {la:4.1f}: {r['rate'] / 1e6:6.3f} M/s, wall "
+                  f"{r['wall_s']:5.1f} s + close {r['close_s']:4.1f} s, workers "
+                  f"{r['worker_cpu_s']:5.1f} CPU-s, driver {r['driver_cpu_s']:4.1f} CPU-s",
+                  flush=True)
+    med = {n: {k: float(np.median([r[k] for r in v])) for k in v[0]} for n, v in rows.items()}
+    ratio = {n: float(np.median([d["rate"] / lo["rate"] for d, lo in zip(rows[n], rows["local"],
+                                                                          strict=True)]))
+             for n in ("dask_defaults", "dask")}
+    ratio_close = {n: float(np.median([lo["wall_close_s"] / d["wall_close_s"]
+                                       for d, lo in zip(rows[n], rows["local"], strict=True)]))
+                   for n in ("dask_defaults", "dask")}
+    for n, m in med.items():
+        print(f"  median {n:13s}: {m['rate'] / 1e6:6.3f} M/s, wall {m['wall_s']:5.1f} s + close "
+              f"{m['close_s']:4.1f} s, workers {m['worker_cpu_s']:5.1f} CPU-s, driver "
+              f"{m['driver_cpu_s']:4.1f} CPU-s")
+    for n in ("dask_defaults", "dask"):
+        print(f"  {n} / local (median of the rounds' ratios): {ratio[n]:.3f} to the last chunk, "
+              f"{ratio_close[n]:.3f} with the teardown (target >= 0.85)")
+    return {"rows": rows, "median": med, "ratio": ratio, "ratio_with_close": ratio_close}
 
 
 def _line(name: str, r: dict[str, float]) -> str:
     return (f"  {name}: {r['rate'] / 1e6:8.3f} M/s  ({r['wall_s']:.1f} s wall; workers "
             f"{r['worker_cpu_s']:.1f} CPU-s, {r['rate_per_cpu_s'] / 1e6:.3f} M per CPU-s)")
+
+
+def per_run(runs: int, reps: int) -> dict[str, object]:
+    """CPU per run of each controller on the campaign's chunk (``fly_chunk``, what a worker
+    runs; the example specs, 3 s runs): ``reps`` alternated chunks of ``runs`` runs in this
+    process after a warm-up (``time.process_time``), medians; and the peak RSS of a fresh
+    process flying one such chunk of each."""
+    import subprocess
+
+    from analysis.campaign import fly_chunk
+
+    def load(name: str) -> object:
+        with open(ROOT / "scenarios" / "campaigns" / name, "rb") as f:
+            data = tomllib.load(f)
+        data["campaign"]["runs"] = runs
+        data["campaign"]["duration_s"] = 3.0
+        return parse_spec(data)
+
+    specs = {"slerp": load("iris.toml"), "px4": load("iris_px4.toml")}
+    for sp in specs.values():
+        fly_chunk(sp, 0, 20)  # type: ignore[arg-type]  (kernels loaded)
+    cost: dict[str, list[float]] = {k: [] for k in specs}
+    for r in range(reps):
+        for k, sp in specs.items():
+            la = os.getloadavg()[0]
+            c0 = time.process_time()
+            fly_chunk(sp, 0, runs)  # type: ignore[arg-type]
+            c = (time.process_time() - c0) / runs
+            cost[k].append(c)
+            print(f"  rep {r + 1} {k:5s} load {la:4.1f}: {1e3 * c:.3f} ms CPU per run", flush=True)
+    med = {k: float(np.median(v)) for k, v in cost.items()}
+    ratios = [p / q for p, q in zip(cost["px4"], cost["slerp"], strict=True)]
+    out: dict[str, object] = {**med, "px4_over_slerp": float(np.median(ratios))}
+    print(f"  median CPU per run: SLERP {1e3 * med['slerp']:.3f} ms, PX4 {1e3 * med['px4']:.3f} "
+          "ms; PX4 / SLERP per pair " + ", ".join(f"{x:.2f}" for x in ratios))
+    code = ("import resource, sys, tomllib; sys.path.insert(0, sys.argv[1]); "
+            "from analysis.campaign import parse_spec, fly_chunk; "
+            "d = tomllib.load(open(sys.argv[2], 'rb')); d['campaign']['runs'] = int(sys.argv[3]); "
+            "d['campaign']['duration_s'] = 3.0; s = parse_spec(d); fly_chunk(s, 0, s.runs); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+    for k, name in (("slerp", "iris.toml"), ("px4", "iris_px4.toml")):
+        r = subprocess.run([sys.executable, "-c", code, str(ROOT),
+                            str(ROOT / "scenarios" / "campaigns" / name), str(runs)],
+                           capture_output=True, text=True, check=True)
+        out[f"{k}_peak_rss_mb"] = float(r.stdout.split()[-1])
+        print(f"  peak RSS of a fresh process flying one {runs}-run chunk, {k}: "
+              f"{out[f'{k}_peak_rss_mb']:.0f} MB")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -149,6 +248,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, help="runs (default 10,000; --quick 2,000)")
     ap.add_argument("--duration", type=float, help="seconds per run (default 3; --quick 1)")
     ap.add_argument("--no-dask", action="store_true", help="skip the Dask measurement")
+    ap.add_argument("--per-run", type=int, metavar="RUNS",
+                    help="only the CPU per run of each controller (chunks of RUNS runs of 3 s, "
+                         "3 alternated) and a chunk's peak RSS")
+    ap.add_argument("--ray", action="store_true",
+                    help="also a local Ray of 2 CPUs (its ratio to local; wall only: Ray's "
+                         "workers are not this process's children)")
+    ap.add_argument("--dask-ab", type=int, metavar="ROUNDS",
+                    help="only the A/B of Dask against local: ROUNDS alternated rounds of the "
+                         "local engine, Dask with distributed's defaults, Dask with the "
+                         "engine's settings (2 workers each); medians")
     ap.add_argument("--json", help="also write the figures to this file")
     ap.add_argument("--controller", choices=("slerp", "px4"), default="slerp",
                     help="the law (px4: scenarios/campaigns/iris_px4.toml, PX4's chain)")
@@ -171,6 +280,18 @@ def main(argv: list[str] | None = None) -> int:
           + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     out: dict[str, object] = {"runs": runs, "duration_s": duration, "kernel": kernel,
                               "chunk_runs": chunk, "controller": spec.controller}
+    if a.per_run:
+        out["per_run"] = per_run(a.per_run, 3)
+        if a.json:
+            Path(a.json).write_text(json.dumps(out, indent=1))
+        return 0
+    if a.dask_ab:
+        out["dask_ab"] = dask_ab(spec, chunk, a.dask_ab)
+        print("  load average (1, 5, 15 min) at the end: "
+              + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
+        if a.json:
+            Path(a.json).write_text(json.dumps(out, indent=1))
+        return 0
     if a.controller == "px4":
         base = scalar_baseline_px4()
         print(f"  scalar PX4 chain objects, batch physics: {base / 1e6:8.3f} M/s")
@@ -197,8 +318,20 @@ def main(argv: list[str] | None = None) -> int:
         else:
             out["dask_2"] = dk
             out["dask_over_local"] = dk["rate"] / two["rate"]
-            print(_line("dask LocalCluster, 2 workers", dk))
+            print(_line("dask LocalCluster, 2 workers", dk) + f" + {dk['close_s']:.1f} s "
+                  "teardown")
             print(f"  dask / local = {out['dask_over_local']:.2f} (target >= 0.85)")
+    if a.ray:
+        try:
+            ry = campaign_rate(spec, "ray", 2, chunk)
+        except Exception as e:  # no ray installed, or it could not start
+            print(f"  ray: skipped ({e})")
+        else:
+            out["ray_2"] = ry
+            out["ray_over_local"] = ry["rate"] / two["rate"]
+            print(f"  ray (local, 2 CPUs): {ry['rate'] / 1e6:8.3f} M/s  ({ry['wall_s']:.1f} s "
+                  f"wall, start-up included; + {ry['close_s']:.1f} s shutdown)")
+            print(f"  ray / local = {out['ray_over_local']:.2f}")
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
     return 0
