@@ -78,14 +78,20 @@ def test_px4_flies_the_default_demo_in_our_simulator_on_the_test_stand(tmp_path:
     expected = len(load_scenario(ROOT / "scenarios" / "default.toml").targets())
     assert len(steps) == expected
     assert out["not_flown"] == []
-    # PX4 steers on its EKF2 estimate, whose heading can drift 2-5 deg from the truth after
-    # the fast yaw steps (docs/PX4_SITL.md): every step settles on PX4's own estimate, and a
-    # step that does not settle on the truth ends within the estimate's error of it
+    # every step flown to its target: within 5 % of the step on the truth (PX4's slow yaw can
+    # end a combined step along the 2-deg band's edge, and its EKF2 heading can drift 2-5 deg
+    # from the truth after the fast yaw steps: docs/PX4_SITL.md), and the exit code says
+    # whether every step settled within 2 deg of the truth
+    assert all(s["settling_time_5pct_s"] is not None for s in steps), r.stderr[-3000:]
+    assert all(s["final_error_deg"] < 5.0 for s in steps), r.stderr[-3000:]
+    assert (r.returncode == 0) == all(s["settling_time_s"] is not None for s in steps)
     on_est = on_estimate(out["logs"][0]["path"])
     assert len(on_est) == expected
-    assert all(s["settling_time_s"] is not None for s in on_est), r.stderr[-3000:]
-    assert (r.returncode == 0) == all(s["settling_time_s"] is not None for s in steps)
-    assert all(s["final_error_deg"] < 5.0 for s in steps), r.stderr[-3000:]
+    assert all(s["settling_time_5pct_s"] is not None for s in on_est), r.stderr[-3000:]
+    # no failsafe on the way (the launcher's flight_params: offboard-loss timeout scaled for
+    # lockstep, the failure detector off for the deliberate big tilts)
+    px4_log = next((tmp_path / "logs").glob("*.px4/px4.log")).read_text(errors="replace")
+    assert "Failsafe activated" not in px4_log, px4_log[-3000:]
     # judged on the truth, PX4's EKF2 estimate kept beside it and close to it
     assert "HIL_STATE_QUATERNION" in out["logs"][0]["attitude_source"]
     assert out["estimator"]["rms_deg"] < 2.0

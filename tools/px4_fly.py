@@ -260,7 +260,7 @@ def run(args: argparse.Namespace, scenario: Any) -> int:
         from sitl.px4_params import Px4ParamError, px4_param_env, px4_params
 
         try:
-            param_env = px4_param_env(px4_params(veh))
+            param_env = px4_param_env({**px4_params(veh), **flight_params()})
         except Px4ParamError as exc:
             say(f"--px4: {exc}")
             return EXIT_USAGE
@@ -363,6 +363,23 @@ def _rate_max(tlog: Path) -> float:
         p = {}
     vals = [p[k] for k in RATE_PARAMS if k in p and math.isfinite(p[k])]
     return max(vals) if vals else 220.0
+
+
+def flight_params() -> dict[str, float]:
+    """PX4 parameters for flying scenarios in our simulator, beside the vehicle's own
+    (sitl/px4_params.py); each is PX4's advice or a setting a user of such tests makes:
+
+    - ``COM_OF_LOSS_T`` 5 s (PX4's default 1 s): the offboard driver streams its setpoints on
+      the wall clock, PX4 times their loss on its own, which in lockstep runs 5-13x faster:
+      a 0.1-s pause of the driver on a loaded machine is over 1 s on PX4's clock, and PX4
+      falls into its offboard-loss failsafe mid-scenario. PX4's simulation guide gives the same
+      advice for COM_DL_LOSS_T: scale the timeout with the speed factor.
+    - ``FD_FAIL_R`` and ``FD_FAIL_P`` 0 (PX4's defaults 60 deg): the scenarios tilt past 60 deg
+      on purpose (roll 60 + yaw 90, roll and pitch up to 180 on the stand); PX4's failure
+      detector would call each an attitude failure (a failsafe in flight, a lockdown right
+      after take-off). 0 disables the check, as for acrobatic flight.
+    """
+    return {"COM_OF_LOSS_T": 5.0, "FD_FAIL_R": 0, "FD_FAIL_P": 0}
 
 
 def merge_truth(tlog: Path, sim_tlog: Path, base_us: int) -> int:
