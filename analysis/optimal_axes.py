@@ -223,6 +223,15 @@ def load_axes_optima(path: str | os.PathLike[str]) -> dict[tuple[str, int], floa
     return out
 
 
+def _across(a: tuple[float, float, float]) -> F64:
+    """Two orthonormal rows perpendicular to the unit vector ``a`` (2, 3)."""
+    av = np.asarray(a, dtype=float)
+    e = np.eye(3)[int(np.argmin(np.abs(av)))]
+    b1 = np.cross(av, e)
+    b1 /= np.linalg.norm(b1)
+    return np.vstack([b1, np.cross(av, b1)])
+
+
 def _hover_speed(v: Vehicle) -> float:
     return math.sqrt(v.mass * GRAVITY / (v.rotor_count * v.k_f))
 
@@ -337,10 +346,19 @@ def time_optimal_rotation(
     band_rad: float = math.radians(2.0),
     overshoot_rad: float = 0.0,
     max_iter: int = 250,
+    great_circle_rad: float | None = None,
 ) -> OptimalRotation:
     """Solve for the lag-aware time-optimal rest-to-rest step from the identity to ``q_goal``
     (module docstring), starting IPOPT from ``guess`` (:func:`flown_guess`,
     :func:`bang_guess`). ``rate_max`` rad/s (``inf``: no limit).
+
+    ``great_circle_rad`` (``d``): ``None`` lets the path go anywhere (the free optimum); a number
+    holds the attitude at every period near the great circle, the rotation about the step's
+    eigen-axis ``a``: ``|b . vec(q)| <= sin(d / 2)`` for each of the two unit vectors ``b``
+    across ``a`` (a square: the distance from the great circle stays within ``d`` in each of
+    the two directions across it, at most ``2 asin(sqrt(2) sin(d / 2))``, about ``1.41 d``,
+    off it); ``0``: on it exactly. That is the best a law keeping that close to the great
+    circle (as the SLERP law does) can do in the same model.
 
     Raises:
         OptimalStepError: bad arguments, a missing casadi, or no solution found.
@@ -354,6 +372,10 @@ def time_optimal_rotation(
             raise OptimalStepError(f"{name} must be a positive number, got {val!r}")
     if not (rate_max > 0.0) or not (overshoot_rad >= 0.0 and math.isfinite(overshoot_rad)):
         raise OptimalStepError("rate_max must be > 0 and overshoot_rad >= 0")
+    if great_circle_rad is not None and not (
+            math.isfinite(great_circle_rad) and 0.0 <= great_circle_rad < math.pi):
+        raise OptimalStepError(f"great_circle_rad must be None or in [0, pi), got "
+                               f"{great_circle_rad!r}")
     if vehicle.rotor_count != 4:
         raise OptimalStepError("the model is a quadrotor's (4 rotors)")
     g, angle, a = _goal(q_goal)
@@ -449,6 +471,13 @@ def time_optimal_rotation(
           - ca.cross(ca.repmat(ca.DM(g[1:4]), 1, N + 1), Q[1:4, :]))
     av = ca.DM(list(a))
     opti.subject_to(av.T @ ev <= math.sin(0.5 * overshoot_rad))
+    if great_circle_rad is not None:
+        across = ca.DM(_across(a)) @ Q[1:4, 1:]  # (2, N): the vector part across the axis
+        if great_circle_rad == 0.0:
+            opti.subject_to(ca.vec(across) == 0.0)
+        else:
+            lim = math.sin(0.5 * great_circle_rad)
+            opti.subject_to(opti.bounded(-lim, ca.vec(across), lim))
     opti.subject_to(gq.T @ Q[:, K1:] >= math.cos(0.5 * band_rad))
     opti.subject_to(X[4:7, N] == 0.0)
     om_end = X[7:11, N]

@@ -47,6 +47,8 @@ def _sample(n: int, seed: int, base_name: str):
                 "MIX_SAT_MODE": float(i % 4)}
         if i % 5 == 0:
             over["ATT_ACC_ADAPT"] = 1.0
+        if i % 3 == 1:  # the margin about yaw (ATT_YAW_MARGIN) on every road
+            over["ATT_YAW_MARGIN"] = 0.95
         ps.append(params_for_vehicle(base, overrides=over))
         ax = rng.normal(size=3)
         ax /= np.linalg.norm(ax)

@@ -137,6 +137,8 @@ def test_the_steps_are_the_comparisons():
     ({"rate_max": -1.0}, "rate_max"),
     ({"dt_ctrl": 0.0}, "dt_ctrl"),
     ({"q_goal": qm.from_axis_angle((0.0, 0.0, 1.0), 1.0 * DEG)}, "band"),
+    ({"great_circle_rad": -0.1}, "great_circle_rad"),
+    ({"great_circle_rad": math.inf}, "great_circle_rad"),
 ])
 def test_bad_arguments_are_refused(iris, kwargs, match):
     goal = qm.from_axis_angle((0.0, 0.0, 1.0), 10.0 * DEG)
@@ -146,6 +148,21 @@ def test_bad_arguments_are_refused(iris, kwargs, match):
         time_optimal_rotation(iris, guess=g, **args)
     with pytest.raises(OptimalStepError, match="no step"):
         axes_step_goal("yaw 7")
+
+
+def test_a_path_held_near_the_great_circle_stays_there_between_free_and_flown(iris, off_axis):
+    goal, free = off_axis
+    tol = 0.3 * DEG
+    gc = time_optimal_rotation(iris, goal, RATE * DEG, flown_guess(iris, goal, RATE),
+                               great_circle_rad=tol)
+    # held at every period (to IPOPT's tolerance; each of the two across-track components
+    # within tol, so at most sqrt(2) tol off), where the free optimum went further off
+    assert np.max(gc.great_circle_dev[1:]) <= math.sqrt(2.0) * tol * (1 + 1e-3) + 1e-6
+    assert np.max(free.great_circle_dev) > tol
+    # the constraint only removes paths: never faster than the free optimum; the flown law
+    # (within 0.3 deg of the great circle) is one of the paths it keeps
+    assert free.band_time_s - 1e-5 <= gc.band_time_s < _flown(iris, goal)
+    assert gc.replay_error_rad < 0.05 * DEG
 
 
 @long_solve
@@ -186,6 +203,8 @@ def _tool(*args: str) -> subprocess.CompletedProcess[str]:
     (("--axes", "--steps", "yaw 7"), "bad --steps"),
     (("--axes", "--rates", "fast"), "bad --rates"),
     (("--axes", "--start", "middle"), "bad --start"),
+    (("--axes", "--steps", "yaw 30", "--great-circle", "200"), "bad --great-circle"),
+    (("--axes", "--refly"), "needs an existing --json"),
 ])
 def test_the_tool_refuses_bad_axes_arguments(args, message):
     r = _tool(*args)
@@ -238,3 +257,36 @@ def test_the_tool_renders_a_kept_file(tmp_path):
     bad.write_text("[]")
     r = _tool("--axes", "--render", str(bad))
     assert r.returncode == 2 and "cannot read" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_targets_table_says_met_open_or_infeasible(tmp_path):
+    import json
+
+    from analysis.optimal_axes import optimum_key
+
+    sys.path.insert(0, str(ROOT / "tools"))
+    from optimal_limit import target_verdict
+
+    assert target_verdict(1.04, 1.0, 1.02, 0.98) == "met"
+    assert target_verdict(1.08, 1.0, 1.02, 0.98) == "open"  # a great-circle law could
+    assert target_verdict(1.08, 1.0, 1.06, 0.98) == "infeasible"  # none can
+    assert target_verdict(1.08, 1.0, math.nan, 1.07) == "infeasible"  # the bound says so
+    assert target_verdict(1.08, 1.0, math.nan, 1.02) == "open"
+    rec = {"band_time_s": 0.6, "bound_s": 0.58, "slerp_s": 0.66, "px4_s": 2.0,
+           "gc_dev_deg": 5.0, "peak_rate_dps": 220.0, "status": "converged",
+           "replay_error_deg": 0.01}
+    f = tmp_path / "o.json"
+    f.write_text(json.dumps({"optima": {
+        optimum_key("yaw 90", 220): {**rec, "gc_band_time_s": 0.61, "gc_limit_deg": 0.3,
+                                     "gc_status": "converged", "gc_replay_error_deg": 0.02},
+        optimum_key("axis C 90", 220): {**rec, "gc_band_time_s": 0.65, "gc_limit_deg": 0.3},
+        optimum_key("yaw 30", 220): {**rec, "slerp_s": 0.62}}}))
+    r = _tool("--axes", "--render", str(f))
+    assert r.returncode == 0, r.stderr
+    rows = {c[1]: c for c in ([x.strip() for x in line.strip("|").split("|")]
+                              for line in r.stdout.split("within 0.3 deg")[1].splitlines()
+                              if line.startswith("| 220 |"))}
+    assert rows["yaw 90"][9] == "open" and float(rows["yaw 90"][4]) == pytest.approx(0.61 / 0.6,
+                                                                                     abs=1e-3)
+    assert rows["axis C 90"][9] == "infeasible" and rows["yaw 30"][9] == "met"
+    assert "met 1, open 1, infeasible 1 of 3." in r.stdout

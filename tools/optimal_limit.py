@@ -79,17 +79,20 @@ def _flown(veh: str, axis: str, deg: float, rate: float) -> tuple[float, float, 
 AxesJob = tuple[str, str, int, str]  # vehicle, step name, rate dps, start
 
 
-def _axes_optimum(job: AxesJob, max_iter: int) -> tuple[AxesJob, dict[str, object]]:
+def _axes_optimum(job: AxesJob, max_iter: int,
+                  great_circle_deg: float | None = None) -> tuple[AxesJob, dict[str, object]]:
     from analysis.optimal_axes import axes_step_goal, bang_guess, flown_guess, time_optimal_rotation
 
     veh, name, rate, start = job
     v = load_vehicle(veh)
     goal = axes_step_goal(name)
     t0 = time.perf_counter()
+    gc = None if great_circle_deg is None else great_circle_deg * DEG
     try:
         guess = (flown_guess(v, goal, float(rate)) if start == "flown"
                  else bang_guess(v, goal, rate * DEG))
-        o = time_optimal_rotation(v, goal, rate * DEG, guess, max_iter=max_iter)
+        o = time_optimal_rotation(v, goal, rate * DEG, guess, max_iter=max_iter,
+                                  great_circle_rad=gc)
         rec: dict[str, object] = {
             "band_time_s": o.band_time_s, "status": o.status, "iterations": o.iterations,
             "peak_rate_dps": o.peak_rate / DEG, "replay_error_deg": o.replay_error_rad / DEG,
@@ -120,7 +123,8 @@ def axes_render(path: Path) -> int:
     optimum, both laws over it, the bound over it (what a law that keeps to the great circle
     can at best reach, as far as the bound is one) and the replay error (the optimum's
     commands flown through the simulator's RK4 step: its largest distance from the
-    optimum's attitude; large when IPOPT stopped far from feasible)."""
+    optimum's attitude; large when IPOPT stopped far from feasible). When the file has the
+    great-circle optima (``--great-circle``), :func:`axes_targets` follows."""
     import json
 
     from analysis.optimal_axes import AXES_STEPS, optimum_key
@@ -139,7 +143,7 @@ def axes_render(path: Path) -> int:
     for r in rates:
         for name in AXES_STEPS:
             rec = optima.get(optimum_key(name, r))
-            if rec is None:
+            if rec is None or "band_time_s" not in rec:
                 continue
             t = float(rec["band_time_s"])
             if not math.isfinite(t):
@@ -154,7 +158,62 @@ def axes_render(path: Path) -> int:
                   f"{rec['px4_s']:.4f} | {rec['px4_s'] / t:.2f} | {rec['status']} | "
                   f"{rec['replay_error_deg']:.2f} |")
     print(f"\n{n_ok}/{n} within 5 % of the optimum.")
+    if any("gc_band_time_s" in rec for rec in optima.values()):
+        print()
+        print(axes_targets(optima))
     return 0
+
+
+def target_verdict(slerp: float, free: float, gc: float, bound: float) -> str:
+    """One step's verdict on the 5 % target: ``met``; ``infeasible`` when even the
+    great-circle optimum ``gc`` (or, where it is not known, the lag-free eigen-axis ``bound``)
+    is more than 5 % above the free optimum, so no law that keeps to the great circle can
+    meet it; ``open`` when a great-circle law could (the SLERP law is slower than it need
+    be). Times in s; ``gc`` may be nan."""
+    if slerp <= 1.05 * free:
+        return "met"
+    floor = gc if math.isfinite(gc) else bound
+    return "infeasible" if floor > 1.05 * free else "open"
+
+
+def axes_targets(optima: dict[str, dict[str, object]]) -> str:
+    """The targets table: per step and rate the free optimum, the great-circle optimum, the
+    SLERP law, their ratios and the verdict of :func:`target_verdict`."""
+    from analysis.optimal_axes import AXES_STEPS, optimum_key
+
+    lim = sorted({float(v["gc_limit_deg"]) for v in optima.values()  # type: ignore[arg-type]
+                  if "gc_limit_deg" in v})
+    out = [f"Great-circle optimum: the path held within {', '.join(f'{x:g}' for x in lim)} deg "
+           "of the great circle in each of the two directions across it (`--great-circle`; "
+           "at most 1.41x that off it), the same model otherwise.", "",
+           "| rate dps | step | free optimum s | great-circle optimum s | gc opt / free "
+           "| SLERP s | SLERP / free | SLERP / gc opt | bound / free | verdict | gc IPOPT "
+           "| gc replay deg |",
+           "|---:|---|---:|---:|---:|---:|---:|---:|---:|---|---|---:|"]
+    count: dict[str, int] = {}
+    rates = sorted({int(k.rsplit(" @ ", 1)[1]) for k in optima})
+    for r in rates:
+        for name in AXES_STEPS:
+            rec = optima.get(optimum_key(name, r))
+            if rec is None or "band_time_s" not in rec:
+                continue
+            free = float(rec["band_time_s"])  # type: ignore[arg-type]
+            slerp, bound = float(rec["slerp_s"]), float(rec["bound_s"])  # type: ignore[arg-type]
+            gc = float(rec.get("gc_band_time_s", math.nan))  # type: ignore[arg-type]
+            v = target_verdict(slerp, free, gc, bound)
+            count[v] = count.get(v, 0) + 1
+            note = " (law below it)" if math.isfinite(gc) and slerp < gc else ""
+            gcs = (f"{gc:.4f}", f"{gc / free:.3f}", f"{slerp / gc:.3f}{note}") if math.isfinite(
+                gc) else ("-", "-", "-")
+            out.append(
+                f"| {r} | {name} | {free:.4f} | {gcs[0]} | {gcs[1]} | {slerp:.4f} | "
+                f"{slerp / free:.3f} | {gcs[2]} | {bound / free:.3f} | {v} | "
+                f"{rec.get('gc_status', '-')} | "
+                + (f"{float(rec['gc_replay_error_deg']):.2f} |"  # type: ignore[arg-type]
+                   if "gc_replay_error_deg" in rec else "- |"))
+    out += ["", ", ".join(f"{k} {count.get(k, 0)}" for k in ("met", "open", "infeasible"))
+            + f" of {sum(count.values())}."]
+    return "\n".join(out)
 
 
 def axes_main(a: argparse.Namespace, argv: list[str] | None) -> int:
@@ -180,6 +239,8 @@ def axes_main(a: argparse.Namespace, argv: list[str] | None) -> int:
         return 2
     jobs = [(a.vehicle, n, r, s) for r in rates for n in names for s in starts]
     args = " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
+    if a.great_circle is not None:
+        return _great_circle_main(a, jobs, args)
     print(f"`python tools/optimal_limit.py {args}` ({a.vehicle}; times in s; body-rate "
           "magnitude limited, collective at hover; rows in the order the solves end)\n")
     head = ["rate dps", "step", "lag-free bound"] + [f"optimum ({s} start)" for s in starts] + [
@@ -197,6 +258,100 @@ def axes_main(a: argparse.Namespace, argv: list[str] | None) -> int:
             if all((a.vehicle, n, r, s) in opt for s in starts):
                 _axes_row(a, n, r, starts, opt)
     return 0
+
+
+GC_KEYS = ("band_time_s", "status", "iterations", "peak_rate_dps", "replay_error_deg",
+           "gc_dev_deg", "wall_s")
+"""The fields of a great-circle optimum kept in ``--json`` (each as ``gc_`` + the name)."""
+
+
+def _great_circle_main(a: argparse.Namespace, jobs: list[AxesJob], args: str) -> int:
+    """``--great-circle DEG``: the same optima with the path held within DEG of the great
+    circle; each merged into ``--json`` as ``gc_*`` fields of the step's record (the free
+    optimum's fields are left as they are)."""
+    import json
+
+    if not (0.0 <= a.great_circle < 180.0):
+        print(f"bad --great-circle {a.great_circle!r}: deg in [0, 180)", file=sys.stderr)
+        return 2
+    print(f"`python tools/optimal_limit.py {args}` ({a.vehicle}; the path held within "
+          f"{a.great_circle:g} deg of the great circle; rows in the order the solves end)\n")
+    print("| rate dps | step | start | great-circle optimum s | IPOPT | peak dps | gc dev deg "
+          "| replay deg | IPOPT wall s |")
+    print("|---:|---|---|---:|---|---:|---:|---:|---:|", flush=True)
+    best: dict[tuple[str, int], dict[str, object]] = {}
+    left = {(n, r): sum(1 for j in jobs if j[1:3] == (n, r)) for _, n, r, _ in jobs}
+    with ProcessPoolExecutor(max_workers=max(1, a.jobs)) as ex:
+        futs = [ex.submit(_axes_optimum, j, a.max_iter, a.great_circle) for j in jobs]
+        for f in as_completed(futs):
+            (_, n, r, start), rec = f.result()
+            t = float(rec["band_time_s"])  # type: ignore[arg-type]
+            print(f"| {r} | {n} | {start} | {t:.4f} | {rec['status']} | "
+                  f"{float(rec.get('peak_rate_dps', math.nan)):.0f} | "
+                  f"{float(rec.get('gc_dev_deg', math.nan)):.2f} | "
+                  f"{float(rec.get('replay_error_deg', math.nan)):.2f} | "
+                  f"{float(rec['wall_s']):.0f} |", flush=True)  # type: ignore[arg-type]
+            old = best.get((n, r))
+            if old is None or not t >= float(old["band_time_s"]):  # type: ignore[arg-type]
+                best[(n, r)] = rec
+            left[(n, r)] -= 1
+            if left[(n, r)] or a.json is None:
+                continue
+            data: dict[str, object] = {}
+            if a.json.exists():
+                try:
+                    data = json.loads(a.json.read_text()).get("optima", {})
+                except (OSError, ValueError, AttributeError) as e:
+                    print(f"cannot merge into {a.json}: {e}", file=sys.stderr)
+                    continue
+            key = _optimum_key(n, r)
+            entry = dict(data.get(key, {}))  # type: ignore[call-overload]
+            entry.update({f"gc_{k}": best[(n, r)][k] for k in GC_KEYS if k in best[(n, r)]})
+            entry["gc_limit_deg"] = a.great_circle
+            data[key] = entry
+            a.json.write_text(json.dumps({"vehicle": a.vehicle, "command":
+                                          "python tools/optimal_limit.py --axes --jobs 2 "
+                                          "--json FILE", "optima": data},
+                                         indent=1, sort_keys=True) + "\n")
+    return 0
+
+
+def _refly_one(job: tuple[str, str, int]) -> tuple[str, int, tuple[float, float, float]]:
+    from analysis.optimal_axes import axes_step_goal
+
+    veh, name, rate = job
+    return name, rate, _flown_goal(veh, axes_step_goal(name), float(rate))
+
+
+def refly_main(a: argparse.Namespace) -> int:
+    """``--refly``: fly both laws again (today's parameters) on every step of ``--json`` and
+    update its ``slerp_s``, ``px4_s`` and ``bound_s``; the optima are left as they are."""
+    import json
+
+    if a.json is None or not a.json.exists():
+        print("--refly needs an existing --json file", file=sys.stderr)
+        return 2
+    try:
+        doc = json.loads(a.json.read_text())
+        keys = [k.rsplit(" @ ", 1) for k in doc["optima"]]
+        jobs = [(a.vehicle, n, int(r)) for n, r in keys]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"cannot read {a.json}: {e}", file=sys.stderr)
+        return 2
+    with ProcessPoolExecutor(max_workers=max(1, a.jobs)) as ex:
+        for name, rate, (bound, slerp, px4) in ex.map(_refly_one, jobs):
+            rec = doc["optima"][_optimum_key(name, rate)]
+            print(f"{name} @ {rate}: SLERP {rec.get('slerp_s', math.nan):.4f} -> {slerp:.4f} s, "
+                  f"PX4 {rec.get('px4_s', math.nan):.4f} -> {px4:.4f} s")
+            rec.update({"slerp_s": slerp, "px4_s": px4, "bound_s": bound})
+    a.json.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    return 0
+
+
+def _optimum_key(n: str, r: int) -> str:
+    from analysis.optimal_axes import optimum_key
+
+    return optimum_key(n, r)
 
 
 def _axes_row(a: argparse.Namespace, n: str, r: int, starts: list[str],
@@ -251,6 +406,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --axes: print the table of a --json file (no solving)")
     ap.add_argument("--max-iter", type=int, default=250,
                     help="with --axes: IPOPT's iteration limit per solve (default 250)")
+    ap.add_argument("--great-circle", type=float, metavar="DEG",
+                    help="with --axes: hold the path within DEG of the great circle in each "
+                         "direction across it (0: on it) and merge these optima into --json "
+                         "as gc_* fields")
+    ap.add_argument("--refly", action="store_true",
+                    help="with --axes --json FILE: fly both laws again and update the file's "
+                         "SLERP and PX4 times (no solving)")
     ap.add_argument("--vehicle", default="iris")
     ap.add_argument("--steps", default=DEFAULT_STEPS, help="axis:deg,... (axes roll, pitch)")
     ap.add_argument("--collective", default="hover,free", help="hover, free or both")
@@ -266,6 +428,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if a.render is not None:
             return axes_render(a.render)
+        if a.refly:
+            return refly_main(a)
         return axes_main(a, argv)
     try:
         steps = [(s.split(":")[0], float(s.split(":")[1])) for s in a.steps.split(",")]

@@ -254,6 +254,9 @@ class SlerpAttitudeController:
         self._jx, self._jy, self._jz = params.ixx, params.iyy, params.izz
         self._rate_max = math.radians(params.rate_max_dps)
         self._margin = params.accel_margin
+        # ATT_YAW_MARGIN: the margin about body yaw; the plan uses margin + margin_dz * b_z^2
+        self._margin_dz = (params.yaw_margin - params.accel_margin
+                           if params.yaw_margin > 0.0 else 0.0)
         self._k_ang = params.angle_gain
         self._k_rate = params.rate_gain
         # torque lag estimate: mean rotor time constant, scaled by ATT_LAG_COMP
@@ -722,7 +725,7 @@ class SlerpAttitudeController:
         # along-track speed profile (braking curve) and its slope d(w_sp)/d(phi)
         w_par = px * bx + py * by + pz * bz
         if phi > 0.0:
-            a = self._margin * self._eff * a_full
+            a = (self._margin + self._margin_dz * bz * bz) * self._eff * a_full
             kang = self._k_ang
             phi_lin = a / (kang * kang)
             # predicted remaining angle: where the body is once its rate has caught up with

@@ -350,6 +350,7 @@ class _LawConsts:
     j: Rows
     rate_max: F64
     margin: F64
+    margin_dz: F64  # ATT_YAW_MARGIN - ATT_ACC_MARGIN (0: off)
     k_ang: F64
     k_rate: F64
     lag: F64  # the nominal lag horizon (ATT_LAG_COMP * mean rotor lag; learning scales it)
@@ -395,7 +396,8 @@ class _LawConsts:
         entry_k = c("_entry_k")
         return cls(
             j=(c("_jx"), c("_jy"), c("_jz")),
-            rate_max=c("_rate_max"), margin=c("_margin"), k_ang=c("_k_ang"),
+            rate_max=c("_rate_max"), margin=c("_margin"), margin_dz=c("_margin_dz"),
+            k_ang=c("_k_ang"),
             k_rate=c("_k_rate"), lag=c("_lag0"), phi_lead=c("_phi_lead"),
             phi_pred=c("_phi_pred"), entry_k=entry_k,
             k_i=c("_k_i"), int_zone=c("_int_zone"), ilim=c3("_ilim"), adapt_min=adapt_min,
@@ -603,7 +605,7 @@ class VectorSlerp:
 
         # the braking curve, then the rate limit (ATT_RATE_MAX and the gyroscopic cap)
         moving = phi > 0.0
-        a = c.margin * self._eff * a_full
+        a = (c.margin + c.margin_dz * bz * bz) * self._eff * a_full
         w_sp, slope = braking_curve(phi, w_along, a, c.k_ang, self._phi_lead)
         r_max = c.rate_max
         gyro_on = moving & (w_sp > c.gyro_floor)

@@ -49,7 +49,8 @@ _S_ROWS = 37
  _ILZ, _AMIN, _TAUP, _IC2X, _IC2Y, _IC2Z, _GM, _GFLOOR) = range(22)
 _CAX, _CAY, _CAZ, _CUP, _CDN = 22, 26, 30, 34, 38
 _PHIP, _LLAG = 42, 43  # ATT_PHI_PRED; rotor-lag learning on (1) or off (0)
-_P_ROWS = 44
+_MDZ = 44  # ATT_YAW_MARGIN - ATT_ACC_MARGIN (0: off)
+_P_ROWS = 45
 # rows of the mixer's constants M
 _C0, _CX, _CY, _CZ, _RX, _RY, _RZ, _LO4, _HI4 = 0, 4, 8, 12, 16, 20, 24, 28, 32
 (_KF, _TMIN, _TMAX, _SFULL, _WIDLE, _WSPAN, _SMIN0, _SMAX0, _EPS, _RISE, _TBY) = range(36, 47)
@@ -215,7 +216,7 @@ def _law_mix_py(
         # -- braking_curve and the rate limit (gyroscopic cap: VectorSlerp._gyro)
         w_par = px * bx + py * by + pz * bz
         if phi > 0.0:
-            a = P[i, _MARGIN] * eff * a_full
+            a = (P[i, _MARGIN] + P[i, _MDZ] * bz * bz) * eff * a_full
             kang = P[i, _KANG]
             phi_lin = a / (kang * kang)
             phi_p = phi - S[i, _PHILS] * (wx * bx + wy * by + wz * bz)
@@ -423,7 +424,7 @@ class CompiledLawMixer:
                 c.k_i, c.int_zone, *c.ilim, c.adapt_min, c.tau_phys, *c.inv_cap2, c.gyro_margin,
                 c.gyro_floor]
         rows += [np.zeros(self.n)] * (_PHIP - len(rows))  # the capacity rows, set below
-        rows += [c.phi_pred, c.learn_lag.astype(np.float64)]
+        rows += [c.phi_pred, c.learn_lag.astype(np.float64), c.margin_dz]
         P = np.empty((_P_ROWS, self.n))
         for r, v in enumerate(rows):
             P[r] = v

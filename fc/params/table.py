@@ -268,6 +268,7 @@ class AttitudeParams:
     # law: limits and gains
     rate_max_dps: float = 220.0
     accel_margin: float = 0.85
+    yaw_margin: float = 0.92
     accel_adapt_min: float = 0.5
     lag_comp: float = 1.0
     phi_pred: float = 0.55
@@ -412,6 +413,11 @@ ATTITUDE_PARAMS: tuple[ParamSpec, ...] = (
     _spec(
         "ATT_ACC_MARGIN", "accel_margin", 0.05, 1.0, "",
         "Fraction of the torque-limited angular acceleration the braking curve plans with",
+    ),
+    _spec(
+        "ATT_YAW_MARGIN", "yaw_margin", 0.0, 1.0, "",
+        "Braking-curve margin about body yaw: the curve plans with ATT_ACC_MARGIN + "
+        "(ATT_YAW_MARGIN - ATT_ACC_MARGIN) * b_z^2 (b the body step axis); 0 = ATT_ACC_MARGIN",
     ),
     _spec(
         "ATT_ACC_ADAPT", "accel_adapt_min", 0.1, 1.0, "",
