@@ -290,3 +290,48 @@ def test_the_targets_table_says_met_open_or_infeasible(tmp_path):
                                                                                      abs=1e-3)
     assert rows["axis C 90"][9] == "infeasible" and rows["yaw 30"][9] == "met"
     assert "met 1, open 1, infeasible 1 of 3." in r.stdout
+
+
+def test_compare_targets_count_roll_pitch_and_the_other_steps_apart():
+    """tools/compare_controllers.py with --axes-optimum: the roll/pitch row counts roll and
+    pitch only, the next row the yaw, random-axis and combined steps."""
+    from types import SimpleNamespace
+
+    sys.path.insert(0, str(ROOT / "tools"))
+    import compare_controllers as cc
+
+    from analysis.stepsim import CASES
+
+    def res(t):
+        return SimpleNamespace(settling_s=t)
+
+    rows, opt = [], {}
+    for r in cc.RATES:
+        for case in ["nominal"] + [c.name for c in CASES]:
+            names = [s for s in cc.steps()] if case == "nominal" else [
+                s for s in cc.steps() if s.name in cc.ROBUST_STEPS]
+            for s in names:
+                rows.append(cc.Row("SLERP", r, case, s.name, s.category, res(1.0)))
+                rows.append(cc.Row("PX4", r, case, s.name, s.category, res(2.0)))
+        for s in cc.steps():
+            if s.category in ("roll", "pitch"):
+                opt[(s.category, float(s.angle), r)] = 0.99  # all within 5 %
+    tr = SimpleNamespace(rms_deg=1.0)
+    tracks = {(law, r, t): tr for law in (0, 1) for r in cc.RATES for t in cc.TRACKS}
+    d = SimpleNamespace(peak_deg=1.0, recover_s=1.0)
+    dist = {(law, r, ax): d for law in (0, 1) for r in cc.RATES for ax in (0, 1, 2)}
+    results = cc.Results(rows, opt, tracks, dist, 0.0)
+    others = [s for s in cc.steps() if s.category not in ("roll", "pitch")]
+    old = dict(cc.AXES_OPTIMA)
+    try:
+        cc.AXES_OPTIMA.clear()
+        cc.AXES_OPTIMA.update({(s.name, r): 0.5 for s in others for r in cc.RATES})
+        table = cc.targets_table(results)
+    finally:
+        cc.AXES_OPTIMA.clear()
+        cc.AXES_OPTIMA.update(old)
+    n_rp = sum(1 for s in cc.steps() if s.category in ("roll", "pitch")) * len(cc.RATES)
+    rp = next(line for line in table.splitlines() if "roll/pitch" in line)
+    ax = next(line for line in table.splitlines() if "yaw / random-axis" in line)
+    assert f"{n_rp}/{n_rp} within" in rp and "| yes |" in rp
+    assert f"0/{len(others) * len(cc.RATES)} within" in ax and "| NO |" in ax

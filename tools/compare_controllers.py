@@ -369,6 +369,8 @@ def targets_table(res: Results) -> str:
         for r in RATES:
             sel = _sel(res, r)
             for st in steps():
+                if st.category not in ("roll", "pitch"):  # the next row's (--axes-optimum)
+                    continue
                 o = _opt_of(res, st, r)
                 if math.isfinite(o):
                     q.append((sel[("SLERP", st.name)].settling_s / o, f"{st.name}, {r} dps"))

@@ -14,7 +14,7 @@ about yaw only.
 
     .venv/bin/python tools/yaw_step_probe.py
     .venv/bin/python tools/yaw_step_probe.py --variants ";ATT_ACC_MARGIN=0.95;yaw_margin=0.95"
-    .venv/bin/python tools/yaw_step_probe.py --trace "yaw 30"   # law vs great-circle optimum
+    .venv/bin/python tools/yaw_step_probe.py --trace "yaw 30" --law ATT_YAW_MARGIN=0
 
 ``--trace STEP`` (needs casadi; one IPOPT solve, 1-3 minutes here): STEP at 220 deg/s, the flown
 law against the lag-aware optimum with the path held within ``--great-circle`` deg of the great
@@ -195,12 +195,18 @@ def _trace(a: argparse.Namespace) -> int:
     except OptimalStepError as e:
         print(f"optimum not available: {e}", file=sys.stderr)
         return 2
-    p = stepsim.params_for_vehicle(v, overrides={"ATT_RATE_MAX": rate})
-    r = stepsim.fly_step(v, p, qm.IDENTITY, goal, 1.5)
+    try:
+        ov, ym = parse_variant(a.law)
+        p = stepsim.params_for_vehicle(v, overrides={"ATT_RATE_MAX": rate, **ov})
+    except (ValueError, ParamError) as e:
+        print(f"bad --law {a.law!r}: {e}", file=sys.stderr)
+        return 2
+    with yaw_margin_law(ym):
+        r = stepsim.fly_step(v, p, qm.IDENTITY, goal, 1.5)
     axis = np.asarray(o.axis)
     print(f"{a.trace} at {rate:g} deg/s: band entry: great-circle optimum (within "
-          f"{a.great_circle:g} deg, IPOPT {o.status}) {1000 * o.band_time_s:.1f} ms, law "
-          f"{1000 * r.settling_s:.1f} ms\n")
+          f"{a.great_circle:g} deg each way, IPOPT {o.status}) {1000 * o.band_time_s:.1f} ms, "
+          f"law ({a.law or 'defaults'}) {1000 * r.settling_s:.1f} ms\n")
     print("| t ms | optimum deg to go | optimum deg/s | optimum commands | law deg to go "
           "| law deg/s | law commands |")
     print("|---:|---:|---:|---|---:|---:|---|")
@@ -229,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--great-circle", type=float, default=0.3,
                     help="with --trace: deg from the great circle the optimum may go "
                          "(default 0.3)")
+    ap.add_argument("--law", default="",
+                    help="with --trace: the law's variant, NAME=VALUE,... ('' = the defaults)")
     ap.add_argument("--max-iter", type=int, default=150,
                     help="with --trace: IPOPT's iteration limit (default 150)")
     a = ap.parse_args(argv)
