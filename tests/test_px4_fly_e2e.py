@@ -1,9 +1,10 @@
 """The launcher's PX4 path and the offboard driver against the real PX4 v1.16.1 SITL binary.
 
-Needs a PX4 SITL build: ``$PX4_BUILD_DIR``, or ``../px4sitl/src/build/px4_sitl_default`` beside
-the checkout (../shared/px4sitl/build.sh makes one; docs/PX4_SITL.md). Where there is none
-(CI) the PX4 tests skip, saying so; the error paths that need no PX4 always run. PX4 instances
-7 and 8 (ports 4567/4568, 14547/14548), so a developer's PX4 on 0 is left alone.
+Needs a PX4 SITL build named by ``$PX4_BUILD_DIR`` (../shared/px4sitl/build.sh makes one;
+docs/PX4_SITL.md), as tests/px4_util.py does: no path on this machine is guessed, so a clone
+that happens to sit beside a build runs what CI runs. Where there is none (CI) the PX4 tests
+skip, saying so; the error paths that need no PX4 always run. PX4 instances 7 and 8 (ports
+4567/4568, 14547/14548), so a developer's PX4 on 0 is left alone.
 """
 
 from __future__ import annotations
@@ -19,9 +20,8 @@ import pytest
 from tools.procs import ROOT
 from tools.px4_fly import build_problem, ports_in_use
 
-CANDIDATES = [os.environ.get("PX4_BUILD_DIR", ""),
-              str(ROOT.parent / "px4sitl" / "src" / "build" / "px4_sitl_default")]
-BUILD = next((Path(c) for c in CANDIDATES if c and build_problem(Path(c)) is None), None)
+_DIR = os.environ.get("PX4_BUILD_DIR", "")
+BUILD = Path(_DIR) if _DIR and build_problem(Path(_DIR)) is None else None
 needs_px4 = pytest.mark.skipif(
     BUILD is None, reason="no PX4 SITL build: set PX4_BUILD_DIR to a px4_sitl_default build of "
     "PX4 v1.16.1 (docs/PX4_SITL.md; CI has none)")
