@@ -699,9 +699,7 @@ class DroneCanPort:
             try:
                 msg = self.bus.recv(wait)
             except Exception as exc:  # e.g. can_remote's WebsocketClosed when the hub is gone
-                self._rx_errors += 1
-                if self._rx_errors == 1 or self._rx_errors % 1000 == 0:
-                    log.warning("CAN receive failed (%d so far): %s", self._rx_errors, exc)
+                self._count_rx_error(exc)
                 break
             if msg is None:
                 break
@@ -734,9 +732,7 @@ class DroneCanPort:
                 if select.select([self.bus.fileno()], [], [], timeout_s)[0]:
                     got = recv()
         except Exception as exc:
-            self._rx_errors += 1
-            if self._rx_errors == 1 or self._rx_errors % 1000 == 0:
-                log.warning("CAN receive failed (%d so far): %s", self._rx_errors, exc)
+            self._count_rx_error(exc)
             return done
         feed = self._rx.feed
         logger = self.log
@@ -757,10 +753,15 @@ class DroneCanPort:
             try:
                 got = recv()
             except Exception as exc:
-                self._rx_errors += 1
-                if self._rx_errors == 1 or self._rx_errors % 1000 == 0:
-                    log.warning("CAN receive failed (%d so far): %s", self._rx_errors, exc)
+                self._count_rx_error(exc)
                 return done
+
+    def _count_rx_error(self, exc: Exception) -> None:
+        """Count a failed receive (e.g. can_remote's WebsocketClosed when the hub is gone); log
+        the first and every 1000th."""
+        self._rx_errors += 1
+        if self._rx_errors == 1 or self._rx_errors % 1000 == 0:
+            log.warning("CAN receive failed (%d so far): %s", self._rx_errors, exc)
 
     def _poll_frames(self, timeout_s: float, stop_after: Callable[[int], bool] | None
                      ) -> list[dronecan.ReceivedTransfer]:
@@ -776,9 +777,7 @@ class DroneCanPort:
                         getattr(self.bus, "pending", False):
                     frames = recv(stop_after)
         except Exception as exc:
-            self._rx_errors += 1
-            if self._rx_errors == 1 or self._rx_errors % 1000 == 0:
-                log.warning("CAN receive failed (%d so far): %s", self._rx_errors, exc)
+            self._count_rx_error(exc)
             return []
         if not frames:
             return []
