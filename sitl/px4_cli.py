@@ -73,7 +73,6 @@ def run_px4(args: argparse.Namespace) -> int:
     """Run the PX4 link from parsed ``python -m sitl`` arguments; the exit status."""
     import numpy as np
 
-    from sitl.__main__ import StartupError, load_start_inputs, open_tlog
     from sitl.gps import GpsError, GpsModel, load_gps_spec, load_home
     from sitl.process import ConfigError, SimConfig, SimulatorCore
     from sitl.px4_link import PX4_SIM_PORT, Px4Link, Px4LinkError
@@ -84,6 +83,7 @@ def run_px4(args: argparse.Namespace) -> int:
         px4_magnetic_field,
     )
     from sitl.sensors import SensorError, SensorModel, load_sensor_spec
+    from sitl.startup import StartupError, load_start_inputs, open_tlog
     from sitl.vehicle import VEHICLES_DIR
 
     try:
