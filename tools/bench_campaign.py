@@ -43,6 +43,19 @@ from analysis.campaign import parse_spec, resolve_kernel  # noqa: E402
 from analysis.campaign_engine import run_campaign  # noqa: E402
 
 
+def _random_goals(n: int) -> list[tuple[float, float, float, float]]:
+    """``n`` step goals from level (seed 0): a uniform random axis, 10-180 deg about it."""
+    rng = np.random.default_rng(0)
+    goals = []
+    for _ in range(n):
+        a = rng.normal(size=3)
+        a /= np.linalg.norm(a)
+        ang = np.radians(rng.uniform(10, 180))
+        x, y, z = (float(c) for c in np.sin(ang / 2) * a)
+        goals.append((float(np.cos(ang / 2)), x, y, z))
+    return goals
+
+
 def scalar_baseline_px4(n: int = 200, steps: int = 100) -> float:
     """Vehicle-control-steps/s of the scalar PX4 chain objects over the batch physics."""
     from analysis.stepsim import params_for_vehicle
@@ -59,13 +72,7 @@ def scalar_baseline_px4(n: int = 200, steps: int = 100) -> float:
                        rotor_speed=[v.rotor_speed_for(c)] * 4, on_ground=False)
     bs = BatchState.from_states([st] * n)
     bv = BatchVehicles([v] * n, share=False)
-    rng = np.random.default_rng(0)
-    goals = []
-    for _ in range(n):
-        a = rng.normal(size=3)
-        a /= np.linalg.norm(a)
-        ang = np.radians(rng.uniform(10, 180))
-        goals.append((float(np.cos(ang / 2)), *(float(x) for x in np.sin(ang / 2) * a)))
+    goals = _random_goals(n)
     chains = [Px4Chain(p) for _ in range(n)]
     cmd = np.empty((n, 4))
     t0 = time.perf_counter()
@@ -97,13 +104,7 @@ def scalar_baseline(n: int = 200, steps: int = 100) -> float:
                        rotor_speed=[v.rotor_speed_for(u) for u in hm], on_ground=False)
     bs = BatchState.from_states([st] * n)
     bv = BatchVehicles([v] * n, share=False)
-    rng = np.random.default_rng(0)
-    goals = []
-    for _ in range(n):
-        a = rng.normal(size=3)
-        a /= np.linalg.norm(a)
-        ang = np.radians(rng.uniform(10, 180))
-        goals.append((float(np.cos(ang / 2)), *(float(x) for x in np.sin(ang / 2) * a)))
+    goals = _random_goals(n)
     ctl = [SlerpAttitudeController(p) for _ in range(n)]
     mx = [Mixer(p) for _ in range(n)]
     cmd = np.empty((n, 4))
