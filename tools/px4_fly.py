@@ -29,7 +29,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 
-from tools.procs import free_udp_port  # noqa: E402
+from tools.procs import free_udp_port, spawn  # noqa: E402
 
 EXIT_OK, EXIT_NOT_SETTLED, EXIT_USAGE, EXIT_CHILD, EXIT_TIMEOUT, EXIT_INTERRUPTED = (
     0, 1, 2, 3, 4, 130,
@@ -122,7 +122,7 @@ RATE_PARAMS = ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
 
 
 class _Side:
-    """A child process of ours (the simulator) with its output in a file."""
+    """A child process of ours (the simulator, ``python ARGV``) with its output in a file."""
 
     def __init__(self, name: str, argv: list[str], out: Path) -> None:
         self.name = name
@@ -131,12 +131,7 @@ class _Side:
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> _Side:
-        env = dict(os.environ)
-        env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-        with open(self.out, "wb") as fh:
-            self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=fh,
-                                         stderr=subprocess.STDOUT, env=env, cwd=str(ROOT),
-                                         start_new_session=True)
+        self.proc = spawn(self.argv, self.out)
         return self
 
     def poll(self) -> int | None:
@@ -172,7 +167,7 @@ def _thr_mdl_fac(vehicle: Any) -> float:
 def sim_argv(args: argparse.Namespace, instance: int, build: Path, tlog: Path) -> list[str]:
     """Our simulator on PX4's link (``python -m sitl --px4``, sitl/px4_cli.py), lockstep;
     its own tlog (what it sent PX4: the truth) beside PX4's working files."""
-    argv = [sys.executable, "-m", "sitl", "--px4", "--instance", str(instance),
+    argv = ["-m", "sitl", "--px4", "--instance", str(instance),
             "--seed", str(args.seed), "--px4-build", str(build), "--tlog", str(tlog),
             "--px4-connect-timeout", str(args.px4_timeout)]
     if args.gcs:
